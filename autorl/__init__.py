@@ -1,0 +1,37 @@
+"""autorl: AutoRL hyperparameter optimisation for offline RL in a latent action space.
+
+PLAS with a decoupled, adaptively pre-trained CVAE (the PLASDecoupledCVAE paper): each latent
+space is trained once by a registry and reused frozen by many Optuna policy/critic trials.
+
+The public API is imported lazily so that ``autorl --help`` does not pay for torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# name -> submodule that defines it; resolved on first attribute access (PEP 562)
+_LAZY: dict[str, str] = {
+    "OfflineDataset": "autorl.data",
+    "load_dataset": "autorl.data",
+    "save_dataset": "autorl.data",
+    "resolve_task": "autorl.data",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'autorl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

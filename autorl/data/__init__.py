@@ -1,0 +1,35 @@
+"""Stage 1 of the pipeline: Fetch tasks, behaviour policies, rollouts and offline datasets.
+
+Everything downstream consumes an :class:`OfflineDataset` (flat arrays + metadata) identified
+by its :meth:`~OfflineDataset.fingerprint`.
+"""
+
+from __future__ import annotations
+
+from autorl.data._dataset import (
+    FORMAT_VERSION,
+    DatasetMetadata,
+    DatasetSummary,
+    OfflineDataset,
+    load_dataset,
+    save_dataset,
+    summarize_dataset,
+)
+from autorl.data._synthetic import make_synthetic_dataset
+from autorl.data._tasks import TASKS, FetchTask, ObservationLayout, resolve_task, task_names
+
+__all__ = [
+    "FORMAT_VERSION",
+    "TASKS",
+    "DatasetMetadata",
+    "DatasetSummary",
+    "FetchTask",
+    "ObservationLayout",
+    "OfflineDataset",
+    "load_dataset",
+    "make_synthetic_dataset",
+    "resolve_task",
+    "save_dataset",
+    "summarize_dataset",
+    "task_names",
+]
