@@ -1,0 +1,58 @@
+"""The Typer application object and the helpers every command module shares.
+
+Commands only parse, call one library function and print. Library errors are typed
+(:class:`autorl.errors.AutorlError`); :func:`cli_errors` turns them into one line on stderr
+and exit code 2, never a traceback for a user mistake.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import typer
+
+from autorl.errors import AutorlError
+
+__all__ = ["app", "cli_errors", "print_json", "fail"]
+
+app = typer.Typer(
+    name="autorl",
+    help="AutoRL for offline RL in a latent action space: PLAS with a decoupled, adaptive CVAE.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print ``error: message`` on stderr and return the Exit to raise."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def cli_errors(fn: F) -> F:
+    """Turn :class:`AutorlError` (and Ctrl-C) into a one-line message and a non-zero exit."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except AutorlError as exc:
+            raise fail(str(exc)) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted; completed work is kept and a rerun resumes", err=True)
+            raise typer.Exit(130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def print_json(obj: Any) -> None:
+    """Print ``obj`` as JSON on stdout (one document, for ``--json`` flags)."""
+    sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+    sys.stdout.flush()
