@@ -6,6 +6,7 @@ by its :meth:`~OfflineDataset.fingerprint`.
 
 from __future__ import annotations
 
+from autorl.data._behaviour import BehaviourPolicy, ObsDict
 from autorl.data._dataset import (
     FORMAT_VERSION,
     DatasetMetadata,
@@ -15,11 +16,26 @@ from autorl.data._dataset import (
     save_dataset,
     summarize_dataset,
 )
+from autorl.data._envs import flatten_observation, make_env, register_fetch_envs
+from autorl.data._rollout import MIN_SUCCESS_STEPS, collect_dataset, rollout_episode
+from autorl.data._scripted import SCRIPTED_NOISE, ScriptedBehaviour, ScriptedNoise, scripted_behaviours
 from autorl.data._synthetic import make_synthetic_dataset
 from autorl.data._tasks import TASKS, FetchTask, ObservationLayout, resolve_task, task_names
 
 __all__ = [
     "FORMAT_VERSION",
+    "MIN_SUCCESS_STEPS",
+    "SCRIPTED_NOISE",
+    "BehaviourPolicy",
+    "ObsDict",
+    "ScriptedBehaviour",
+    "ScriptedNoise",
+    "collect_dataset",
+    "flatten_observation",
+    "make_env",
+    "register_fetch_envs",
+    "rollout_episode",
+    "scripted_behaviours",
     "TASKS",
     "DatasetMetadata",
     "DatasetSummary",

@@ -1,0 +1,96 @@
+"""``autorl collect`` and ``autorl dataset info``: the data stage's commands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from autorl.cli._app import app, cli_errors, print_json
+
+dataset_app = typer.Typer(help="Inspect offline datasets.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+
+
+def _print_summary(summary: dict[str, object]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(show_header=False, box=None)
+    for k, v in summary.items():
+        table.add_row(f"[bold]{k}[/bold]", f"{v:.4f}" if isinstance(v, float) else str(v))
+    Console().print(table)
+
+
+@app.command()
+@cli_errors
+def collect(
+    task: Annotated[str, typer.Option(help="Task short name (FetchReachDense) or Gymnasium id.")],
+    out: Annotated[Path, typer.Option(help="Output HDF5 path (written atomically).")],
+    behaviour: Annotated[str, typer.Option(help="Behaviour family: scripted | ddpg-her.")] = "scripted",
+    episodes: Annotated[int, typer.Option(help="Number of episodes (50% expert, 50% medium-expert).")] = 200,
+    seed: Annotated[int, typer.Option(help="Seed; the dataset is a pure function of it.")] = 0,
+    workers: Annotated[int | None, typer.Option(help="Rollout processes (default: all cores).")] = None,
+    models_dir: Annotated[
+        Path | None, typer.Option(help="ddpg-her: where agents are trained/checkpointed (resumable).")
+    ] = None,
+    timesteps: Annotated[int | None, typer.Option(help="ddpg-her: cap on training timesteps.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the dataset summary as JSON.")] = False,
+) -> None:
+    """Collect an offline dataset (50/50 expert/medium-expert) and save it as HDF5.
+
+    Example: autorl collect --task FetchReachDense --behaviour scripted --episodes 200 --out reach.h5
+    """
+    from autorl.data import collect_dataset, resolve_task, save_dataset, scripted_behaviours, summarize_dataset
+    from autorl.errors import DatasetError
+
+    spec = resolve_task(task)
+    extra: dict[str, object] = {}
+    if behaviour == "scripted":
+        behaviours = scripted_behaviours(spec.name)
+        extra["note"] = "scripted controllers: not the paper's DDPG+HER protocol"
+    elif behaviour == "ddpg-her":
+        from autorl.data._ddpg_her import DDPGHERConfig, ddpg_her_behaviours
+
+        config = DDPGHERConfig() if timesteps is None else DDPGHERConfig(total_timesteps=timesteps)
+        root = models_dir or out.with_suffix("").with_name(out.stem + "-agents")
+        behaviours = ddpg_her_behaviours(spec.name, config, out_dir=root)
+        extra["agents_dir"] = str(root)
+    else:
+        raise DatasetError(f"--behaviour must be 'scripted' or 'ddpg-her', got {behaviour!r}")
+    ds = collect_dataset(
+        task=spec.name,
+        behaviours=behaviours,
+        n_episodes=episodes,
+        seed=seed,
+        behaviour_policy=behaviour,
+        workers=workers,
+        progress=not json_out,
+        extra=extra,
+    )
+    save_dataset(ds, out)
+    summary = summarize_dataset(ds, path=str(out)).to_dict()
+    if json_out:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+
+
+@dataset_app.command("info")
+@cli_errors
+def dataset_info(
+    path: Annotated[Path, typer.Argument(help="Dataset HDF5 file.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
+) -> None:
+    """Episodes, transitions, success rate, returns, fingerprint and behaviour mix of a dataset.
+
+    Example: autorl dataset info reach.h5 --json
+    """
+    from autorl.data import load_dataset, summarize_dataset
+
+    summary = summarize_dataset(load_dataset(path), path=str(path)).to_dict()
+    if json_out:
+        print_json(summary)
+    else:
+        _print_summary(summary)
