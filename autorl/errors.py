@@ -8,14 +8,14 @@ plus, where there is one, the fix.
 from __future__ import annotations
 
 __all__ = [
+    "ArtifactError",
     "AutorlError",
     "DatasetError",
     "DistillError",
-    "SpecError",
-    "RegistryError",
-    "ArtifactError",
-    "TrainingError",
     "NonFiniteLossError",
+    "RegistryError",
+    "SpecError",
+    "TrainingError",
 ]
 
 

@@ -17,7 +17,7 @@ import typer
 
 from autorl.errors import AutorlError
 
-__all__ = ["app", "cli_errors", "print_json", "fail"]
+__all__ = ["app", "cli_errors", "fail", "print_json"]
 
 app = typer.Typer(
     name="autorl",

@@ -31,10 +31,10 @@ from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError
 
 __all__ = [
-    "DatasetMetadata",
-    "OfflineDataset",
-    "DatasetSummary",
     "FORMAT_VERSION",
+    "DatasetMetadata",
+    "DatasetSummary",
+    "OfflineDataset",
     "load_dataset",
     "save_dataset",
     "summarize_dataset",
@@ -258,20 +258,19 @@ def save_dataset(dataset: OfflineDataset, path: str | os.PathLike[str]) -> str:
 
     dataset.validate(source=str(path))
     fingerprint = dataset.fingerprint()
-    with atomic_path(path, suffix=".h5") as tmp:
-        with h5py.File(tmp, "w") as h5:
-            h5.create_dataset("observations", data=dataset.observations)
-            h5.create_dataset("actions", data=dataset.actions)
-            h5.create_dataset("rewards", data=dataset.rewards)
-            h5.create_dataset("terminals", data=dataset.terminals)
-            h5.create_dataset("timeouts", data=dataset.timeouts)
-            episode_terminals = ((dataset.terminals > 0) | (dataset.timeouts > 0)).astype(np.float32)
-            h5.create_dataset("episode_terminals", data=episode_terminals)
-            h5.create_dataset("autorl/final_observations", data=dataset.final_observations)
-            h5.create_dataset("autorl/episode_behaviour", data=dataset.episode_behaviour)
-            h5.attrs["autorl_metadata"] = canonical_json(dataset.metadata.to_dict())
-            h5.attrs["autorl_fingerprint"] = fingerprint
-            h5.attrs["autorl_format_version"] = FORMAT_VERSION
+    with atomic_path(path, suffix=".h5") as tmp, h5py.File(tmp, "w") as h5:
+        h5.create_dataset("observations", data=dataset.observations)
+        h5.create_dataset("actions", data=dataset.actions)
+        h5.create_dataset("rewards", data=dataset.rewards)
+        h5.create_dataset("terminals", data=dataset.terminals)
+        h5.create_dataset("timeouts", data=dataset.timeouts)
+        episode_terminals = ((dataset.terminals > 0) | (dataset.timeouts > 0)).astype(np.float32)
+        h5.create_dataset("episode_terminals", data=episode_terminals)
+        h5.create_dataset("autorl/final_observations", data=dataset.final_observations)
+        h5.create_dataset("autorl/episode_behaviour", data=dataset.episode_behaviour)
+        h5.attrs["autorl_metadata"] = canonical_json(dataset.metadata.to_dict())
+        h5.attrs["autorl_fingerprint"] = fingerprint
+        h5.attrs["autorl_format_version"] = FORMAT_VERSION
     return fingerprint
 
 

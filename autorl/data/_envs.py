@@ -19,7 +19,7 @@ import numpy as np
 
 from autorl.data._tasks import FetchTask, resolve_task
 
-__all__ = ["make_env", "flatten_observation", "register_fetch_envs"]
+__all__ = ["flatten_observation", "make_env", "register_fetch_envs"]
 
 
 def register_fetch_envs() -> None:
@@ -47,7 +47,9 @@ def _reset_sim_restoring_initial_state(self: Any) -> bool:
     if self.has_object:
         object_xpos = self.initial_gripper_xpos[:2]
         while np.linalg.norm(object_xpos - self.initial_gripper_xpos[:2]) < 0.1:
-            object_xpos = self.initial_gripper_xpos[:2] + self.np_random.uniform(-self.obj_range, self.obj_range, size=2)
+            object_xpos = self.initial_gripper_xpos[:2] + self.np_random.uniform(
+                -self.obj_range, self.obj_range, size=2
+            )
         object_qpos = self._utils.get_joint_qpos(self.model, self.data, "object0:joint")
         object_qpos[:2] = object_xpos
         self._utils.set_joint_qpos(self.model, self.data, "object0:joint", object_qpos)
@@ -67,7 +69,7 @@ def make_env(task: str | FetchTask, **kwargs: Any) -> Any:
     spec = task if isinstance(task, FetchTask) else resolve_task(task)
     register_fetch_envs()
     env = gym.make(spec.env_id, **kwargs)
-    base = env.unwrapped
+    base: Any = env.unwrapped
     if hasattr(base, "initial_qpos") and hasattr(base, "_mujoco"):
         base._reset_sim = types.MethodType(_reset_sim_restoring_initial_state, base)
     return env

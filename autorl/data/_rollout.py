@@ -32,7 +32,7 @@ from autorl.data._envs import flatten_observation, make_env
 from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError
 
-__all__ = ["EpisodeRecord", "collect_dataset", "rollout_episode", "MIN_SUCCESS_STEPS"]
+__all__ = ["MIN_SUCCESS_STEPS", "EpisodeRecord", "collect_dataset", "rollout_episode"]
 
 MIN_SUCCESS_STEPS = 2
 """Success ends an episode only after at least this many steps (Section 4.2)."""
@@ -169,10 +169,12 @@ def collect_dataset(
     finally:
         bar.close()
     lengths = [len(r.rewards) for r in records]
-    terminals = np.concatenate([np.eye(1, n, n - 1, dtype=np.float32)[0] * r.success for r, n in zip(records, lengths)])
-    timeouts = np.concatenate(
-        [np.eye(1, n, n - 1, dtype=np.float32)[0] * (not r.success) for r, n in zip(records, lengths)]
-    )
+    last = np.cumsum(lengths) - 1
+    success = np.asarray([r.success for r in records])
+    terminals = np.zeros(int(last[-1]) + 1, np.float32)
+    timeouts = np.zeros_like(terminals)
+    terminals[last[success]] = 1.0
+    timeouts[last[~success]] = 1.0
     meta = DatasetMetadata(
         task=spec.name,
         env_id=spec.env_id,

@@ -21,7 +21,7 @@ from autorl.data._behaviour import BehaviourPolicy, ObsDict
 from autorl.data._tasks import resolve_task
 from autorl.errors import DatasetError
 
-__all__ = ["ScriptedBehaviour", "ScriptedNoise", "SCRIPTED_NOISE", "scripted_behaviours"]
+__all__ = ["SCRIPTED_NOISE", "ScriptedBehaviour", "ScriptedNoise", "scripted_behaviours"]
 
 _GAIN = 10.0  # action units per metre of error (Fetch scales actions by 0.05 m per step)
 
@@ -43,7 +43,10 @@ SCRIPTED_NOISE: dict[str, ScriptedNoise] = {
 """The two noise levels standing in for the paper's expert and medium-expert."""
 
 
-def _towards(target: npt.NDArray[np.float64], pos: npt.NDArray[np.float64], gain: float = _GAIN) -> npt.NDArray[np.float64]:
+Vec = npt.NDArray[np.float64]
+
+
+def _towards(target: Vec, pos: Vec, gain: float = _GAIN) -> Vec:
     return np.clip(gain * (target - pos), -1.0, 1.0)
 
 
@@ -129,7 +132,8 @@ class ScriptedBehaviour(BehaviourPolicy):
             action[:3] = uniform
         else:
             action[:3] += self.noise.sigma * gauss
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
+        clipped: npt.NDArray[np.float32] = np.clip(action, -1.0, 1.0).astype(np.float32)
+        return clipped
 
 
 def scripted_behaviours(task: str) -> tuple[ScriptedBehaviour, ScriptedBehaviour]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from autorl.errors import DatasetError
 
-__all__ = ["FetchTask", "ObservationLayout", "TASKS", "resolve_task", "task_names"]
+__all__ = ["TASKS", "FetchTask", "ObservationLayout", "resolve_task", "task_names"]
 
 
 @dataclass(frozen=True, kw_only=True)

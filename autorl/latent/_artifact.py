@@ -14,6 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+import numpy.typing as npt
+
 if TYPE_CHECKING:
     import torch
 
@@ -73,3 +76,33 @@ class CVAEArtifact:
     """``state_dict`` of d3rlpy's ``VAEDecoder``."""
     metadata: dict[str, Any] = field(default_factory=dict)
     """steps, seconds, loss history, plateau checks, stop_reason, final losses, versions, spec."""
+    recon_history: npt.NDArray[np.float32] | None = None
+    """Reconstruction loss of every update, in order (``metadata["loss_history"]`` holds block means)."""
+    kl_history: npt.NDArray[np.float32] | None = None
+    """KL term of every update, in order."""
+
+    # -- convenience views of the metadata ------------------------------------------------
+    @property
+    def steps(self) -> int:
+        """Updates trained."""
+        return int(self.metadata.get("steps", 0))
+
+    @property
+    def seconds(self) -> float:
+        """Wall seconds the training took (the cost a reuse saves)."""
+        return float(self.metadata.get("seconds", 0.0))
+
+    @property
+    def stop_reason(self) -> str:
+        """``plateau``, ``max_steps`` or ``fixed``."""
+        return str(self.metadata.get("stop_reason", ""))
+
+    @property
+    def final_recon_loss(self) -> float:
+        """Mean reconstruction loss over the last window (or all updates when fewer)."""
+        return float(self.metadata.get("final_recon_loss", float("nan")))
+
+    @property
+    def final_kl_loss(self) -> float:
+        """Mean KL term over the last window (or all updates when fewer)."""
+        return float(self.metadata.get("final_kl_loss", float("nan")))

@@ -17,8 +17,20 @@ def test_collect_then_info(tmp_path: Path) -> None:
     out = tmp_path / "reach.h5"
     res = runner.invoke(
         app,
-        ["collect", "--task", "FetchReachDense", "--behaviour", "scripted", "--episodes", "6", "--out", str(out),
-         "--workers", "1", "--json"],
+        [
+            "collect",
+            "--task",
+            "FetchReachDense",
+            "--behaviour",
+            "scripted",
+            "--episodes",
+            "6",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--json",
+        ],
     )
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
@@ -32,8 +44,10 @@ def test_collect_then_info(tmp_path: Path) -> None:
 
 def test_full_gymnasium_id_is_accepted(tmp_path: Path) -> None:
     out = tmp_path / "r.h5"
-    res = runner.invoke(app, ["collect", "--task", "FetchReachDense-v3", "--episodes", "2", "--out", str(out),
-                              "--workers", "1", "--json"])
+    res = runner.invoke(
+        app,
+        ["collect", "--task", "FetchReachDense-v3", "--episodes", "2", "--out", str(out), "--workers", "1", "--json"],
+    )
     assert res.exit_code == 0, res.output
 
 
