@@ -1,0 +1,119 @@
+"""Pure statistics shared by the study and report stages.
+
+Low in the house (imports nothing from autorl) so that nothing needs to import upwards:
+mean ± std over seeds (the paper's statistic, Appendix A.3), the interquartile mean, stratified
+bootstrap confidence intervals over training seeds (rliable's recommendation), and two-sample
+significance tests (Welch's t, Mann–Whitney U) via SciPy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "MeanStd",
+    "TestResult",
+    "bootstrap_ci",
+    "iqm",
+    "mann_whitney",
+    "mean_std",
+    "percent_change",
+    "welch_t",
+]
+
+ArrayLike = Sequence[float] | npt.NDArray[np.floating]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeanStd:
+    """Mean and population standard deviation (``ddof=0``, as numpy and the paper report)."""
+
+    mean: float
+    std: float
+    n: int
+
+
+def mean_std(values: ArrayLike) -> MeanStd:
+    """Mean ± std of ``values`` (e.g. the 10 per-seed mean rewards of one checkpoint)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("mean_std of an empty sequence")
+    return MeanStd(mean=float(x.mean()), std=float(x.std()), n=int(x.size))
+
+
+def iqm(values: ArrayLike) -> float:
+    """Interquartile mean: the mean of the middle 50% (scipy's 25%-trimmed mean)."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("iqm of an empty sequence")
+    return float(stats.trim_mean(x, 0.25))
+
+
+def percent_change(value: float, baseline: float) -> float:
+    """100 · (value − baseline) / |baseline| (rewards are negative on Fetch dense tasks)."""
+    if baseline == 0:
+        return float("nan")
+    return 100.0 * (value - baseline) / abs(baseline)
+
+
+def bootstrap_ci(
+    groups: Sequence[ArrayLike],
+    *,
+    statistic: Callable[[npt.NDArray[np.float64]], float] = lambda x: float(np.mean(x)),
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+    rng: np.random.Generator,
+) -> tuple[float, float]:
+    """Stratified bootstrap CI of ``statistic`` over the pooled groups.
+
+    Each resample draws, within every group (stratum, e.g. one training seed's evaluation
+    episodes), as many values as the group has, with replacement, then pools them.
+
+    Args:
+        groups: one array per stratum.
+        statistic: maps the pooled resample to a number (mean, IQM, …).
+        n_resamples: bootstrap replicates.
+        confidence: two-sided level.
+        rng: the only source of randomness.
+    """
+    arrays = [np.asarray(g, dtype=np.float64) for g in groups if len(g) > 0]
+    if not arrays:
+        raise ValueError("bootstrap_ci needs at least one non-empty group")
+    stats = np.empty(n_resamples)
+    for b in range(n_resamples):
+        pooled = np.concatenate([a[rng.integers(0, a.size, size=a.size)] for a in arrays])
+        stats[b] = statistic(pooled)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TestResult:
+    """A two-sample test of a configuration against the baseline."""
+
+    test: str
+    statistic: float
+    p_value: float
+
+
+def welch_t(a: ArrayLike, b: ArrayLike) -> TestResult:
+    """Welch's unequal-variance t-test (two-sided)."""
+    from scipy import stats
+
+    res = stats.ttest_ind(np.asarray(a, float), np.asarray(b, float), equal_var=False)
+    return TestResult(test="welch_t", statistic=float(res.statistic), p_value=float(res.pvalue))
+
+
+def mann_whitney(a: ArrayLike, b: ArrayLike) -> TestResult:
+    """Mann–Whitney U test (two-sided)."""
+    from scipy import stats
+
+    res = stats.mannwhitneyu(np.asarray(a, float), np.asarray(b, float), alternative="two-sided")
+    return TestResult(test="mann_whitney_u", statistic=float(res.statistic), p_value=float(res.pvalue))

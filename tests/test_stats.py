@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from autorl.stats import bootstrap_ci, iqm, mann_whitney, mean_std, percent_change, welch_t
+
+
+def test_mean_std_is_population_std() -> None:
+    ms = mean_std([1.0, 2.0, 3.0, 4.0])
+    assert ms.mean == 2.5
+    assert ms.std == pytest.approx(np.sqrt(1.25))
+    assert ms.n == 4
+
+
+def test_iqm_drops_the_outer_quartiles() -> None:
+    assert iqm([0, 1, 2, 3, 4, 5, 6, 100]) == pytest.approx(np.mean([2, 3, 4, 5]))
+
+
+def test_percent_change_with_negative_rewards() -> None:
+    assert percent_change(-8.0, -10.0) == pytest.approx(20.0)
+    assert percent_change(-12.0, -10.0) == pytest.approx(-20.0)
+
+
+def test_bootstrap_ci_brackets_the_mean_and_is_deterministic() -> None:
+    groups = [np.arange(10.0), np.arange(10.0) + 5]
+    a = bootstrap_ci(groups, rng=np.random.default_rng(0), n_resamples=500)
+    b = bootstrap_ci(groups, rng=np.random.default_rng(0), n_resamples=500)
+    assert a == b
+    assert a[0] < 7.0 < a[1]
+
+
+def test_tests_detect_a_clear_difference() -> None:
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0, 1, 30), rng.normal(3, 1, 30)
+    assert welch_t(x, y).p_value < 1e-6
+    assert mann_whitney(x, y).p_value < 1e-6
+    assert welch_t(x, x + 1e-9 * rng.normal(size=30)).p_value > 0.5
