@@ -1,0 +1,171 @@
+"""The compute ledger: per-trial CVAE/policy/evaluation cost, in the study's own database.
+
+One row per (study, trial number) in ``autorl_trial_compute``, next to Optuna's tables
+(DESIGN.md §3 "Ledger"). The study's compute saved is a query over it:
+
+* ``cvae_seconds_trained``: CVAE seconds actually spent (trials that trained their key);
+* ``cvae_seconds_saved``: for every reuse, the artifact's recorded training cost;
+* ``coupled_equivalent_seconds``: what coupled PLAS would have cost: every trial pays its own
+  warm-up of 50% of its total steps (as many CVAE steps as policy steps), priced at the measured
+  seconds per CVAE step of the trial's artifact, plus the same policy and evaluation seconds.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import sqlalchemy as sa
+
+__all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report"]
+
+_metadata = sa.MetaData()
+
+trial_compute = sa.Table(
+    "autorl_trial_compute",
+    _metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("study_name", sa.String(512), nullable=False),
+    sa.Column("trial_number", sa.Integer, nullable=False),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.Column("cvae_key", sa.String(64), nullable=False),
+    sa.Column("subset_key", sa.String(64), nullable=True),
+    sa.Column("cvae_reused", sa.Boolean, nullable=False),
+    sa.Column("cvae_steps", sa.Integer, nullable=False),
+    sa.Column("cvae_seconds", sa.Float, nullable=False),
+    sa.Column("cvae_seconds_saved", sa.Float, nullable=False),
+    sa.Column("artifact_steps", sa.Integer, nullable=False),
+    sa.Column("artifact_seconds", sa.Float, nullable=False),
+    sa.Column("distill_seconds", sa.Float, nullable=False),
+    sa.Column("policy_steps", sa.Integer, nullable=False),
+    sa.Column("policy_seconds", sa.Float, nullable=False),
+    sa.Column("eval_seconds", sa.Float, nullable=False),
+    sa.Column("recorded_at", sa.Float, nullable=False),
+    sa.UniqueConstraint("study_name", "trial_number", name="uq_autorl_trial_compute"),
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrialCompute:
+    """What one trial spent (seconds are wall-clock in the worker)."""
+
+    study_name: str
+    trial_number: int
+    state: str
+    cvae_key: str
+    subset_key: str | None
+    cvae_reused: bool
+    cvae_steps: int
+    """CVAE steps trained by this trial (0 when reused)."""
+    cvae_seconds: float
+    """CVAE seconds spent by this trial (0 when reused)."""
+    cvae_seconds_saved: float
+    """The artifact's recorded training cost when reused, else 0."""
+    artifact_steps: int
+    artifact_seconds: float
+    distill_seconds: float
+    policy_steps: int
+    policy_seconds: float
+    eval_seconds: float
+
+    @property
+    def actual_seconds(self) -> float:
+        return self.distill_seconds + self.cvae_seconds + self.policy_seconds + self.eval_seconds
+
+    @property
+    def coupled_equivalent_seconds(self) -> float:
+        per_step = self.artifact_seconds / self.artifact_steps if self.artifact_steps else 0.0
+        return self.policy_steps * per_step + self.policy_seconds + self.eval_seconds
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["actual_seconds"] = self.actual_seconds
+        d["coupled_equivalent_seconds"] = self.coupled_equivalent_seconds
+        return d
+
+
+class Ledger:
+    """Writes and reads ``autorl_trial_compute`` in the database at ``url``."""
+
+    def __init__(self, url: str) -> None:
+        from autorl.study._optuna import engine_kwargs
+
+        self._engine = sa.create_engine(url, **engine_kwargs(url))
+        for attempt in range(5):  # concurrent first-time creation on a fresh DB (DESIGN.md §5)
+            try:
+                _metadata.create_all(self._engine, checkfirst=True)
+                break
+            except (sa.exc.OperationalError, sa.exc.IntegrityError, sa.exc.ProgrammingError):
+                if attempt == 4:
+                    raise
+                time.sleep(0.2 * (attempt + 1))
+
+    def record(self, row: TrialCompute) -> None:
+        """Insert or replace the row of (study, trial number): a retried write never double-counts."""
+        values = {**asdict(row), "recorded_at": time.time()}
+        with self._engine.begin() as conn:
+            conn.execute(
+                trial_compute.delete().where(
+                    (trial_compute.c.study_name == row.study_name) & (trial_compute.c.trial_number == row.trial_number)
+                )
+            )
+            conn.execute(trial_compute.insert().values(**values))
+
+    def rows(self, study_name: str) -> list[TrialCompute]:
+        with self._engine.connect() as conn:
+            result = conn.execute(
+                sa.select(trial_compute)
+                .where(trial_compute.c.study_name == study_name)
+                .order_by(trial_compute.c.trial_number)
+            )
+            fields = set(TrialCompute.__dataclass_fields__)
+            return [TrialCompute(**{k: v for k, v in r._mapping.items() if k in fields}) for r in result]
+
+    def referenced_keys(self) -> set[str]:
+        with self._engine.connect() as conn:
+            return {r[0] for r in conn.execute(sa.select(trial_compute.c.cvae_key).distinct())}
+
+    def dispose(self) -> None:
+        self._engine.dispose()
+
+
+@dataclass(frozen=True, kw_only=True)
+class ComputeReport:
+    """A study's compute, per trial and in total (``autorl compute``)."""
+
+    study_name: str
+    trials: list[TrialCompute]
+
+    @property
+    def totals(self) -> dict[str, Any]:
+        t = self.trials
+        actual = sum(r.actual_seconds for r in t)
+        coupled = sum(r.coupled_equivalent_seconds for r in t)
+        return {
+            "study_name": self.study_name,
+            "n_trials": len(t),
+            "cvae_trainings": sum(1 for r in t if not r.cvae_reused),
+            "cvae_reuses": sum(1 for r in t if r.cvae_reused),
+            "distinct_cvae_keys": len({r.cvae_key for r in t}),
+            "cvae_steps_trained": sum(r.cvae_steps for r in t),
+            "cvae_seconds_trained": sum(r.cvae_seconds for r in t),
+            "cvae_seconds_saved": sum(r.cvae_seconds_saved for r in t),
+            "policy_seconds": sum(r.policy_seconds for r in t),
+            "eval_seconds": sum(r.eval_seconds for r in t),
+            "actual_seconds": actual,
+            "coupled_equivalent_seconds": coupled,
+            "cost_ratio_vs_coupled": actual / coupled if coupled else None,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**self.totals, "trials": [r.to_dict() for r in self.trials]}
+
+
+def compute_report(url: str, study_name: str) -> ComputeReport:
+    """Read the ledger of ``study_name`` from the database at ``url``."""
+    ledger = Ledger(url)
+    try:
+        return ComputeReport(study_name=study_name, trials=ledger.rows(study_name))
+    finally:
+        ledger.dispose()

@@ -1,0 +1,103 @@
+"""Optuna components by name (samplers, pruners) and the storage settings measured here.
+
+DESIGN.md §5: SQLite holds a few local workers with a connect timeout ≥ 5 s (we use 60) and
+WAL; PostgreSQL gets ``pool_pre_ping``; heartbeats plus ``RetryHeartbeatStaleTrialCallback`` re-queue a
+killed worker's trial once someone calls ``fail_stale_trials``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any
+
+import optuna
+import sqlalchemy as sa
+
+from autorl.errors import SpecError
+from autorl.study._spec import OptunaComponentSpec, StorageSpec
+
+__all__ = ["build_pruner", "build_sampler", "create_storage", "engine_kwargs", "uses_wilcoxon"]
+
+
+def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: Any) -> Any:
+    cls = getattr(module, spec.name, None)
+    base = optuna.samplers.BaseSampler if kind == "sampler" else optuna.pruners.BasePruner
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        names = sorted(n for n in dir(module) if n.endswith(kind.capitalize()) and not n.startswith("Base"))
+        raise SpecError(f"{kind}.name: unknown Optuna {kind} {spec.name!r}; choose one of {', '.join(names)}")
+    kwargs = {**defaults, **spec.kwargs}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise SpecError(f"{kind}.kwargs: {spec.name}({', '.join(kwargs)}) is invalid: {exc}") from None
+
+
+def build_sampler(spec: OptunaComponentSpec, *, seed: int | None) -> optuna.samplers.BaseSampler:
+    """``optuna.samplers.<name>(**kwargs)``; ``seed`` is passed when the sampler takes one and the spec doesn't."""
+    import inspect
+
+    cls = getattr(optuna.samplers, spec.name, None)
+    defaults: dict[str, Any] = {}
+    if isinstance(cls, type) and "seed" in inspect.signature(cls).parameters and "seed" not in spec.kwargs:
+        defaults["seed"] = seed
+    sampler: optuna.samplers.BaseSampler = _component(optuna.samplers, "sampler", spec, **defaults)
+    return sampler
+
+
+def build_pruner(spec: OptunaComponentSpec) -> optuna.pruners.BasePruner:
+    """``optuna.pruners.<name>(**kwargs)``; ``PatientPruner``'s ``wrapped_pruner`` is itself a spec."""
+    kwargs = dict(spec.kwargs)
+    if spec.name == "PatientPruner":
+        wrapped = kwargs.pop("wrapped_pruner", None)
+        if not isinstance(wrapped, dict):
+            raise SpecError("pruner.kwargs.wrapped_pruner: PatientPruner needs {name: ..., kwargs: {...}}")
+        try:
+            inner = build_pruner(OptunaComponentSpec(**wrapped))
+        except (TypeError, ValueError) as exc:
+            raise SpecError(f"pruner.kwargs.wrapped_pruner: {exc}") from None
+        kwargs["wrapped_pruner"] = inner
+    pruner: optuna.pruners.BasePruner = _component(
+        optuna.pruners, "pruner", OptunaComponentSpec(name=spec.name, kwargs=kwargs)
+    )
+    return pruner
+
+
+def uses_wilcoxon(spec: OptunaComponentSpec) -> bool:
+    """WilcoxonPruner compares per-episode rewards, so the objective reports those instead."""
+    if spec.name == "WilcoxonPruner":
+        return True
+    wrapped = spec.kwargs.get("wrapped_pruner")
+    return spec.name == "PatientPruner" and isinstance(wrapped, dict) and wrapped.get("name") == "WilcoxonPruner"
+
+
+def engine_kwargs(url: str) -> dict[str, Any]:
+    """SQLAlchemy engine settings per backend (DESIGN.md §5)."""
+    if url.startswith("sqlite"):
+        return {"connect_args": {"timeout": 60}}
+    return {"pool_pre_ping": True}
+
+
+def _enable_wal(url: str) -> None:
+    if not url.startswith("sqlite:///") or url == "sqlite:///:memory:":
+        return
+    engine = sa.create_engine(url, **engine_kwargs(url))
+    with contextlib.suppress(sa.exc.OperationalError), engine.connect() as conn:
+        conn.exec_driver_sql("PRAGMA journal_mode=WAL")
+    engine.dispose()
+
+
+def create_storage(url: str, settings: StorageSpec | None = None) -> optuna.storages.RDBStorage:
+    """An ``RDBStorage`` with heartbeats and retry of failed trials, on SQLite or PostgreSQL."""
+    from pathlib import Path
+
+    settings = settings or StorageSpec()
+    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
+        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    _enable_wal(url)
+    return optuna.storages.RDBStorage(
+        url,
+        engine_kwargs=engine_kwargs(url),
+        heartbeat_interval=settings.heartbeat_interval,
+        grace_period=settings.grace_period,
+        heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=settings.max_retry),
+    )
