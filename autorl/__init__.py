@@ -19,6 +19,11 @@ _LAZY: dict[str, str] = {
     "load_dataset": "autorl.data",
     "save_dataset": "autorl.data",
     "resolve_task": "autorl.data",
+    "StudySpec": "autorl.study",
+    "Objective": "autorl.study",
+    "load_spec": "autorl.study",
+    "optimize": "autorl.study",
+    "compute_report": "autorl.study",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1,0 +1,86 @@
+"""Stage 5: the Optuna study: spec, search space, objective, runner, compute ledger.
+
+* :func:`load_spec` / :func:`parse_spec` — YAML → a validated :class:`StudySpec`.
+* :class:`Objective` — one trial: subset → registry → decoupled PLAS → pruned evaluations.
+* :func:`optimize` — create or resume the study and run it (the Python API of
+  ``autorl optimize``); :func:`join_study` — ``autorl worker``.
+* :func:`compute_report` — the ledger's per-trial and total compute (``autorl compute``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import optuna
+
+from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
+from autorl.study._objective import LATENT_PARAMS, Objective, SearchSpace, cvae_config_for
+from autorl.study._optuna import build_pruner, build_sampler, create_storage
+from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
+from autorl.study._space import CategoricalParam, FloatParam, IntParam, suggest
+from autorl.study._spec import BUDGET_PRESETS, StudySpec, load_spec, parse_spec
+
+__all__ = [
+    "BUDGET_PRESETS",
+    "LATENT_PARAMS",
+    "CategoricalParam",
+    "ComputeReport",
+    "FloatParam",
+    "IntParam",
+    "Ledger",
+    "Objective",
+    "SearchSpace",
+    "StudySpec",
+    "StudySummary",
+    "TrialCompute",
+    "build_pruner",
+    "build_sampler",
+    "compute_report",
+    "create_storage",
+    "cvae_config_for",
+    "join_study",
+    "load_spec",
+    "optimize",
+    "parse_spec",
+    "prepare_dataset",
+    "reap_orphans",
+    "run_study",
+    "suggest",
+    "summarize_study",
+]
+
+
+def optimize(
+    spec: StudySpec | str,
+    *,
+    search_space: SearchSpace | None = None,
+    n_trials: int | None = None,
+    storage: str | None = None,
+    study_name: str | None = None,
+    workers: int = 1,
+    **kwargs: Any,
+) -> optuna.Study:
+    """Run (or resume) a study and return it.
+
+    Args:
+        spec: a :class:`StudySpec` or the path of a YAML spec.
+        search_space: ``search_space(trial) -> dict`` of ``PolicyConfig`` fields, replacing
+            the spec's policy space.
+        n_trials: total COMPLETE+PRUNED trials wanted (default: the spec's budget).
+        storage: SQLAlchemy URL overriding the spec's.
+        study_name: overrides the spec's name.
+        workers: local worker processes.
+        **kwargs: forwarded to :func:`run_study` (``log``, ``progress``).
+
+    Example:
+        >>> import autorl
+        >>> def space(trial):
+        ...     return {"actor_learning_rate": trial.suggest_float("actor_learning_rate", 1e-5, 1e-3, log=True)}
+        >>> study = autorl.optimize("studies/quickstart.yaml", search_space=space, n_trials=2)  # doctest: +SKIP
+    """
+    if isinstance(spec, str):
+        spec = load_spec(spec)
+    return run_study(
+        spec, search_space=search_space, n_trials=n_trials, storage=storage, study_name=study_name, workers=workers,
+        **kwargs,
+    )

@@ -64,7 +64,7 @@ class DatasetSpec(_Spec):
     """The full dataset D_full: a path, collected there first if missing."""
 
     path: str | None = None
-    """HDF5 file; default ``<spec dir>/data/<study name>.h5``."""
+    """HDF5 file; default ``studies/data/<study name>.h5``."""
     collect: CollectSpec | None = None
     """How to collect it if the file is missing (omit to require an existing file)."""
 
@@ -170,9 +170,9 @@ class StorageSpec(_Spec):
     """Where the study lives and how workers coordinate (DESIGN.md §5)."""
 
     url: str | None = None
-    """SQLAlchemy URL; default ``sqlite:///<spec dir>/<study name>.db``."""
+    """SQLAlchemy URL; default ``sqlite:///studies/<study name>.db``."""
     artifacts: str | None = None
-    """Artifact store root (a directory); default ``<spec dir>/artifacts``."""
+    """Artifact store root (a directory); default ``studies/artifacts``."""
     heartbeat_interval: int = Field(default=30, ge=1)
     grace_period: int = Field(default=120, ge=1)
     max_retry: int = Field(default=2, ge=0)
@@ -198,7 +198,7 @@ class StudySpec(_Spec):
     pruner: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="MedianPruner"))
     storage: StorageSpec = Field(default_factory=StorageSpec)
     base_dir: str = "."
-    """Directory relative paths resolve against (the spec file's directory; set by load_spec)."""
+    """Directory that relative paths resolve against (default: the current directory)."""
 
     @field_validator("name")
     @classmethod
@@ -231,6 +231,17 @@ class StudySpec(_Spec):
                     raise ValueError(f"policy.{name}: {problem}") from None
         return self
 
+    @model_validator(mode="after")
+    def _components(self) -> StudySpec:
+        from autorl.study._optuna import build_pruner, build_sampler
+
+        try:
+            build_sampler(self.sampler, seed=self.seed)
+            build_pruner(self.pruner)
+        except SpecError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
     # -- resolved paths ----------------------------------------------------------------------
     def path(self, p: str) -> Path:
         q = Path(os.path.expanduser(p))
@@ -238,17 +249,17 @@ class StudySpec(_Spec):
 
     @property
     def dataset_path(self) -> Path:
-        return self.path(self.dataset.path or f"data/{self.name}.h5")
+        return self.path(self.dataset.path or f"studies/data/{self.name}.h5")
 
     @property
     def storage_url(self) -> str:
         if self.storage.url:
             return self.storage.url
-        return f"sqlite:///{self.path(f'{self.name}.db')}"
+        return f"sqlite:///{self.path(f'studies/{self.name}.db')}"
 
     @property
     def artifacts_dir(self) -> Path:
-        return self.path(self.storage.artifacts or "artifacts")
+        return self.path(self.storage.artifacts or "studies/artifacts")
 
     @property
     def cache_dir(self) -> Path:

@@ -1,0 +1,146 @@
+"""``autorl optimize | worker | compute | dashboard | report``: the study stage's commands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from autorl.cli._app import app, cli_errors, print_json
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = summary["compute"]
+    table = Table(title=f"study {summary['study_name']}", show_header=False)
+    table.add_row("trials complete / pruned / failed", f"{summary['n_complete']} / {summary['n_pruned']} / {summary['n_failed']}")
+    table.add_row("best value", "-" if summary["best_value"] is None else f"{summary['best_value']:.4f}")
+    table.add_row("best params", ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary["best_params"].items()))
+    table.add_row("CVAE trainings / reuses", f"{c['cvae_trainings']} / {c['cvae_reuses']} ({c['distinct_cvae_keys']} keys)")
+    table.add_row("CVAE seconds trained / saved", f"{c['cvae_seconds_trained']:.1f} / {c['cvae_seconds_saved']:.1f}")
+    table.add_row("actual vs coupled-equivalent seconds", f"{c['actual_seconds']:.1f} vs {c['coupled_equivalent_seconds']:.1f}")
+    ratio = c["cost_ratio_vs_coupled"]
+    table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
+    Console().print(table)
+
+
+@app.command()
+@cli_errors
+def optimize(
+    spec: Annotated[Path, typer.Argument(help="YAML study spec, e.g. studies/quickstart.yaml.")],
+    n_trials: Annotated[int | None, typer.Option(help="Total COMPLETE+PRUNED trials (default: the spec's).")] = None,
+    workers: Annotated[int, typer.Option(help="Local worker processes sharing the storage.")] = 1,
+    storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
+    study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Run (or resume) a study: each latent space trained once, reused by many pruned trials.
+
+    Example: autorl optimize studies/quickstart.yaml --workers 2
+    """
+    from autorl.study import load_spec, run_study, summarize_study
+
+    s = load_spec(spec)
+    log = None if json_out else (lambda m: typer.echo(m))
+    study = run_study(s, n_trials=n_trials, workers=workers, storage=storage, study_name=study_name, log=log,
+                      progress=not json_out)
+    summary = summarize_study(study, storage or s.storage_url).to_dict()
+    if json_out:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+        typer.echo(f"inspect: autorl dashboard --storage {storage or s.storage_url} --artifacts {s.artifacts_dir}")
+
+
+@app.command()
+@cli_errors
+def worker(
+    spec: Annotated[Path, typer.Argument(help="The study's YAML spec (same file as the first machine's).")],
+    storage: Annotated[str, typer.Option(help="Shared storage, e.g. postgresql://user@host/db.")],
+    study_name: Annotated[str | None, typer.Option(help="Study name (default: the spec's).")] = None,
+    artifacts: Annotated[str | None, typer.Option(help="Shared artifact root (default: the spec's).")] = None,
+    n_trials: Annotated[int | None, typer.Option(help="Total trials of the study.")] = None,
+) -> None:
+    """Join an existing study from another machine and run trials until the study is done.
+
+    Example: autorl worker studies/reach-cpu.yaml --storage postgresql://autorl@db/autorl --artifacts /shared/autorl
+    """
+    from autorl.study import join_study, load_spec
+
+    s = load_spec(spec)
+    if artifacts is not None:
+        s = s.model_copy(update={"storage": s.storage.model_copy(update={"artifacts": artifacts})})
+    join_study(s, storage=storage, study_name=study_name, n_trials=n_trials)
+
+
+@app.command()
+@cli_errors
+def compute(
+    study: Annotated[str, typer.Argument(help="Study name.")],
+    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
+    json_out: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
+) -> None:
+    """Per-trial and total compute: CVAE trained vs reused, seconds saved, ratio vs coupled PLAS.
+
+    Example: autorl compute quickstart --storage sqlite:///studies/quickstart.db --json
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from autorl.errors import AutorlError
+    from autorl.study import compute_report
+
+    report = compute_report(storage, study)
+    if not report.trials:
+        raise AutorlError(f"no ledger rows for study {study!r} in {storage}")
+    if json_out:
+        print_json(report.to_dict())
+        return
+    table = Table(title=f"compute of {study}")
+    for col in ("trial", "state", "cvae key", "reused", "cvae s", "saved s", "policy s", "eval s"):
+        table.add_column(col)
+    for r in report.trials:
+        table.add_row(str(r.trial_number), r.state, r.cvae_key[:10], str(r.cvae_reused), f"{r.cvae_seconds:.1f}",
+                      f"{r.cvae_seconds_saved:.1f}", f"{r.policy_seconds:.1f}", f"{r.eval_seconds:.1f}")
+    Console().print(table)
+    for k, v in report.totals.items():
+        typer.echo(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+
+
+@app.command()
+@cli_errors
+def dashboard(
+    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
+    artifacts: Annotated[Path, typer.Option(help="Artifact store root (CVAE artifacts).")] = Path("studies/artifacts"),
+    host: Annotated[str, typer.Option(help="Interface to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port.")] = 8080,
+) -> None:
+    """Start optuna-dashboard on the study database with the artifact store attached.
+
+    Example: autorl dashboard --storage sqlite:///studies/quickstart.db --artifacts studies/artifacts
+    """
+    from autorl.report import serve_dashboard
+
+    typer.echo(f"optuna-dashboard on http://{host}:{port}/ (Ctrl-C to stop)")
+    serve_dashboard(storage=storage, artifacts=artifacts, host=host, port=port)
+
+
+@app.command()
+@cli_errors
+def report(
+    study: Annotated[str, typer.Argument(help="Study name.")],
+    out: Annotated[Path, typer.Option(help="HTML file to write, e.g. dashboards/quickstart.html.")],
+    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
+    artifacts: Annotated[Path, typer.Option(help="Artifact store root (for CVAE loss curves).")] = Path("studies/artifacts"),
+) -> None:
+    """Write a plotly report: history, importances, compute saved, the study's CVAE loss curves.
+
+    Example: autorl report quickstart --out dashboards/quickstart.html
+    """
+    from autorl.report import write_study_report
+
+    path = write_study_report(study_name=study, storage=storage, artifacts=artifacts, out=out)
+    typer.echo(f"wrote {path}")

@@ -1,0 +1,185 @@
+"""Study reports: pure "info" builders, then plotly figures (Optuna's visualization split).
+
+* :func:`compute_saved_info` / :func:`plot_compute_saved` — cumulative actual vs
+  coupled-equivalent seconds and CVAE seconds saved, over trials (from the ledger);
+* :func:`cvae_curves_info` / :func:`plot_cvae_curves` — reconstruction-loss curves of CVAE
+  artifacts, with their plateau checks (from the artifacts' metadata);
+* :func:`write_study_report` — one self-contained HTML page: optimisation history, parameter
+  importances, compute saved, CVAE curves;
+* :func:`serve_dashboard` — optuna-dashboard on the study storage with the artifact store.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from autorl._fs import atomic_write_text
+from autorl.latent import CVAEArtifact, CVAERegistry
+from autorl.study import ComputeReport, compute_report, create_storage
+
+__all__ = [
+    "CVAECurve",
+    "CVAECurvesInfo",
+    "ComputeSavedInfo",
+    "compute_saved_info",
+    "cvae_curves_info",
+    "figures_to_html",
+    "plot_compute_saved",
+    "plot_cvae_curves",
+    "serve_dashboard",
+    "write_study_report",
+]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ComputeSavedInfo:
+    """Cumulative compute over the study's trials, in trial order."""
+
+    trial_numbers: list[int]
+    actual_seconds: list[float]
+    coupled_equivalent_seconds: list[float]
+    cvae_seconds_saved: list[float]
+    reused: list[bool]
+
+
+def compute_saved_info(report: ComputeReport) -> ComputeSavedInfo:
+    rows = sorted(report.trials, key=lambda r: r.trial_number)
+    return ComputeSavedInfo(
+        trial_numbers=[r.trial_number for r in rows],
+        actual_seconds=np.cumsum([r.actual_seconds for r in rows]).tolist(),
+        coupled_equivalent_seconds=np.cumsum([r.coupled_equivalent_seconds for r in rows]).tolist(),
+        cvae_seconds_saved=np.cumsum([r.cvae_seconds_saved for r in rows]).tolist(),
+        reused=[r.cvae_reused for r in rows],
+    )
+
+
+def plot_compute_saved(info: ComputeSavedInfo) -> Any:
+    import plotly.graph_objects as go
+
+    fig = go.Figure()
+    x = info.trial_numbers
+    fig.add_trace(go.Scatter(x=x, y=info.coupled_equivalent_seconds, name="coupled PLAS (50% warm-up per trial)"))
+    fig.add_trace(go.Scatter(x=x, y=info.actual_seconds, name="autorl (registry)"))
+    fig.add_trace(go.Scatter(x=x, y=info.cvae_seconds_saved, name="CVAE seconds saved by reuse", line={"dash": "dot"}))
+    fig.update_layout(title="Compute over trials (cumulative)", xaxis_title="trial", yaxis_title="seconds")
+    return fig
+
+
+@dataclass(frozen=True, kw_only=True)
+class CVAECurve:
+    """One artifact's reconstruction-loss curve and plateau checks."""
+
+    label: str
+    key: str
+    steps: list[int]
+    recon: list[float]
+    check_steps: list[int] = field(default_factory=list)
+    stop_reason: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CVAECurvesInfo:
+    curves: list[CVAECurve]
+
+
+def cvae_curves_info(artifacts: dict[str, CVAEArtifact]) -> CVAECurvesInfo:
+    """Curves from ``{label: artifact}`` (the loss history is stored block-averaged)."""
+    curves = []
+    for label, art in artifacts.items():
+        hist = art.metadata.get("loss_history", {})
+        every = int(hist.get("every", 1)) or 1
+        recon = [float(v) for v in hist.get("recon", [])]
+        curves.append(
+            CVAECurve(
+                label=label,
+                key=art.key,
+                steps=[every * (i + 1) for i in range(len(recon))],
+                recon=recon,
+                check_steps=[int(c["step"]) for c in art.metadata.get("plateau_checks", [])],
+                stop_reason=str(art.metadata.get("stop_reason", "")),
+            )
+        )
+    return CVAECurvesInfo(curves=curves)
+
+
+def plot_cvae_curves(info: CVAECurvesInfo, *, title: str = "CVAE reconstruction loss") -> Any:
+    import plotly.graph_objects as go
+
+    fig = go.Figure()
+    for c in info.curves:
+        fig.add_trace(go.Scatter(x=c.steps, y=c.recon, mode="lines", name=f"{c.label} ({c.stop_reason})"))
+    fig.update_layout(title=title, xaxis_title="CVAE step", yaxis_title="reconstruction loss (MSE)", yaxis_type="log")
+    return fig
+
+
+def figures_to_html(figures: list[tuple[str, Any]], *, title: str) -> str:
+    """One self-contained page (plotly.js inlined once, so it opens offline)."""
+    parts = [f"<html><head><meta charset='utf-8'><title>{title}</title></head><body><h1>{title}</h1>"]
+    for i, (heading, fig) in enumerate(figures):
+        parts.append(f"<h2>{heading}</h2>")
+        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_study_report(
+    *, study_name: str, storage: str, artifacts: str | os.PathLike[str], out: str | os.PathLike[str]
+) -> Path:
+    """Write the study's HTML report atomically; returns its path."""
+    import optuna
+    from optuna.trial import TrialState
+
+    from autorl.errors import AutorlError
+
+    try:
+        study = optuna.load_study(study_name=study_name, storage=create_storage(storage))
+    except KeyError:
+        raise AutorlError(f"no study {study_name!r} in {storage}") from None
+    figures: list[tuple[str, Any]] = [
+        ("Optimisation history", optuna.visualization.plot_optimization_history(study)),
+        ("Intermediate values (pruning)", optuna.visualization.plot_intermediate_values(study)),
+    ]
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    if len(complete) >= 2 and any(t.params for t in complete):
+        try:
+            figures.append(("Parameter importances", optuna.visualization.plot_param_importances(study)))
+        except (ValueError, RuntimeError) as exc:  # e.g. every trial had the same params
+            figures.append(("Parameter importances", _note_figure(f"not computable: {exc}")))
+    report = compute_report(storage, study_name)
+    figures.append(("Compute saved", plot_compute_saved(compute_saved_info(report))))
+    keys = sorted({r.cvae_key for r in report.trials})
+    if keys:
+        registry = CVAERegistry(storage=storage, artifacts=artifacts)
+        arts = {}
+        for key in keys:
+            try:
+                arts[key[:10]] = registry.load(key)
+            except AutorlError:
+                continue
+        figures.append(("CVAE loss curves of this study's artifacts", plot_cvae_curves(cvae_curves_info(arts))))
+    path = Path(out)
+    atomic_write_text(path, figures_to_html(figures, title=f"autorl study {study_name}"))
+    return path
+
+
+def _note_figure(text: str) -> Any:
+    import plotly.graph_objects as go
+
+    fig = go.Figure()
+    fig.add_annotation(text=text, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
+    return fig
+
+
+def serve_dashboard(*, storage: str, artifacts: str | os.PathLike[str], host: str = "127.0.0.1", port: int = 8080) -> None:
+    """Run optuna-dashboard (blocking) with the CVAE artifact store attached."""
+    import optuna_dashboard
+    from optuna.artifacts import FileSystemArtifactStore
+
+    root = Path(artifacts)
+    root.mkdir(parents=True, exist_ok=True)
+    optuna_dashboard.run_server(create_storage(storage), host=host, port=port, artifact_store=FileSystemArtifactStore(str(root)))

@@ -1,0 +1,129 @@
+"""Study specs: every rejected case names its key path; a rejected spec touches no database."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from autorl.cli import app
+from autorl.errors import SpecError
+from autorl.study import BUDGET_PRESETS, CategoricalParam, FloatParam, load_spec, parse_spec
+
+BASE: dict[str, Any] = {"name": "t", "task": "FetchReachDense"}
+
+
+def _with(**sections: Any) -> dict[str, Any]:
+    return {**BASE, **sections}
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        (_with(latent={"delta": 1.5}), "latent.delta: must be in (0, 1), got 1.5"),
+        (_with(latent={"delta": 0}), "latent.delta: must be in (0, 1)"),
+        (_with(latent={"delta": {"type": "float", "low": 0.01, "high": 2.0}}), "latent.delta: must be in (0, 1)"),
+        (_with(latent={"delta": "abc"}), "latent.delta: must be in (0, 1) (a number)"),
+        (_with(latent={"window": 0}), "latent.window: must be ≥ 1"),
+        (_with(latent={"window": 2.5}), "latent.window: must be ≥ 1 (an integer)"),
+        (_with(latent={"patience": {"type": "categorical", "choices": [2, 0]}}), "latent.patience: must be ≥ 1"),
+        (_with(latent={"alpha": 1.2}), "latent.alpha: must be in (0, 1]"),
+        (_with(latent={"max_steps": 10, "fixed_steps": 10}), "not both"),
+        (_with(latent={"delta": {"type": "float", "low": 0.5, "high": 0.1}}), "latent.delta: low (0.5) must be below"),
+        (_with(latent={"delta": {"type": "flot", "low": 0.1, "high": 0.2}}), "latent.delta: a distribution needs type"),
+        (_with(latent={"delta": {"type": "float", "low": 0.1}}), "latent.delta: high: Field required"),
+        (_with(latnt={}), "latnt: unknown key"),
+        (_with(latent={"detla": 0.1}), "latent.detla: unknown key"),
+        (_with(task="FetchFoo"), "task: unknown task 'FetchFoo'"),
+        (_with(name="bad name!"), "name: must be"),
+        (_with(budget={"policy_steps": "many"}), "budget.policy_steps: Input should be a valid integer"),
+        (_with(budget={"policy_steps": 0}), "budget.policy_steps: Input should be greater than or equal to 1"),
+        (_with(budget={"preset": "huge"}), "budget.preset:"),
+        (_with(distill={"tau": 0}), "distill.tau: Input should be greater than 0"),
+        (_with(distill={"k": 0}), "distill.k:"),
+        (_with(policy={"gamma": 1.5}), "policy.gamma: must be in (0, 1]"),
+        (_with(policy={"foo": 1}), "policy.foo: unknown policy parameter"),
+        (_with(policy={"actor_learning_rate": {"type": "float", "low": -1, "high": 1e-3}}), "policy.actor_learning_rate"),
+        (_with(sampler={"name": "TPESampler", "kw": {}}), "sampler.kw: unknown key"),
+        (_with(storage={"heartbeat_interval": 0}), "storage.heartbeat_interval:"),
+    ],
+)
+def test_rejected_with_key_path(data: dict[str, Any], expected: str) -> None:
+    with pytest.raises(SpecError) as info:
+        parse_spec(data, source="s.yaml")
+    msg = str(info.value)
+    assert msg.startswith("s.yaml: ")
+    assert expected in msg, msg
+    assert "\n" not in msg
+
+
+def test_valid_spec_and_search_values() -> None:
+    spec = parse_spec(
+        _with(
+            task="FetchReachDense-v3",
+            latent={"delta": {"type": "categorical", "choices": [0.03, 0.1]}, "window": 200},
+            policy={"actor_learning_rate": {"type": "float", "low": 1e-5, "high": 1e-3, "log": True}, "gamma": 0.98},
+        )
+    )
+    assert spec.task == "FetchReachDense"
+    assert isinstance(spec.latent.delta, CategoricalParam)
+    assert isinstance(spec.policy["actor_learning_rate"], FloatParam)
+    assert spec.searched_latent() == ["delta"]
+    assert spec.storage_url == "sqlite:///studies/t.db"
+    assert spec.budget.resolved("policy_steps") == BUDGET_PRESETS["smoke"]["policy_steps"]
+
+
+def test_shipped_specs_parse() -> None:
+    root = Path(__file__).resolve().parents[2] / "studies"
+    specs = sorted(root.glob("*.yaml"))
+    assert specs, "studies/ ships specs"
+    for p in specs:
+        data = yaml.safe_load(p.read_text())
+        if "reproduce" in data:  # reproduction specs have their own schema
+            continue
+        parse_spec(data, source=str(p))
+
+
+def test_unknown_sampler_and_pruner_rejected_before_any_database(tmp_path: Path) -> None:
+    for section, expected in (("sampler", "sampler.name: unknown Optuna sampler"), ("pruner", "pruner.name: unknown")):
+        spec = tmp_path / f"{section}.yaml"
+        db = tmp_path / f"{section}.db"
+        spec.write_text(yaml.safe_dump(_with(**{section: {"name": "Nope"}}, storage={"url": f"sqlite:///{db}"})))
+        res = CliRunner().invoke(app, ["optimize", str(spec)])
+        assert res.exit_code == 2, res.output
+        assert expected in res.stderr
+        assert not db.exists()
+
+
+def test_bad_kwargs_rejected() -> None:
+    from autorl.study import build_pruner, build_sampler
+
+    spec = parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
+    with pytest.raises(SpecError, match="sampler.kwargs"):
+        build_sampler(spec.sampler, seed=0)
+    spec = parse_spec(_with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1}}))
+    with pytest.raises(SpecError, match="wrapped_pruner"):
+        build_pruner(spec.pruner)
+
+
+def test_cli_spec_error_exits_2_and_writes_nothing(tmp_path: Path) -> None:
+    db = tmp_path / "x.db"
+    spec = tmp_path / "bad.yaml"
+    spec.write_text(yaml.safe_dump(_with(latent={"delta": 3.0}, storage={"url": f"sqlite:///{db}"})))
+    res = CliRunner().invoke(app, ["optimize", str(spec)])
+    assert res.exit_code == 2
+    assert res.stderr.strip() == f"error: {spec}: latent.delta: must be in (0, 1), got 3.0"
+    assert not db.exists()
+    assert not (tmp_path / "studies").exists()
+
+
+def test_missing_and_invalid_yaml(tmp_path: Path) -> None:
+    with pytest.raises(SpecError, match="no such study spec"):
+        load_spec(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n")
+    with pytest.raises(SpecError, match="not valid YAML"):
+        load_spec(bad)
