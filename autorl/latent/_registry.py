@@ -1,0 +1,724 @@
+"""The CVAE artifact registry: train each latent space once, reuse it everywhere.
+
+``CVAERegistry.get_or_train(config, dataset)`` returns the artifact for the config's key,
+training it only when no ready artifact exists. Across threads, processes and machines
+exactly one caller trains a key, following the claim design prototyped for DESIGN.md §3,
+one row per key in ``autorl_cvae_artifacts`` and each step a single statement:
+
+1. **claim** a new key: ``INSERT … ON CONFLICT DO NOTHING`` (status ``training``,
+   generation 1, owner, lease expiry); the caller whose insert wrote the row trains;
+2. **take over** a failed or lease-expired build: ``UPDATE … SET generation = generation + 1
+   WHERE generation = :seen AND (status = 'failed' OR lease_expires < :now)``, the row count
+   saying who won; a killed trainer's build counts as failed, and after ``max_failed_builds``
+   failed builds callers get a :class:`RegistryError` naming the last error;
+3. **renew** the lease from a background thread while training (``UPDATE … WHERE
+   generation = :mine``); when the renewal finds the generation moved on, training stops;
+4. **publish**: payload to a temp file, then to the artifact store (``upload_artifact`` on
+   the registry study), then ``UPDATE … SET status = 'ready' WHERE generation = :mine``. A
+   stale builder (paused past its lease while someone else took over) is refused here; its
+   upload is removed and it loads the winner's artifact instead;
+5. **wait**: everyone else polls the row (with a timeout) until it is ready, then loads and
+   verifies the payload's sha256; a reader never sees a half-written artifact because the
+   row turns ready only after the bytes are complete;
+6. **record** each use as a row keyed by (key, consumer), so a retried trial never
+   double-counts the compute it saved.
+
+The bytes go through an Optuna artifact store, attached to a dedicated study
+(:data:`REGISTRY_STUDY`) in an Optuna ``RDBStorage`` on the same URL, so they appear in
+optuna-dashboard and survive the deletion of user studies.
+
+Leases use the client's clock (``time.time()``): machines sharing a registry need clocks
+within a small fraction of the lease (60 s by default; ``AUTORL_CVAE_LEASE_SECONDS``).
+"""
+
+from __future__ import annotations
+
+import builtins
+import contextlib
+import json
+import logging
+import os
+import socket
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from autorl._fs import canonical_json
+from autorl.data import OfflineDataset
+from autorl.errors import ArtifactError, RegistryError
+from autorl.latent._artifact import CVAEArtifact
+from autorl.latent._claims import (
+    FAILED,
+    READY,
+    TRAINING,
+    Lease,
+    LeaseLost,
+    claim,
+    drop_row,
+    mark_failed,
+    publish_ready,
+    read_row,
+    read_rows,
+    record_use,
+    take_over,
+    uses_by_key,
+)
+from autorl.latent._config import CVAEConfig
+from autorl.latent._db import create_engine, create_optuna_storage, ensure_tables, retrying, root_cause
+from autorl.latent._key import cvae_key, key_document, validate_key
+from autorl.latent._results import GCReport, RegistryEntry, RegistryResult, RegistryUse, entry_from_row
+from autorl.latent._store import describe_store, resolve_artifact_store, validate_artifact_id
+
+if TYPE_CHECKING:
+    from optuna.artifacts._protocol import ArtifactStore
+
+__all__ = [
+    "REGISTRY_STUDY",
+    "TRIAL_ATTR_CVAE_KEY",
+    "CVAERegistry",
+    "GCReport",
+    "RegistryEntry",
+    "RegistryResult",
+    "RegistryUse",
+    "open_registry",
+]
+
+_log = logging.getLogger("autorl.latent.registry")
+
+REGISTRY_STUDY = "autorl-cvae-registry"
+"""Optuna study that holds every CVAE payload (never a user study, so deleting one is safe)."""
+
+TRIAL_ATTR_CVAE_KEY = "cvae_key"
+"""Trial user attribute through which a trial references its CVAE (read by :meth:`CVAERegistry.gc`)."""
+
+DEFAULT_LEASE_SECONDS = 60.0
+DEFAULT_POLL_SECONDS = 1.0
+DEFAULT_WAIT_TIMEOUT = 24 * 3600.0
+DEFAULT_MAX_FAILED_BUILDS = 3
+
+
+def _env_float(name: str, default: float) -> float:
+    raw = os.environ.get(name)
+    if raw is None or raw == "":
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        raise RegistryError(f"{name}={raw!r}: expected a number of seconds") from None
+    if not value > 0:
+        raise RegistryError(f"{name}={raw!r}: must be > 0")
+    return value
+
+
+# -- the registry --------------------------------------------------------------------------
+class CVAERegistry:
+    """Content-addressed store of trained CVAEs with exactly-once training.
+
+    Args:
+        storage: SQLAlchemy URL of the database (the same one as the Optuna storage), e.g.
+            ``sqlite:///studies/reach.db`` or ``postgresql+psycopg2://user@host/db``.
+        artifacts: Where payload bytes go: a directory (``FileSystemArtifactStore``), an
+            ``s3://bucket`` URL, or any Optuna ``ArtifactStore``. May be None for read-only
+            row queries (``list``/``show``).
+        lease_seconds: Lease of a build (default 60, or ``AUTORL_CVAE_LEASE_SECONDS``); a
+            build whose trainer stops renewing for this long is taken over.
+        poll_seconds: How often waiters re-read the row (default 1, or
+            ``AUTORL_CVAE_POLL_SECONDS``).
+        wait_timeout: Seconds a caller waits for another worker's build before giving up
+            (default 24 h, or ``AUTORL_CVAE_WAIT_TIMEOUT``).
+        max_failed_builds: Failed (or killed) builds of one key after which callers get an
+            error instead of another attempt.
+        renew_seconds: Interval of lease renewals (default a quarter of the lease).
+        study_name: Optuna study that holds the payloads.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> from autorl.data import make_synthetic_dataset
+        >>> root = pathlib.Path(tempfile.mkdtemp())
+        >>> reg = CVAERegistry(f"sqlite:///{root}/db.sqlite", root / "artifacts")
+        >>> cfg = CVAEConfig(fixed_steps=3, hidden_units=(8,))
+        >>> ds = make_synthetic_dataset(n_episodes=2)
+        >>> first = reg.get_or_train(cfg, ds, progress=False)
+        >>> again = reg.get_or_train(cfg, ds, progress=False)
+        >>> first.reused, again.reused, first.key == again.key
+        (False, True, True)
+        >>> reg.close()
+    """
+
+    def __init__(
+        self,
+        storage: str,
+        artifacts: str | Path | ArtifactStore | None,
+        *,
+        lease_seconds: float | None = None,
+        poll_seconds: float | None = None,
+        wait_timeout: float | None = None,
+        max_failed_builds: int = DEFAULT_MAX_FAILED_BUILDS,
+        renew_seconds: float | None = None,
+        study_name: str = REGISTRY_STUDY,
+    ) -> None:
+        if not isinstance(storage, str) or not storage:
+            raise RegistryError("storage: expected a SQLAlchemy URL string such as sqlite:///studies/x.db")
+        self.storage_url = storage
+        self._engine = create_engine(storage)
+        self._store: ArtifactStore | None = None if artifacts is None else resolve_artifact_store(artifacts)
+        self.lease_seconds = (
+            float(lease_seconds)
+            if lease_seconds is not None
+            else _env_float("AUTORL_CVAE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS)
+        )
+        self.poll_seconds = (
+            float(poll_seconds)
+            if poll_seconds is not None
+            else _env_float("AUTORL_CVAE_POLL_SECONDS", DEFAULT_POLL_SECONDS)
+        )
+        self.wait_timeout = (
+            float(wait_timeout)
+            if wait_timeout is not None
+            else _env_float("AUTORL_CVAE_WAIT_TIMEOUT", DEFAULT_WAIT_TIMEOUT)
+        )
+        self.renew_seconds = float(renew_seconds) if renew_seconds is not None else max(0.05, self.lease_seconds / 4)
+        if self.lease_seconds <= 0 or self.poll_seconds <= 0 or self.wait_timeout <= 0 or self.renew_seconds <= 0:
+            raise RegistryError("lease_seconds, poll_seconds, wait_timeout and renew_seconds must be > 0")
+        if not isinstance(max_failed_builds, int) or max_failed_builds < 1:
+            raise RegistryError(f"max_failed_builds: must be an integer ≥ 1, got {max_failed_builds!r}")
+        self.max_failed_builds = max_failed_builds
+        self.study_name = study_name
+        self._tables_ready = False
+        self._optuna: Any = None
+        self._lock = threading.Lock()
+
+    # -- plumbing ---------------------------------------------------------------------------
+    def __enter__(self) -> CVAERegistry:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release database connections."""
+        self._engine.dispose()
+        if self._optuna is not None:
+            with contextlib.suppress(Exception):
+                self._optuna.engine.dispose()
+
+    @property
+    def store(self) -> ArtifactStore:
+        if self._store is None:
+            raise RegistryError("this registry was opened without an artifact store; pass artifacts= (--artifacts)")
+        return self._store
+
+    def _ensure_tables(self) -> None:
+        if not self._tables_ready:
+            with self._lock:
+                if not self._tables_ready:
+                    ensure_tables(self._engine)
+                    self._tables_ready = True
+
+    def _optuna_storage(self) -> Any:
+        with self._lock:
+            if self._optuna is None:
+                self._optuna = create_optuna_storage(self.storage_url)
+            return self._optuna
+
+    def _registry_study(self) -> Any:
+        """The registry study (created once, race-safe), as an ``optuna.Study``."""
+        import optuna
+        from optuna.exceptions import DuplicatedStudyError
+
+        storage = self._optuna_storage()
+
+        def get_or_create() -> Any:
+            try:
+                storage.get_study_id_from_name(self.study_name)
+            except KeyError:
+                try:
+                    sid = storage.create_new_study(
+                        directions=[optuna.study.StudyDirection.MINIMIZE], study_name=self.study_name
+                    )
+                    storage.set_study_user_attr(
+                        sid,
+                        "description",
+                        "autorl CVAE registry: one artifact per CVAE key (see autorl_cvae_artifacts)",
+                    )
+                except DuplicatedStudyError:
+                    pass
+            return optuna.load_study(study_name=self.study_name, storage=storage)
+
+        return retrying(f"opening the registry study {self.study_name!r}", get_or_create)
+
+    # -- public API -------------------------------------------------------------------------
+    def key_for(self, config: CVAEConfig, dataset: OfflineDataset, *, source_key: str | None = None) -> str:
+        """Same as :func:`cvae_key`."""
+        return cvae_key(config, dataset, source_key=source_key)
+
+    def get_or_train(
+        self,
+        config: CVAEConfig,
+        dataset: OfflineDataset,
+        *,
+        consumer: str | None = None,
+        source_key: str | None = None,
+        progress: bool = True,
+        wait_timeout: float | None = None,
+    ) -> RegistryResult:
+        """The CVAE for ``config`` on ``dataset``: loaded if ready, else trained exactly once.
+
+        Args:
+            config: Pre-training settings.
+            dataset: The data to train on (D′ of Algorithm 2, usually the distilled subset).
+            consumer: Who uses it (e.g. ``"<study>#<trial number>"``); recorded once per
+                (key, consumer) so the compute saved is never double-counted.
+            source_key: Identify the data by this key (the distilled-subset key) instead
+                of the dataset fingerprint.
+            progress: Progress bars on stderr (training, or waiting for another worker).
+            wait_timeout: Override the registry's wait timeout for this call.
+
+        Raises:
+            RegistryError: waiting timed out, the key failed ``max_failed_builds`` times,
+                or the database/store is unreachable.
+            ArtifactError: the ready payload is missing or fails its checksum.
+            TrainingError: this call's training failed (recorded; the next call retries).
+        """
+        started = time.monotonic()
+        key = cvae_key(config, dataset, source_key=source_key)
+        if consumer is not None and (not isinstance(consumer, str) or not consumer or len(consumer) > 300):
+            raise RegistryError(f"consumer: expected a non-empty string of at most 300 characters, got {consumer!r}")
+        self._ensure_tables()
+        deadline = started + (wait_timeout if wait_timeout is not None else self.wait_timeout)
+        superseded = False
+        bar: Any = None
+        try:
+            while True:
+                row = read_row(self._engine, key)
+                now = time.time()
+                generation: int | None = None
+                if row is None:
+                    owner = self._owner()
+                    if claim(self._engine, self._new_row(key, config, dataset, source_key, owner, now)):
+                        _log.info("CVAE %s: claimed (generation 1) by %s", key[:12], owner)
+                        generation = 1
+                elif row["status"] == READY:
+                    artifact = self._load_row(row)
+                    self._record_use(key, consumer, reused=True, seconds_saved=float(row["seconds"] or 0.0))
+                    return self._result(row, artifact, reused=True, started=started, superseded=superseded)
+                elif row["status"] == FAILED or float(row["lease_expires"] or 0.0) < now:
+                    expired = row["status"] == TRAINING
+                    failures = int(row["failures"]) + (1 if expired else 0)
+                    if failures >= self.max_failed_builds:
+                        self._give_up(row, failures)
+                    owner = self._owner()
+                    values = self._lease_values(owner, now, config) | {"failures": failures}
+                    if take_over(self._engine, row, values=values, now=now):
+                        generation = int(row["generation"]) + 1
+                        why = f"lease of {row['owner']} expired" if expired else "the last build failed"
+                        _log.warning("CVAE %s: took over the build (%s; generation %d)", key[:12], why, generation)
+                else:  # another worker holds a live lease: wait for it
+                    if time.monotonic() > deadline:
+                        raise RegistryError(
+                            f"CVAE {key[:12]}: timed out waiting for {row['owner']} to finish training "
+                            f"(step {row['progress_steps']}); raise the wait timeout or check that worker"
+                        )
+                    bar = self._waiting_bar(bar, row, key, config, progress)
+                    time.sleep(self.poll_seconds)
+                    continue
+                if generation is None:
+                    continue  # lost a race: re-read the row
+                result = self._build(key, generation, config, dataset, source_key, consumer, progress, started)
+                if result is not None:
+                    return result
+                superseded = True  # lost the lease mid-build: wait for the winner and load
+        finally:
+            if bar is not None:
+                bar.close()
+
+    def load(self, key: str) -> CVAEArtifact:
+        """Load and verify the ready artifact ``key``.
+
+        Raises:
+            RegistryError: invalid key, no such key, or not ready yet.
+            ArtifactError: payload missing, corrupt (checksum mismatch) or unreadable.
+        """
+        validate_key(key)
+        self._ensure_tables()
+        row = read_row(self._engine, key)
+        if row is None:
+            raise RegistryError(f"no CVAE with key {key}; see `autorl registry list`")
+        if row["status"] != READY:
+            raise RegistryError(f"CVAE {key[:12]} is not ready (status {row['status']}); nothing is loaded before then")
+        return self._load_row(row)
+
+    def list(self, *, status: str | None = None) -> list[RegistryEntry]:
+        """Every registry row (newest first), optionally only those with one status."""
+        if status is not None and status not in (TRAINING, READY, FAILED):
+            raise RegistryError(f"status: expected training, ready or failed, got {status!r}")
+        self._ensure_tables()
+        rows = read_rows(self._engine, status=status)
+        uses = uses_by_key(self._engine)
+        return [entry_from_row(r, uses.get(r["key"], ())) for r in rows]
+
+    def show(self, key: str) -> RegistryEntry:
+        """One row in full: key document, training summary (no weights), uses."""
+        validate_key(key)
+        self._ensure_tables()
+        row = read_row(self._engine, key)
+        if row is None:
+            raise RegistryError(f"no CVAE with key {key}; see `autorl registry list`")
+        return entry_from_row(row, uses_by_key(self._engine, key).get(key, ()), detail=True)
+
+    def uses(self, key: str) -> tuple[RegistryUse, ...]:
+        """Who used ``key`` (one row per consumer)."""
+        return self.show(key).uses
+
+    def record_use(self, key: str, consumer: str, *, reused: bool, seconds_saved: float = 0.0) -> bool:
+        """Record that ``consumer`` used ``key``; False when that pair was already recorded."""
+        validate_key(key)
+        self._ensure_tables()
+        return self._record_use(key, consumer, reused=reused, seconds_saved=seconds_saved)
+
+    def delete(self, key: str) -> bool:
+        """Drop ``key``'s row, uses and payload (any status); True if a row was dropped.
+
+        The next ``get_or_train`` for the key trains it again.
+        """
+        validate_key(key)
+        self._ensure_tables()
+        row = read_row(self._engine, key)
+        return row is not None and self._drop(row)
+
+    def gc(self, *, dry_run: bool = False, min_age_seconds: float = 3600.0) -> GCReport:
+        """Remove failed rows, long-abandoned builds, unreferenced artifacts and stray payloads.
+
+        A ready artifact is *referenced* when a row of ``autorl_cvae_uses`` names it, or a
+        trial of any study in the storage has the user attribute ``cvae_key`` (see
+        :data:`TRIAL_ATTR_CVAE_KEY`) equal to it. Artifacts younger than
+        ``min_age_seconds`` are kept (their first trial may not have recorded its use yet),
+        as are builds whose lease expired less than that long ago.
+        """
+        self._ensure_tables()
+        now = time.time()
+        cutoff = now - float(min_age_seconds)
+        rows = read_rows(self._engine)
+        referenced = set(uses_by_key(self._engine)) | self._trial_references()
+        groups: dict[str, list[dict[str, Any]]] = {"failed": [], "abandoned": [], "unreferenced": []}
+        for row in rows:
+            if row["status"] == FAILED:
+                groups["failed"].append(row)
+            elif row["status"] == TRAINING and float(row["lease_expires"] or 0.0) < cutoff:
+                groups["abandoned"].append(row)
+            elif row["status"] == READY and row["key"] not in referenced and float(row["ready_at"] or now) < cutoff:
+                groups["unreferenced"].append(row)
+        removed = {
+            name: tuple(str(r["key"]) for r in group if dry_run or self._drop(r)) for name, group in groups.items()
+        }
+        orphans = self._orphan_payloads(remove=not dry_run)
+        return GCReport(
+            failed=removed["failed"],
+            abandoned=removed["abandoned"],
+            unreferenced=removed["unreferenced"],
+            orphan_payloads=tuple(orphans),
+            dry_run=dry_run,
+        )
+
+    # -- claim / build / publish -------------------------------------------------------------
+    @staticmethod
+    def _owner() -> str:
+        return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+    def _lease_values(self, owner: str, now: float, config: CVAEConfig) -> dict[str, Any]:
+        return {
+            "owner": owner,
+            "lease_expires": now + self.lease_seconds,
+            "heartbeat_at": now,
+            "progress_steps": 0,
+            "step_limit": config.step_limit,
+            "updated_at": now,
+        }
+
+    def _new_row(
+        self,
+        key: str,
+        config: CVAEConfig,
+        dataset: OfflineDataset,
+        source_key: str | None,
+        owner: str,
+        now: float,
+    ) -> dict[str, Any]:
+        doc = key_document(config, dataset, source_key=source_key)
+        return {
+            "key": key,
+            "status": TRAINING,
+            "generation": 1,
+            "failures": 0,
+            "store": describe_store(self._store) if self._store is not None else None,
+            "task": doc["task"],
+            "source_key": doc["source"],
+            "key_json": canonical_json(doc),
+            "created_at": now,
+            **self._lease_values(owner, now, config),
+        }
+
+    def _give_up(self, row: dict[str, Any], failures: int) -> None:
+        key = str(row["key"])
+        last = row["last_error"] or f"trainer {row['owner']} stopped renewing its lease (killed?)"
+        if row["status"] == TRAINING:  # a killed build: record it as the failure it was
+            mark_failed(self._engine, key, int(row["generation"]), last, count=True)
+        raise RegistryError(
+            f"CVAE {key[:12]}: {failures} failed builds (limit {self.max_failed_builds}); last error: {last}. "
+            f"Fix the cause, then `autorl registry rm {key}` (or `autorl registry gc`) to try again"
+        )
+
+    def _build(
+        self,
+        key: str,
+        generation: int,
+        config: CVAEConfig,
+        dataset: OfflineDataset,
+        source_key: str | None,
+        consumer: str | None,
+        progress: bool,
+        started: float,
+    ) -> RegistryResult | None:
+        """Train and publish as ``generation``; None when the lease was lost (superseded)."""
+        from autorl.latent._train import fit_cvae
+
+        lease = Lease(self._engine, key, generation, seconds=self.lease_seconds, every=self.renew_seconds)
+        lease.start()
+        try:
+            try:
+                store = self.store  # fail (and free the key) when there is nowhere to publish
+                artifact = fit_cvae(dataset, config, progress=progress, source_key=source_key, callback=lease.callback)
+            except LeaseLost:
+                _log.warning("CVAE %s: generation %d was taken over; not publishing", key[:12], generation)
+                return None
+            except Exception as exc:
+                mark_failed(self._engine, key, generation, f"{type(exc).__name__}: {exc}", count=True)
+                raise
+            except BaseException as exc:  # Ctrl-C / SystemExit: free the key now, not counted
+                mark_failed(self._engine, key, generation, f"interrupted ({type(exc).__name__})", count=False)
+                raise
+            try:
+                row = self._publish(key, generation, artifact, lease, store)
+            except Exception as exc:
+                mark_failed(self._engine, key, generation, f"publishing failed: {root_cause(exc)}", count=True)
+                if isinstance(exc, RegistryError):
+                    raise
+                raise RegistryError(f"CVAE {key[:12]}: publishing failed ({root_cause(exc)})") from exc
+        finally:
+            lease.stop()
+        if row is None:
+            return None
+        self._record_use(key, consumer, reused=False, seconds_saved=0.0)
+        return self._result(row, artifact, reused=False, started=started, superseded=False)
+
+    def _publish(
+        self, key: str, generation: int, artifact: CVAEArtifact, lease: Lease, store: ArtifactStore
+    ) -> dict[str, Any] | None:
+        """temp file → artifact store → ``UPDATE … ready WHERE generation = :mine`` (Algorithm 2, line 14)."""
+        from optuna.artifacts import upload_artifact
+
+        from autorl.latent._payload import encode_artifact, sha256_bytes
+
+        data = encode_artifact(artifact)
+        checksum = sha256_bytes(data)
+        if not lease.renew():  # early refusal: do not upload what cannot be published
+            _log.warning("CVAE %s: publish refused: generation %d was taken over", key[:12], generation)
+            return None
+        study = self._registry_study()
+        with tempfile.TemporaryDirectory(prefix="autorl-cvae-") as tmp:
+            path = Path(tmp) / f"cvae-{key}.pt"
+            path.write_bytes(data)
+            artifact_id = str(
+                upload_artifact(
+                    artifact_store=store, file_path=str(path), study_or_trial=study, mimetype="application/x-pytorch"
+                )
+            )
+        meta = artifact.metadata
+        summary = {k: v for k, v in meta.items() if k not in ("loss_history", "plateau_checks")}
+        summary["plateau_checks"] = len(meta.get("plateau_checks", []))
+        now = time.time()
+        values = {
+            "artifact_id": artifact_id,
+            "checksum": checksum,
+            "size_bytes": len(data),
+            "store": describe_store(store),
+            "summary_json": canonical_json(summary),
+            "steps": artifact.steps,
+            "seconds": artifact.seconds,
+            "stop_reason": artifact.stop_reason,
+            "final_recon_loss": artifact.final_recon_loss,
+            "progress_steps": artifact.steps,
+            "lease_expires": None,
+            "last_error": None,
+            "ready_at": now,
+            "updated_at": now,
+        }
+        if not publish_ready(self._engine, key, generation, values):
+            _log.warning(
+                "CVAE %s: publish refused: generation %d is stale (another worker took the build over); "
+                "removing its upload %s",
+                key[:12],
+                generation,
+                artifact_id,
+            )
+            self._discard_payload(artifact_id, study=study)
+            return None
+        with contextlib.suppress(Exception):  # a dashboard nicety only
+            study.set_user_attr(
+                f"cvae:{key}",
+                {
+                    "artifact_id": artifact_id,
+                    "task": meta.get("dataset", {}).get("task"),
+                    "steps": artifact.steps,
+                    "seconds": round(artifact.seconds, 3),
+                    "stop_reason": artifact.stop_reason,
+                    "final_recon_loss": artifact.final_recon_loss,
+                },
+            )
+        _log.info("CVAE %s: published %s (generation %d)", key[:12], artifact_id, generation)
+        return read_row(self._engine, key)
+
+    def _discard_payload(self, artifact_id: str, *, study: Any = None) -> None:
+        """Remove a payload from the store and tombstone its study attribute (as optuna-dashboard does)."""
+        from optuna.artifacts._upload import ARTIFACTS_ATTR_PREFIX
+
+        with contextlib.suppress(Exception):
+            self.store.remove(artifact_id)
+        with contextlib.suppress(Exception):
+            study = study if study is not None else self._registry_study()
+            study._storage.set_study_system_attr(study._study_id, ARTIFACTS_ATTR_PREFIX + artifact_id, json.dumps(None))
+
+    # -- load ---------------------------------------------------------------------------------
+    def _load_row(self, row: dict[str, Any]) -> CVAEArtifact:
+        from optuna.artifacts.exceptions import ArtifactNotFound
+
+        from autorl.latent._payload import decode_artifact, sha256_bytes
+
+        key = str(row["key"])
+        artifact_id = validate_artifact_id(row["artifact_id"])
+        source = f"CVAE {key[:12]} (artifact {artifact_id})"
+        drop_hint = f"`autorl registry rm {key}` drops it so the next call retrains"
+        try:
+            with self.store.open_reader(artifact_id) as reader:
+                data = reader.read()
+        except ArtifactNotFound:
+            raise ArtifactError(
+                f"{source}: payload is missing from the artifact store {describe_store(self.store)}; {drop_hint}"
+            ) from None
+        except (OSError, ValueError) as exc:
+            raise ArtifactError(f"{source}: cannot read the payload ({exc})") from None
+        digest = sha256_bytes(data)
+        if digest != row["checksum"]:
+            raise ArtifactError(
+                f"{source}: checksum mismatch (payload sha256 {digest[:12]}…, recorded "
+                f"{str(row['checksum'])[:12]}…); the payload is corrupt and was not loaded; {drop_hint}"
+            )
+        return decode_artifact(data, expected_key=key, source=source)
+
+    @staticmethod
+    def _result(
+        row: dict[str, Any], artifact: CVAEArtifact, *, reused: bool, started: float, superseded: bool
+    ) -> RegistryResult:
+        return RegistryResult(
+            key=str(row["key"]),
+            artifact=artifact,
+            reused=reused,
+            steps=artifact.steps,
+            seconds=artifact.seconds,
+            stop_reason=artifact.stop_reason,
+            final_recon_loss=artifact.final_recon_loss,
+            generation=int(row["generation"]),
+            artifact_id=str(row["artifact_id"]),
+            call_seconds=time.monotonic() - started,
+            superseded=superseded,
+        )
+
+    def _waiting_bar(self, bar: Any, row: dict[str, Any], key: str, config: CVAEConfig, progress: bool) -> Any:
+        if not progress:
+            return None
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(
+                total=row["step_limit"] or config.step_limit,
+                desc=f"waiting for cvae {key[:8]}",
+                unit="step",
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
+        bar.update(max(0, int(row["progress_steps"] or 0) - bar.n))
+        return bar
+
+    # -- uses and gc helpers -------------------------------------------------------------------
+    def _record_use(self, key: str, consumer: str | None, *, reused: bool, seconds_saved: float) -> bool:
+        if consumer is None:
+            return False
+        return record_use(self._engine, key, consumer, reused=reused, seconds_saved=seconds_saved)
+
+    def _drop(self, row: dict[str, Any]) -> bool:
+        if not drop_row(self._engine, row):
+            return False
+        if row["artifact_id"] and self._store is not None:
+            self._discard_payload(str(row["artifact_id"]))
+        return True
+
+    def _trial_references(self) -> set[str]:
+        """Keys named by the ``cvae_key`` user attribute of any trial in any study."""
+        try:
+            storage = self._optuna_storage()
+            keys: set[str] = set()
+            for study in storage.get_all_studies():
+                if study.study_name == self.study_name:
+                    continue
+                for trial in storage.get_all_trials(study._study_id, deepcopy=False):
+                    value = trial.user_attrs.get(TRIAL_ATTR_CVAE_KEY)
+                    if isinstance(value, str):
+                        keys.add(value)
+            return keys
+        except RegistryError:
+            raise
+        except Exception as exc:  # never delete anything on a failed scan
+            raise RegistryError(f"gc: cannot scan trials for CVAE references ({root_cause(exc)})") from exc
+
+    def _orphan_payloads(self, *, remove: bool) -> builtins.list[str]:
+        """Registry-study artifacts that no row points to (uploads of refused builds)."""
+        from optuna.artifacts._upload import ARTIFACTS_ATTR_PREFIX
+
+        if self._store is None:
+            return []
+        study = self._registry_study()
+        attrs = study._storage.get_study_system_attrs(study._study_id)
+        rows = {str(r["key"]): r for r in read_rows(self._engine)}
+        live = {str(r["artifact_id"]) for r in rows.values() if r["artifact_id"]}
+        orphans = []
+        for attr, raw in attrs.items():
+            if not attr.startswith(ARTIFACTS_ATTR_PREFIX):
+                continue
+            meta = json.loads(raw) if isinstance(raw, str) else raw
+            if not isinstance(meta, dict):
+                continue  # a tombstone
+            artifact_id = str(meta.get("artifact_id", ""))
+            if artifact_id in live:
+                continue
+            key = str(meta.get("filename", "")).removeprefix("cvae-").removesuffix(".pt")
+            if rows.get(key, {}).get("status") == TRAINING:
+                continue  # a build may be between its upload and its publish
+            orphans.append(artifact_id)
+            if remove:
+                self._discard_payload(artifact_id, study=study)
+        return orphans
+
+
+@contextlib.contextmanager
+def open_registry(storage: str, artifacts: str | Path | ArtifactStore | None, **kwargs: Any) -> Iterator[CVAERegistry]:
+    """``with open_registry(url, directory) as reg: …`` closes the connections afterwards."""
+    reg = CVAERegistry(storage, artifacts, **kwargs)
+    try:
+        yield reg
+    finally:
+        reg.close()
