@@ -5,7 +5,10 @@ This package imports every stage and is imported by nothing (DESIGN.md §1).
 
 from __future__ import annotations
 
-from autorl.cli import _data  # noqa: F401  (registers commands)
+from autorl.cli import (
+    _data,  # noqa: F401  (registers commands)
+    _distill,  # noqa: F401  (registers commands)
+)
 from autorl.cli._app import app
 
 __all__ = ["app", "main"]

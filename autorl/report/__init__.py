@@ -1,4 +1,4 @@
-"""Stage 7 of the pipeline: pure "info" builders, then plotly figures (the paper's figures 2–5)."""
+"""The report stage: pure "info" builders, then plotly figures (the paper's figures 2–5)."""
 
 from __future__ import annotations
 
