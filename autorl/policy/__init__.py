@@ -1,0 +1,86 @@
+"""Stage 2 of PLASDecoupledCVAE: PLAS on a frozen latent space, the coupled baseline, evaluation.
+
+* :class:`PolicyConfig` — the actor/critic hyperparameters (the HPO search space; field names
+  are Optuna parameter names); :func:`to_plas_config` — its one mapping onto d3rlpy's PLAS.
+* :func:`train_policy` — Algorithm 2, lines 15–23: the decoupled PLAS (``latent=`` a frozen
+  :class:`~autorl.latent.CVAEArtifact`) or the coupled baseline (``latent=``
+  :class:`CoupledCVAEConfig`), with periodic evaluation, a stop callback and checkpoints.
+* :class:`PolicyEvaluator` / :func:`evaluate_policy` — Appendix A.3's 10 seeds × 10 episodes
+  in one vector env, episodes ending as in the dataset (success after ≥ 2 steps, or the limit).
+* :func:`load_policy` / :func:`evaluate_checkpoint` — read a checkpoint back.
+
+Example:
+    >>> from autorl.data import make_synthetic_dataset
+    >>> from autorl.policy import CoupledCVAEConfig, PolicyConfig, train_policy
+    >>> ds = make_synthetic_dataset(n_episodes=4)
+    >>> r = train_policy(ds, latent=CoupledCVAEConfig(), config=PolicyConfig(batch_size=32),
+    ...                  steps=4, final_eval=False)
+    >>> r.steps
+    4
+"""
+
+from __future__ import annotations
+
+from autorl.policy._config import (
+    CONFIG_SCHEMA_VERSION,
+    CoupledCVAEConfig,
+    EvaluationConfig,
+    PolicyConfig,
+)
+from autorl.policy._d3rlpy import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    PLASLearner,
+    build_coupled,
+    build_decoupled,
+    expected_architecture,
+    to_plas_config,
+)
+from autorl.policy._evaluate import (
+    ActFn,
+    EvaluationResult,
+    PolicyEvaluator,
+    default_n_envs,
+    episode_reset_seed,
+    evaluate_policy,
+)
+from autorl.policy._train import (
+    CHECKPOINT_NAME,
+    CheckpointInfo,
+    EvalCallback,
+    EvaluationRecord,
+    TrainedPolicy,
+    TrainResult,
+    evaluate_checkpoint,
+    load_policy,
+    train_policy,
+)
+
+__all__ = [
+    "ACTION_HIGH",
+    "ACTION_LOW",
+    "CHECKPOINT_NAME",
+    "CONFIG_SCHEMA_VERSION",
+    "ActFn",
+    "CheckpointInfo",
+    "CoupledCVAEConfig",
+    "EvalCallback",
+    "EvaluationConfig",
+    "EvaluationRecord",
+    "EvaluationResult",
+    "PLASLearner",
+    "PolicyConfig",
+    "PolicyEvaluator",
+    "TrainResult",
+    "TrainedPolicy",
+    "build_coupled",
+    "build_decoupled",
+    "default_n_envs",
+    "episode_reset_seed",
+    "evaluate_checkpoint",
+    "evaluate_policy",
+    "expected_architecture",
+    "load_policy",
+    "to_plas_config",
+    "train_policy",
+]
