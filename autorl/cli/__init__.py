@@ -8,6 +8,7 @@ from __future__ import annotations
 from autorl.cli import (
     _data,  # noqa: F401  (registers commands)
     _distill,  # noqa: F401  (registers commands)
+    _latent,  # noqa: F401  (registers commands)
 )
 from autorl.cli._app import app
 

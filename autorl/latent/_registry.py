@@ -153,7 +153,7 @@ class CVAERegistry:
     def __init__(
         self,
         storage: str,
-        artifacts: str | Path | ArtifactStore | None,
+        artifacts: str | os.PathLike[str] | ArtifactStore | None,
         *,
         lease_seconds: float | None = None,
         poll_seconds: float | None = None,
@@ -715,7 +715,9 @@ class CVAERegistry:
 
 
 @contextlib.contextmanager
-def open_registry(storage: str, artifacts: str | Path | ArtifactStore | None, **kwargs: Any) -> Iterator[CVAERegistry]:
+def open_registry(
+    storage: str, artifacts: str | os.PathLike[str] | ArtifactStore | None, **kwargs: Any
+) -> Iterator[CVAERegistry]:
     """``with open_registry(url, directory) as reg: …`` closes the connections afterwards."""
     reg = CVAERegistry(storage, artifacts, **kwargs)
     try:

@@ -10,6 +10,7 @@ suite runs over the filesystem and the in-memory backends.
 from __future__ import annotations
 
 import io
+import os
 import re
 import threading
 from pathlib import Path
@@ -84,10 +85,10 @@ def _is_store(obj: object) -> bool:
     return all(callable(getattr(obj, m, None)) for m in ("open_reader", "write", "remove"))
 
 
-def resolve_artifact_store(artifacts: str | Path | ArtifactStore | Any) -> ArtifactStore:
+def resolve_artifact_store(artifacts: str | os.PathLike[str] | ArtifactStore | Any) -> ArtifactStore:
     """An ``ArtifactStore`` for a directory, an ``s3://bucket`` URL, or an existing store."""
-    if isinstance(artifacts, (str, Path)):
-        text = str(artifacts)
+    if isinstance(artifacts, (str, os.PathLike)):
+        text = os.fspath(artifacts)
         if text.startswith("s3://"):
             bucket, _, prefix = text[len("s3://") :].partition("/")
             if not bucket or prefix.strip("/"):
