@@ -281,7 +281,8 @@ def _compute(
     saco_u[canon] = visited.astype(np.float64) / float(config.k)
 
     # Lines 5 and 8.
-    tq_u = trajectory_quality(dataset.rewards, starts[unique_idx], ends[unique_idx], gamma=config.gamma)
+    # all episodes tile the file in order, so TQ needs no gather; dropped ones are masked below
+    tq_u = trajectory_quality(dataset.rewards, starts, ends, gamma=config.gamma)[unique_idx]
     layout = dataset.metadata.layout
     try:
         ag, dg = layout["achieved_goal"], layout["desired_goal"]
