@@ -1,0 +1,350 @@
+"""The ddpg-her behaviour family (Section 4.2): config, medium-expert choice, training, behaviours."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import pickle
+import signal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from autorl.data import _ddpg_her
+from autorl.data._ddpg_her import (
+    MANIFEST_NAME,
+    CheckpointRecord,
+    DDPGHERConfig,
+    SB3Behaviour,
+    ddpg_her_behaviours,
+    select_medium_checkpoint,
+    train_ddpg_her,
+)
+from autorl.errors import DatasetError, TrainingError
+
+# ------------------------------------------------------------------------------------------
+# Config
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"total_timesteps": 0}, "total_timesteps"),
+        ({"n_envs": 0}, "n_envs"),
+        ({"eval_episodes": 0}, "eval_episodes"),
+        ({"buffer_size": 0}, "buffer_size"),
+        ({"learning_starts": -1}, "learning_starts"),
+        ({"target_success": 1.0}, "target_success"),
+        ({"target_success": -0.1}, "target_success"),
+        ({"learning_rate": 0.0}, "learning_rate"),
+        ({"learning_rate": float("nan")}, "learning_rate"),
+        ({"noise_sigma": -0.1}, "noise_sigma"),
+        ({"noise_theta": 0.0}, "noise_theta"),
+        ({"tau": 0.0}, "tau"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"vec_env": "ray"}, "vec_env"),
+        ({"goal_selection_strategy": "random"}, "goal_selection_strategy"),
+        ({"medium_basis": "episodes"}, "medium_basis"),
+        ({"medium_window": (0.7, 0.6)}, "medium_window"),
+        ({"medium_target": 0.5}, "medium_target"),
+        ({"checkpoint_every": 300, "resume_every": 1000}, "resume_every"),
+    ],
+)
+def test_config_rejects_bad_fields_naming_them(kwargs: dict[str, Any], field: str) -> None:
+    with pytest.raises(TrainingError, match=rf"DDPGHERConfig\.{field}"):
+        DDPGHERConfig(**kwargs)
+
+
+def test_config_defaults_are_the_papers_settings() -> None:
+    cfg = DDPGHERConfig()
+    assert cfg.learning_rate == 3e-4
+    assert cfg.n_envs == 4
+    assert cfg.goal_selection_strategy == "future"
+    assert cfg.n_sampled_goal == 4
+    assert cfg.target_success == 0.9
+    assert cfg.medium_window == (0.6, 0.7)
+    # SB3 defaults kept
+    assert (cfg.buffer_size, cfg.batch_size, cfg.tau, cfg.gamma) == (1_000_000, 256, 0.005, 0.99)
+
+
+@pytest.mark.parametrize("task", ["FetchReachDense", "FetchPushDense", "FetchPickAndPlaceDense", "FetchSlideDense"])
+def test_resolve_fills_every_cadence_consistently(task: str) -> None:
+    cfg = DDPGHERConfig().resolve(task)
+    assert cfg.total_timesteps and cfg.eval_every and cfg.checkpoint_every and cfg.resume_every
+    assert cfg.resume_every % cfg.checkpoint_every == 0
+    # explicit values win; resume_every follows a custom checkpoint cadence
+    custom = DDPGHERConfig(total_timesteps=5_000, eval_every=700, checkpoint_every=300).resolve(task)
+    assert (custom.total_timesteps, custom.eval_every, custom.checkpoint_every) == (5_000, 700, 300)
+    assert custom.resume_every is not None and custom.resume_every % 300 == 0
+
+
+def test_resolve_rejects_learning_starts_shorter_than_an_episode_per_env() -> None:
+    with pytest.raises(TrainingError, match=r"learning_starts must be ≥ n_envs × max_episode_steps = 200"):
+        DDPGHERConfig(learning_starts=100).resolve("FetchReachDense")
+    with pytest.raises(DatasetError, match="unknown task"):
+        DDPGHERConfig().resolve("CartPole-v1")
+
+
+def test_config_round_trips_through_dict_and_rejects_unknown_keys() -> None:
+    cfg = DDPGHERConfig(seed=3, noise_sigma=0.1, medium_basis="timesteps").resolve("FetchPushDense")
+    data = json.loads(json.dumps(cfg.to_dict()))
+    assert DDPGHERConfig.from_dict(data) == cfg
+    with pytest.raises(TrainingError, match="no field 'lr'"):
+        DDPGHERConfig.from_dict({**data, "lr": 1e-3})
+    with pytest.raises(TrainingError, match="schema 99"):
+        DDPGHERConfig.from_dict({**data, "schema": 99})
+
+
+# ------------------------------------------------------------------------------------------
+# Medium-expert choice (pure)
+
+
+def _manifest(rows: list[tuple[int, float, float | None]], expert: tuple[int, float]) -> dict[str, Any]:
+    """A hand-made manifest: (timesteps, wall seconds, eval success) per checkpoint."""
+    ckpts = [
+        {"file": f"checkpoints/ckpt_{t:010d}.zip", "timesteps": t, "wall_seconds": w, "eval_success": s}
+        for t, w, s in rows
+    ]
+    t, w = expert
+    e = {"file": f"checkpoints/ckpt_{t:010d}.zip", "timesteps": t, "wall_seconds": w, "eval_success": 0.95}
+    return {"checkpoints": [*ckpts, {**e, "kind": "expert"}], "expert": e}
+
+
+def _choose(manifest: dict[str, Any], **kwargs: Any) -> Any:
+    ckpts = [CheckpointRecord.from_dict(c) for c in manifest["checkpoints"]]
+    return select_medium_checkpoint(ckpts, CheckpointRecord.from_dict(manifest["expert"]), **kwargs)
+
+
+def test_medium_is_the_in_window_checkpoint_nearest_65_percent() -> None:
+    m = _manifest([(1000, 10.0, 0.1), (2000, 61.0, None), (3000, 66.0, 0.3), (4000, 69.0, 0.5)], (5000, 100.0))
+    choice = _choose(m)
+    assert choice.checkpoint.timesteps == 3000
+    assert choice.in_window
+    assert choice.fraction == pytest.approx(0.66)
+
+
+def test_medium_falls_back_to_the_nearest_and_says_so() -> None:
+    m = _manifest([(1000, 20.0, 0.0), (2000, 55.0, 0.1), (3000, 80.0, 0.4)], (4000, 100.0))
+    choice = _choose(m)
+    assert choice.checkpoint.timesteps == 2000  # |0.55-0.65| < |0.80-0.65|
+    assert not choice.in_window
+
+
+def test_medium_window_is_inclusive_and_ties_go_to_the_earlier() -> None:
+    m = _manifest([(1000, 60.0, 0.1), (2000, 70.0, 0.2)], (3000, 100.0))
+    choice = _choose(m)
+    assert choice.checkpoint.timesteps == 1000
+    assert choice.in_window
+
+
+def test_medium_only_considers_checkpoints_before_the_expert() -> None:
+    # a checkpoint after the expert (possible when the cap path takes an earlier one) is ignored
+    m = _manifest([(1000, 30.0, 0.0), (9000, 65.0, 1.0)], (5000, 100.0))
+    assert _choose(m).checkpoint.timesteps == 1000
+
+
+def test_medium_basis_timesteps_ignores_wall_time() -> None:
+    # wall time says 2000 (0.65), timesteps say 3000 (0.6)
+    m = _manifest([(2000, 65.0, 0.1), (3000, 90.0, 0.2)], (5000, 100.0))
+    assert _choose(m).checkpoint.timesteps == 2000
+    assert _choose(m, basis="timesteps").checkpoint.timesteps == 3000
+
+
+def test_medium_needs_an_earlier_checkpoint_and_a_positive_time() -> None:
+    with pytest.raises(TrainingError, match="no checkpoint precedes the expert"):
+        _choose(_manifest([], (5000, 100.0)))
+    with pytest.raises(TrainingError, match="non-positive wall_seconds"):
+        _choose(_manifest([(1000, 0.0, 0.0)], (5000, 0.0)))
+
+
+# ------------------------------------------------------------------------------------------
+# Files, errors, behaviours (no training)
+
+
+def _write(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(data if isinstance(data, str) else json.dumps(data))
+
+
+def test_corrupt_or_foreign_manifest_is_a_training_error_naming_the_file(tmp_path: Path) -> None:
+    _write(tmp_path / "a" / MANIFEST_NAME, "{not json")
+    with pytest.raises(TrainingError, match=r"a/manifest\.json: not a readable ddpg-her manifest"):
+        train_ddpg_her("FetchReachDense", out_dir=tmp_path / "a", progress=False)
+    _write(tmp_path / "b" / MANIFEST_NAME, {"kind": "something-else"})
+    with pytest.raises(TrainingError, match=r"b/manifest\.json: not a ddpg-her manifest"):
+        train_ddpg_her("FetchReachDense", out_dir=tmp_path / "b", progress=False)
+
+
+def _fake_run(out_dir: Path, task: str = "FetchReachDense", **config: Any) -> None:
+    cfg = DDPGHERConfig(**config).resolve(task)
+    manifest = _ddpg_her._new_manifest(_ddpg_her.resolve_task(task), cfg)
+    _write(out_dir / MANIFEST_NAME, manifest)
+
+
+def test_rerun_refuses_another_task_another_config_or_resume_false(tmp_path: Path) -> None:
+    _fake_run(tmp_path, seed=0)
+    with pytest.raises(TrainingError, match="trained for task 'FetchReachDense', not 'FetchPushDense'"):
+        train_ddpg_her("FetchPushDense", out_dir=tmp_path, progress=False)
+    with pytest.raises(TrainingError, match="config field seed is 0 there, 1 now"):
+        train_ddpg_her("FetchReachDense", DDPGHERConfig(seed=1), out_dir=tmp_path, progress=False)
+    with pytest.raises(TrainingError, match="a ddpg-her run exists; pass resume=True"):
+        train_ddpg_her("FetchReachDense", out_dir=tmp_path, progress=False, resume=False)
+
+
+def test_behaviour_pickles_without_a_model_and_reports_a_missing_checkpoint(tmp_path: Path) -> None:
+    b = SB3Behaviour(name="expert", checkpoint=tmp_path / "nope.zip")
+    b2 = pickle.loads(pickle.dumps(b))
+    assert (b2.name, b2.checkpoint, b2._model) == ("expert", tmp_path / "nope.zip", None)
+    obs = {"observation": np.zeros(10), "achieved_goal": np.zeros(3), "desired_goal": np.zeros(3)}
+    with pytest.raises(DatasetError, match=r"nope\.zip: ddpg-her checkpoint not found"):
+        b2.act(obs, np.random.default_rng(0))
+    _write(tmp_path / "bad.zip", "not a zip")
+    with pytest.raises(DatasetError, match=r"bad\.zip: not a loadable SB3 DDPG checkpoint"):
+        SB3Behaviour(name="expert", checkpoint=tmp_path / "bad.zip").act(obs, np.random.default_rng(0))
+
+
+def test_first_ctrl_c_sets_the_flag_and_the_second_aborts() -> None:
+    before = signal.getsignal(signal.SIGINT)
+    with _ddpg_her._sigint_flag() as flag:
+        signal.raise_signal(signal.SIGINT)
+        assert flag.is_set()
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) == before
+
+
+# ------------------------------------------------------------------------------------------
+# Reduced real runs on FetchReachDense (slow)
+
+# Small buffer (small resume files), early learning, frequent evals and checkpoints; cadences
+# are multiples of n_envs=4 so they fire exactly on them.
+_SMALL = {
+    "buffer_size": 20_000,
+    "learning_starts": 200,
+    "eval_every": 400,
+    "eval_episodes": 4,
+    "checkpoint_every": 200,
+    "resume_every": 800,
+}
+
+
+def _act_in_worker(behaviour: SB3Behaviour, obs: dict[str, np.ndarray]) -> np.ndarray:
+    return behaviour.act(obs, np.random.default_rng(0))
+
+
+def _manifest_of(out: Path) -> dict[str, Any]:
+    return json.loads((out / MANIFEST_NAME).read_text())
+
+
+@pytest.mark.slow
+def test_reduced_run_caps_resumes_after_ctrl_c_and_yields_acting_behaviours(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from autorl.data._envs import make_env
+
+    out = tmp_path / "agents"
+    cfg = DDPGHERConfig(total_timesteps=800, require_target=False, **_SMALL)
+
+    # 1. capped run: flagged result, the last checkpoint stands in for the expert
+    with pytest.warns(RuntimeWarning, match="not reached within 800 timesteps"):
+        res = train_ddpg_her("FetchReachDense", cfg, out_dir=out, progress=False)
+    m = _manifest_of(out)
+    assert m["status"] == "cap_reached" and not res.reached_target
+    assert [c["timesteps"] for c in m["checkpoints"]] == [200, 400, 600, 800]
+    assert [e["timesteps"] for e in m["evaluations"]] == [400, 800]
+    assert m["checkpoints"][-1]["kind"] == "final"
+    assert res.expert_timesteps == 800 and res.medium_timesteps in (200, 400, 600)
+    assert res.medium_success is not None  # evaluated even if it fell between evaluations
+    walls = [c["wall_seconds"] for c in m["checkpoints"]]
+    assert walls == sorted(walls) and walls[0] > 0
+    assert m["resume"]["timesteps"] == 800 and (out / m["resume"]["replay_buffer"]).is_file()
+    for c in m["checkpoints"]:
+        assert (out / c["file"]).is_file()
+
+    # 2. the same cap again trains nothing; require_target turns it into an error
+    assert train_ddpg_her("FetchReachDense", cfg, out_dir=out, progress=False) == res
+    strict = DDPGHERConfig(total_timesteps=800, require_target=True, **_SMALL)
+    with pytest.raises(TrainingError, match=r"did not exceed target_success=0\.9"):
+        train_ddpg_her("FetchReachDense", strict, out_dir=out, progress=False)
+
+    # 3. raise the cap, press Ctrl-C once at 1200 timesteps: state saved, KeyboardInterrupt
+    on_step = _ddpg_her._Trainer.on_step
+
+    def on_step_with_ctrl_c(self: Any, model: Any, bar: Any) -> bool:
+        if model.num_timesteps >= 1_200 and not self.interrupted.is_set():
+            signal.raise_signal(signal.SIGINT)
+        return on_step(self, model, bar)
+
+    monkeypatch.setattr(_ddpg_her._Trainer, "on_step", on_step_with_ctrl_c)
+    longer = DDPGHERConfig(total_timesteps=1_600, require_target=False, **_SMALL)
+    with pytest.raises(KeyboardInterrupt):
+        train_ddpg_her("FetchReachDense", longer, out_dir=out, progress=False)
+    m = _manifest_of(out)
+    assert m["checkpoints"][-1]["kind"] == "interrupt"
+    t_int = m["checkpoints"][-1]["timesteps"]
+    assert t_int == 1_200 and m["resume"]["timesteps"] == t_int
+    assert len(list((out / "resume").glob("*.pkl"))) == 1  # the old buffer is gone
+    monkeypatch.setattr(_ddpg_her._Trainer, "on_step", on_step)
+
+    # 4. rerun: continues from the interrupt, not from zero
+    with pytest.warns(RuntimeWarning, match="not reached within 1600 timesteps"):
+        res2 = train_ddpg_her("FetchReachDense", longer, out_dir=out, progress=False)
+    m = _manifest_of(out)
+    assert [s["start_timesteps"] for s in m["sessions"]] == [0, 800, 1_200]
+    assert res2.trained_timesteps == res2.expert_timesteps == 1_600
+    steps = [c["timesteps"] for c in m["checkpoints"]]
+    assert steps == [200, 400, 600, 800, 1_000, 1_200, 1_400, 1_600]
+    walls = [c["wall_seconds"] for c in m["checkpoints"]]
+    assert walls == sorted(walls)
+
+    # 5. behaviours: reuse without training, picklable, valid actions, also in a worker process
+    expert, medium = ddpg_her_behaviours("FetchReachDense", longer, out_dir=out, progress=False)
+    assert (expert.name, medium.name) == ("expert", "medium-expert")
+    assert expert.checkpoint == res2.expert_checkpoint and medium.checkpoint == res2.medium_checkpoint
+    env = make_env("FetchReachDense")
+    obs, _ = env.reset(seed=0)
+    clone = pickle.loads(pickle.dumps(expert))
+    a = clone.act(obs, np.random.default_rng(0))
+    assert a.dtype == np.float32 and a.shape == (4,) and np.all(np.abs(a) <= 1.0)
+    np.testing.assert_array_equal(a, expert.act(obs, np.random.default_rng(1)))  # deterministic
+    with mp.get_context("forkserver").Pool(1) as pool:
+        b = pool.apply(_act_in_worker, (medium, obs))
+    assert b.dtype == np.float32 and b.shape == (4,) and np.all(np.abs(b) <= 1.0)
+
+
+@pytest.mark.slow
+def test_reduced_run_stops_at_the_expert_and_picks_the_medium(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # real training, scripted evaluation outcomes: the 4th evaluation (1600 timesteps) "succeeds";
+    # the 5th is the medium-expert's own evaluation
+    outcomes = iter([0.0, 0.25, 0.5, 1.0, 0.375])
+    calls: list[int] = []
+
+    def scripted_success(model: Any, task: Any, **kwargs: Any) -> float:
+        calls.append(int(model.num_timesteps))
+        return next(outcomes)
+
+    monkeypatch.setattr(_ddpg_her, "evaluate_success", scripted_success)
+    out = tmp_path / "agents"
+    cfg = DDPGHERConfig(total_timesteps=5_000, medium_basis="timesteps", **_SMALL)
+    res = train_ddpg_her("FetchReachDense", cfg, out_dir=out, progress=False)
+    assert calls == [400, 800, 1_200, 1_600, 1_000]
+    assert res.reached_target and res.expert_success == 1.0 and res.expert_timesteps == 1_600
+    # candidates 200..1400 → fractions 0.125..0.875; 1000 (0.625) is the one in [0.6, 0.7]
+    # and has no evaluation of its own → evaluated once, afterwards
+    assert res.medium_timesteps == 1_000 and res.medium_in_window
+    assert res.medium_fraction == pytest.approx(0.625)
+    assert res.medium_success == 0.375
+    m = _manifest_of(out)
+    assert m["status"] == "expert" and m["resume"] is None
+    assert not list((out / "resume").glob("*.pkl"))  # buffer dropped once the expert exists
+    assert m["expert"]["kind"] == "expert" and m["medium"]["timesteps"] == 1_000
+    # a rerun (even with a larger cap) returns the same agents without training
+    again = train_ddpg_her(
+        "FetchReachDense",
+        DDPGHERConfig(total_timesteps=9_000, medium_basis="timesteps", **_SMALL),
+        out_dir=out,
+        progress=False,
+    )
+    assert again == res and len(_manifest_of(out)["sessions"]) == 1
