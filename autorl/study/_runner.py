@@ -76,7 +76,11 @@ def _counted(study: optuna.Study) -> int:
 
 def reap_orphans(study: optuna.Study, storage: optuna.storages.RDBStorage, grace_period: float) -> list[int]:
     """FAIL RUNNING trials that never wrote a heartbeat and started over ``grace_period`` s ago."""
-    optuna.storages.fail_stale_trials(study)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
     running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     if not running:
         return []

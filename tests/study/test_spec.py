@@ -98,15 +98,15 @@ def test_unknown_sampler_and_pruner_rejected_before_any_database(tmp_path: Path)
         assert not db.exists()
 
 
-def test_bad_kwargs_rejected() -> None:
-    from autorl.study import build_pruner, build_sampler
-
-    spec = parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
-    with pytest.raises(SpecError, match="sampler.kwargs"):
-        build_sampler(spec.sampler, seed=0)
-    spec = parse_spec(_with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1}}))
+def test_bad_kwargs_rejected_at_parse_time() -> None:
+    with pytest.raises(SpecError, match="sampler.kwargs: TPESampler"):
+        parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
     with pytest.raises(SpecError, match="wrapped_pruner"):
-        build_pruner(spec.pruner)
+        parse_spec(_with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1}}))
+    spec = parse_spec(
+        _with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1, "wrapped_pruner": {"name": "MedianPruner"}}})
+    )
+    assert spec.pruner.name == "PatientPruner"
 
 
 def test_cli_spec_error_exits_2_and_writes_nothing(tmp_path: Path) -> None:
