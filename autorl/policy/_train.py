@@ -281,11 +281,11 @@ def train_policy(
     checkpoint: str | None = None
     done_policy = 0
     try:
-        t = time.perf_counter()
-        for _ in range(warmup):
-            window.add(learner.update(sampler.sample()))
-        warmup_seconds = time.perf_counter() - t
-        if warmup:
+        if warmup:  # coupled baseline: PLAS trains only its CVAE in these steps
+            t = time.perf_counter()
+            for _ in range(warmup):
+                window.add(learner.update(sampler.sample()))
+            warmup_seconds = time.perf_counter() - t
             last_losses = window.pop()
 
         if needs_eval and evaluator is None:

@@ -1,0 +1,154 @@
+"""Training loop: eval schedule, stop callback, NaN → NonFiniteLossError, checkpoints, coupled warm-up."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from autorl.data import OfflineDataset
+from autorl.errors import NonFiniteLossError, TrainingError
+from autorl.latent._artifact import CVAEArtifact
+from autorl.policy import (
+    CHECKPOINT_NAME,
+    CoupledCVAEConfig,
+    EvaluationConfig,
+    EvaluationResult,
+    PolicyConfig,
+    evaluate_checkpoint,
+    load_policy,
+    train_policy,
+)
+
+TINY_EVAL = EvaluationConfig(n_seeds=2, n_episodes=1, vectorization="sync", n_envs=2)
+
+
+def test_periodic_evaluation_schedule_and_result(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    seen: list[tuple[int, EvaluationResult]] = []
+    r = train_policy(
+        reach_dataset,
+        latent=artifact,
+        steps=10,
+        eval_every=4,
+        evaluation=TINY_EVAL,
+        callback=lambda step, res: seen.append((step, res)) and None,
+        config=small_config,
+    )
+    assert [s for s, _ in seen] == [4, 8, 10]  # every 4 policy steps, plus the final one
+    assert [e.policy_step for e in r.evaluations] == [4, 8, 10]
+    assert r.final_eval is seen[-1][1]
+    assert r.stop_reason == "steps" and r.steps == 10
+    assert r.seconds >= r.policy_seconds + r.eval_seconds > 0
+    assert r.eval_seconds > 0 and r.policy_seconds > 0 and r.warmup_seconds == 0
+    assert r.checkpoint is None
+    assert set(r.evaluations[0].losses) == {"loss/critic", "loss/actor"}
+    d = r.to_dict()
+    for key in ("steps", "seconds", "checkpoint", "final_eval", "policy_seconds", "eval_seconds", "evaluations"):
+        assert key in d
+    assert d["final_eval"]["n_seeds"] == 2
+    json.dumps(d)
+
+
+def test_callback_can_stop_training(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    r = train_policy(
+        reach_dataset,
+        latent=artifact,
+        steps=50,
+        eval_every=5,
+        evaluation=TINY_EVAL,
+        callback=lambda step, res: step >= 10,
+        config=small_config,
+    )
+    assert r.stop_reason == "callback"
+    assert r.policy_steps == r.steps == 10
+    assert [e.policy_step for e in r.evaluations] == [5, 10]
+
+
+def test_non_finite_loss_raises_a_typed_error(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    huge = dataclasses.replace(reach_dataset, rewards=np.full_like(reach_dataset.rewards, 1e30))
+    with pytest.raises(NonFiniteLossError, match=r"loss/critic became (inf|nan) at gradient step"):
+        train_policy(huge, latent=artifact, steps=20, config=small_config, final_eval=False)
+
+
+def test_checkpoint_round_trip(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    r = train_policy(
+        reach_dataset, latent=artifact, steps=12, eval_every=6, evaluation=TINY_EVAL, out_dir=out, config=small_config
+    )
+    assert r.checkpoint == str(out / CHECKPOINT_NAME)
+    with zipfile.ZipFile(r.checkpoint) as zf:
+        assert sorted(zf.namelist()) == ["model.pt", "policy.json"]
+        meta = json.loads(zf.read("policy.json"))
+    assert meta["mode"] == "decoupled" and meta["policy_steps"] == 12 and meta["cvae_key"] == artifact.key
+    assert meta["dataset_fingerprint"] == reach_dataset.fingerprint()
+    assert json.loads((out / "train.json").read_text())["checkpoint"] == r.checkpoint
+
+    policy = load_policy(out)  # the directory works too
+    assert policy.info.config == small_config and policy.info.grad_step == 12
+    assert not policy.learner.vae_parameters_trainable()
+    x = reach_dataset.observations[:7]
+    np.testing.assert_array_equal(policy(x), load_policy(r.checkpoint).predict(x))
+    again = evaluate_checkpoint(r.checkpoint, evaluation=TINY_EVAL)
+    assert r.final_eval is not None
+    np.testing.assert_array_equal(again.episode_rewards, r.final_eval.episode_rewards)
+
+
+def test_bad_checkpoints_are_typed_errors(tmp_path: Path) -> None:
+    with pytest.raises(TrainingError, match="no such checkpoint"):
+        load_policy(tmp_path / "missing.zip")
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(TrainingError, match="not a readable autorl policy checkpoint"):
+        load_policy(bad)
+
+
+def test_coupled_baseline_warms_up_then_trains(reach_dataset: OfflineDataset, small_config: PolicyConfig) -> None:
+    seen: list[int] = []
+    r = train_policy(
+        reach_dataset,
+        latent=CoupledCVAEConfig(hidden_units=(32, 32)),
+        steps=12,
+        eval_every=3,
+        evaluation=TINY_EVAL,
+        callback=lambda step, res: seen.append(step) and None,
+        config=small_config,
+        final_eval=True,
+    )
+    assert r.mode == "coupled" and r.cvae_key is None
+    assert (r.warmup_steps, r.policy_steps, r.steps) == (6, 6, 12)
+    assert seen == [3, 6]  # policy steps: evaluation starts after the warm-up
+    assert [e.step for e in r.evaluations] == [9, 12]
+    assert r.warmup_seconds > 0
+
+
+def test_coupled_warmup_trains_the_vae(reach_dataset: OfflineDataset, small_config: PolicyConfig) -> None:
+    from autorl.policy import build_coupled
+    from autorl.policy._d3rlpy import TransitionSampler
+
+    learner = build_coupled(
+        small_config, CoupledCVAEConfig(hidden_units=(32,)), observation_size=16, action_size=4, total_steps=6
+    )
+    before = learner.vae_state()
+    sampler = TransitionSampler(reach_dataset, batch_size=16, rng=np.random.default_rng(0))
+    assert set(learner.update(sampler.sample())) == {"loss/vae"}
+    after = learner.vae_state()
+    assert any(not np.array_equal(before["decoder"][k], after["decoder"][k]) for k in before["decoder"])
+
+
+def test_bad_arguments(reach_dataset: OfflineDataset, artifact: CVAEArtifact) -> None:
+    with pytest.raises(TrainingError, match="steps must be a positive integer"):
+        train_policy(reach_dataset, latent=artifact, steps=0)
+    with pytest.raises(TrainingError, match="latent must be"):
+        train_policy(reach_dataset, latent="abc", steps=1)  # type: ignore[arg-type]
