@@ -7,8 +7,9 @@ goal, 4-dim action, at most 50 steps; half succeed after 45–50 steps, half tim
 26 000 episodes give ~1.3 M transitions. Each size is saved to HDF5 and distilled in a fresh
 subprocess, which reports:
 
-* wall seconds of ``distill_dataset`` (fingerprint, hashing, chunked k-means fit and assignment,
-  TQ/SACo/success, ranking, subset copy; no cache, no progress bar);
+* wall and CPU seconds of ``distill_dataset`` (fingerprint, hashing, chunked k-means fit and
+  assignment, TQ/SACo/success, ranking, subset copy; no cache, no progress bar); on a shared
+  machine the CPU time is the steadier figure;
 * peak traced allocations during the call (``tracemalloc``: numpy buffers, i.e. the memory the
   distillation adds on top of the loaded dataset);
 * peak RSS of the process (``ru_maxrss``: interpreter + libraries + dataset + distillation) and
@@ -49,9 +50,9 @@ def _child(path: str, k: int, chunk_size: int) -> None:
     rss_before = _rss_mb()
     config = DistillConfig(alpha=0.5, k=k, chunk_size=chunk_size)
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = distill_dataset(ds, config, progress=False)
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
@@ -62,6 +63,7 @@ def _child(path: str, k: int, chunk_size: int) -> None:
                 "episodes": ds.n_episodes,
                 "selected": result.n_selected,
                 "seconds": seconds,
+                "cpu_seconds": cpu_seconds,
                 "traced_peak_mb": traced_peak / 2**20,
                 "peak_rss_mb": peak_rss_mb,
                 "rss_before_mb": rss_before,
@@ -114,6 +116,7 @@ def main() -> None:
         ("transitions", "transitions"),
         ("episodes", "episodes"),
         ("seconds", "distill wall time (s)"),
+        ("cpu_seconds", "distill CPU time, all threads (s)"),
         ("traced_peak_mb", "traced peak during distill (MB)"),
         ("peak_rss_mb", "process peak RSS (MB)"),
         ("rss_before_mb", "RSS before distill (MB)"),

@@ -196,6 +196,7 @@ def distill_dataset(
     Raises:
         DistillError: no episode is long enough, ``k`` exceeds the number of pairs, or α keeps
             no episode; each message names the parameter.
+        DatasetError: the input dataset is inconsistent (see ``OfflineDataset.validate``).
 
     Example:
         >>> from autorl.data import make_synthetic_dataset
@@ -220,6 +221,7 @@ def distill_dataset(
 def _compute(
     dataset: OfflineDataset, config: DistillConfig, *, source_fp: str, key: str, progress: bool
 ) -> DistillResult:
+    dataset.validate(source="distill input")  # e.g. trailing transitions that end no episode
     starts, ends = dataset.episode_starts, dataset.episode_ends
     n_input = int(starts.size)
     lengths = ends - starts
@@ -240,7 +242,7 @@ def _compute(
     unique_digests = np.asarray([d for d, dup in zip(digests, is_dup.tolist(), strict=True) if not dup])
     n_unique = int(unique_idx.size)
 
-    # Line 2: check k against |SA_global| before any work (and before α, so a bad k is named).
+    # Line 2: check k against |SA_global| before clustering (and before α, so a bad k is named first).
     n_pairs = int(np.maximum(lengths[unique_idx] - 1, 0).sum())
     if config.k > n_pairs:
         raise DistillError(

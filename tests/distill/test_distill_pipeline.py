@@ -189,3 +189,14 @@ def test_progress_bars_go_to_stderr(six: OfflineDataset, capsys: pytest.CaptureF
     captured = capsys.readouterr()
     assert "distill: fit k-means" in captured.err
     assert captured.out == ""
+
+
+def test_an_inconsistent_input_is_a_dataset_error(six: OfflineDataset) -> None:
+    from dataclasses import replace
+
+    from autorl.errors import DatasetError
+
+    timeouts = six.timeouts.copy()
+    timeouts[-1] = 0.0  # the last transitions end no episode
+    with pytest.raises(DatasetError, match="ends no episode"):
+        distill_dataset(replace(six, timeouts=timeouts), DistillConfig(k=1), progress=False)
