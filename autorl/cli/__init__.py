@@ -9,6 +9,7 @@ from autorl.cli import (
     _data,  # noqa: F401  (registers commands)
     _distill,  # noqa: F401  (registers commands)
     _latent,  # noqa: F401  (registers commands)
+    _policy,  # noqa: F401  (registers commands)
 )
 from autorl.cli._app import app
 
