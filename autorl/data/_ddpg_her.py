@@ -1074,14 +1074,13 @@ def train_ddpg_her(
                     trainer.expert = trainer.checkpoint(model, success, "expert")
                 else:
                     record = trainer.checkpoint(model, success, "interrupt" if interrupted.is_set() else "final")
+                    manifest["status"] = "interrupted" if interrupted.is_set() else "cap_reached"
                     trainer.save_resume_point(model, record)
                     if interrupted.is_set():
                         logger.warning(
                             "interrupted at %d timesteps; state saved in %s, rerun to resume", record.timesteps, out
                         )
                         raise KeyboardInterrupt
-                    manifest["status"] = "cap_reached"
-                    trainer.write()
                     return _cap_outcome(spec, cfg, out, manifest, trainer.eval_envs)
             manifest["status"] = "expert"
             result = _finish(spec, cfg, out, manifest, trainer.expert, trainer.eval_envs)

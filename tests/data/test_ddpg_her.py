@@ -282,7 +282,7 @@ def test_reduced_run_caps_resumes_after_ctrl_c_and_yields_acting_behaviours(
     with pytest.raises(KeyboardInterrupt):
         train_ddpg_her("FetchReachDense", longer, out_dir=out, progress=False)
     m = _manifest_of(out)
-    assert m["checkpoints"][-1]["kind"] == "interrupt"
+    assert m["status"] == "interrupted" and m["checkpoints"][-1]["kind"] == "interrupt"
     t_int = m["checkpoints"][-1]["timesteps"]
     assert t_int == 1_200 and m["resume"]["timesteps"] == t_int
     assert len(list((out / "resume").glob("*.pkl"))) == 1  # the old buffer is gone
