@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from autorl.cli._app import app, cli_errors, print_json
+
+if TYPE_CHECKING:
+    from autorl.data import BehaviourPolicy
 
 dataset_app = typer.Typer(help="Inspect offline datasets.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -47,6 +51,7 @@ def collect(
 
     spec = resolve_task(task)
     extra: dict[str, object] = {}
+    behaviours: Sequence[BehaviourPolicy]
     if behaviour == "scripted":
         behaviours = scripted_behaviours(spec.name)
         extra["note"] = "scripted controllers: not the paper's DDPG+HER protocol"

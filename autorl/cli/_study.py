@@ -16,12 +16,21 @@ def _print_summary(summary: dict[str, Any]) -> None:
 
     c = summary["compute"]
     table = Table(title=f"study {summary['study_name']}", show_header=False)
-    table.add_row("trials complete / pruned / failed", f"{summary['n_complete']} / {summary['n_pruned']} / {summary['n_failed']}")
+    table.add_row(
+        "trials complete / pruned / failed", f"{summary['n_complete']} / {summary['n_pruned']} / {summary['n_failed']}"
+    )
     table.add_row("best value", "-" if summary["best_value"] is None else f"{summary['best_value']:.4f}")
-    table.add_row("best params", ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary["best_params"].items()))
-    table.add_row("CVAE trainings / reuses", f"{c['cvae_trainings']} / {c['cvae_reuses']} ({c['distinct_cvae_keys']} keys)")
+    table.add_row(
+        "best params",
+        ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary["best_params"].items()),
+    )
+    table.add_row(
+        "CVAE trainings / reuses", f"{c['cvae_trainings']} / {c['cvae_reuses']} ({c['distinct_cvae_keys']} keys)"
+    )
     table.add_row("CVAE seconds trained / saved", f"{c['cvae_seconds_trained']:.1f} / {c['cvae_seconds_saved']:.1f}")
-    table.add_row("actual vs coupled-equivalent seconds", f"{c['actual_seconds']:.1f} vs {c['coupled_equivalent_seconds']:.1f}")
+    table.add_row(
+        "actual vs coupled-equivalent seconds", f"{c['actual_seconds']:.1f} vs {c['coupled_equivalent_seconds']:.1f}"
+    )
     ratio = c["cost_ratio_vs_coupled"]
     table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
     Console().print(table)
@@ -45,8 +54,9 @@ def optimize(
 
     s = load_spec(spec)
     log = None if json_out else (lambda m: typer.echo(m))
-    study = run_study(s, n_trials=n_trials, workers=workers, storage=storage, study_name=study_name, log=log,
-                      progress=not json_out)
+    study = run_study(
+        s, n_trials=n_trials, workers=workers, storage=storage, study_name=study_name, log=log, progress=not json_out
+    )
     summary = summarize_study(study, storage or s.storage_url).to_dict()
     if json_out:
         print_json(summary)
@@ -80,7 +90,9 @@ def worker(
 @cli_errors
 def compute(
     study: Annotated[str, typer.Argument(help="Study name.")],
-    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
+    storage: Annotated[
+        str, typer.Option(help="SQLAlchemy URL of the study database.")
+    ] = "sqlite:///studies/quickstart.db",
     json_out: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
     """Per-trial and total compute: CVAE trained vs reused, seconds saved, ratio vs coupled PLAS.
@@ -103,8 +115,16 @@ def compute(
     for col in ("trial", "state", "cvae key", "reused", "cvae s", "saved s", "policy s", "eval s"):
         table.add_column(col)
     for r in report.trials:
-        table.add_row(str(r.trial_number), r.state, r.cvae_key[:10], str(r.cvae_reused), f"{r.cvae_seconds:.1f}",
-                      f"{r.cvae_seconds_saved:.1f}", f"{r.policy_seconds:.1f}", f"{r.eval_seconds:.1f}")
+        table.add_row(
+            str(r.trial_number),
+            r.state,
+            r.cvae_key[:10],
+            str(r.cvae_reused),
+            f"{r.cvae_seconds:.1f}",
+            f"{r.cvae_seconds_saved:.1f}",
+            f"{r.policy_seconds:.1f}",
+            f"{r.eval_seconds:.1f}",
+        )
     Console().print(table)
     for k, v in report.totals.items():
         typer.echo(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
@@ -113,7 +133,9 @@ def compute(
 @app.command()
 @cli_errors
 def dashboard(
-    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
+    storage: Annotated[
+        str, typer.Option(help="SQLAlchemy URL of the study database.")
+    ] = "sqlite:///studies/quickstart.db",
     artifacts: Annotated[Path, typer.Option(help="Artifact store root (CVAE artifacts).")] = Path("studies/artifacts"),
     host: Annotated[str, typer.Option(help="Interface to bind.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port.")] = 8080,
@@ -133,8 +155,12 @@ def dashboard(
 def report(
     study: Annotated[str, typer.Argument(help="Study name.")],
     out: Annotated[Path, typer.Option(help="HTML file to write, e.g. dashboards/quickstart.html.")],
-    storage: Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")] = "sqlite:///studies/quickstart.db",
-    artifacts: Annotated[Path, typer.Option(help="Artifact store root (for CVAE loss curves).")] = Path("studies/artifacts"),
+    storage: Annotated[
+        str, typer.Option(help="SQLAlchemy URL of the study database.")
+    ] = "sqlite:///studies/quickstart.db",
+    artifacts: Annotated[Path, typer.Option(help="Artifact store root (for CVAE loss curves).")] = Path(
+        "studies/artifacts"
+    ),
 ) -> None:
     """Write a plotly report: history, importances, compute saved, the study's CVAE loss curves.
 

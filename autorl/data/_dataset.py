@@ -155,7 +155,7 @@ class OfflineDataset:
         for name, arr in self._arrays().items():
             a = np.ascontiguousarray(arr)
             h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(memoryview(a).cast("B"))  # no copy (16M-transition datasets are GBs)
+            h.update(a.data)  # the buffer itself, no copy (16M-transition datasets are GBs)
         h.update(canonical_json(self.metadata.to_dict()).encode())
         return h.hexdigest()
 

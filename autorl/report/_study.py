@@ -175,11 +175,15 @@ def _note_figure(text: str) -> Any:
     return fig
 
 
-def serve_dashboard(*, storage: str, artifacts: str | os.PathLike[str], host: str = "127.0.0.1", port: int = 8080) -> None:
+def serve_dashboard(
+    *, storage: str, artifacts: str | os.PathLike[str], host: str = "127.0.0.1", port: int = 8080
+) -> None:
     """Run optuna-dashboard (blocking) with the CVAE artifact store attached."""
     import optuna_dashboard
     from optuna.artifacts import FileSystemArtifactStore
 
     root = Path(artifacts)
     root.mkdir(parents=True, exist_ok=True)
-    optuna_dashboard.run_server(create_storage(storage), host=host, port=port, artifact_store=FileSystemArtifactStore(str(root)))
+    optuna_dashboard.run_server(
+        create_storage(storage), host=host, port=port, artifact_store=FileSystemArtifactStore(str(root))
+    )

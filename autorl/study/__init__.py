@@ -81,6 +81,11 @@ def optimize(
     if isinstance(spec, str):
         spec = load_spec(spec)
     return run_study(
-        spec, search_space=search_space, n_trials=n_trials, storage=storage, study_name=study_name, workers=workers,
+        spec,
+        search_space=search_space,
+        n_trials=n_trials,
+        storage=storage,
+        study_name=study_name,
+        workers=workers,
         **kwargs,
     )

@@ -104,7 +104,11 @@ def _make_study(spec: StudySpec, study_name: str, storage_url: str, *, worker: i
     pruner = build_pruner(spec.pruner)
     if create:
         return optuna.create_study(
-            study_name=study_name, storage=storage, sampler=sampler, pruner=pruner, direction="maximize",
+            study_name=study_name,
+            storage=storage,
+            sampler=sampler,
+            pruner=pruner,
+            direction="maximize",
             load_if_exists=True,
         )
     return optuna.load_study(study_name=study_name, storage=storage, sampler=sampler, pruner=pruner)
@@ -191,7 +195,7 @@ def run_study(
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
         _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)
     else:
-        ctx = mp.get_context("spawn" if os.name == "nt" else "forkserver")
+        ctx: Any = mp.get_context("spawn" if os.name == "nt" else "forkserver")
         procs = [
             ctx.Process(target=_worker_main, args=(spec.model_dump_json(), name, url, total, w), daemon=False)
             for w in range(workers)

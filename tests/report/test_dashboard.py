@@ -30,8 +30,18 @@ def test_dashboard_reads_the_study_back(tmp_path: Path) -> None:
     study.tell(trial, -3.5)
     port = _free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "autorl.cli", "dashboard", "--storage", url, "--artifacts", str(tmp_path / "art"),
-         "--port", str(port)],
+        [
+            sys.executable,
+            "-m",
+            "autorl.cli",
+            "dashboard",
+            "--storage",
+            url,
+            "--artifacts",
+            str(tmp_path / "art"),
+            "--port",
+            str(port),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ},

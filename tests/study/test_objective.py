@@ -16,7 +16,6 @@ from autorl.cli import app
 from autorl.study import Objective, StudySpec, compute_report, parse_spec, run_study
 
 
-
 def test_study_runs_records_and_resumes(tiny_spec: StudySpec) -> None:
     study = run_study(tiny_spec, progress=False)
     trials = study.get_trials(states=(TrialState.COMPLETE, TrialState.PRUNED))
@@ -87,14 +86,32 @@ def test_cli_compute_json(tiny_spec: StudySpec, tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["compute", "tiny", "--storage", tiny_spec.storage_url, "--json"])
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
-    for key in ("cvae_trainings", "cvae_reuses", "cvae_seconds_trained", "cvae_seconds_saved",
-                "coupled_equivalent_seconds", "actual_seconds", "trials"):
+    for key in (
+        "cvae_trainings",
+        "cvae_reuses",
+        "cvae_seconds_trained",
+        "cvae_seconds_saved",
+        "coupled_equivalent_seconds",
+        "actual_seconds",
+        "trials",
+    ):
         assert key in data
     assert len(data["trials"]) == 2
     assert all("cvae_key" in t for t in data["trials"])
     out = tmp_path / "report.html"
-    res = CliRunner().invoke(app, ["report", "tiny", "--out", str(out), "--storage", tiny_spec.storage_url,
-                                   "--artifacts", str(tiny_spec.artifacts_dir)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "tiny",
+            "--out",
+            str(out),
+            "--storage",
+            tiny_spec.storage_url,
+            "--artifacts",
+            str(tiny_spec.artifacts_dir),
+        ],
+    )
     assert res.exit_code == 0, res.output
     html = out.read_text()
     assert "Optimisation history" in html and "Compute saved" in html and "CVAE loss curves" in html

@@ -46,7 +46,10 @@ def _with(**sections: Any) -> dict[str, Any]:
         (_with(distill={"k": 0}), "distill.k:"),
         (_with(policy={"gamma": 1.5}), "policy.gamma: must be in (0, 1]"),
         (_with(policy={"foo": 1}), "policy.foo: unknown policy parameter"),
-        (_with(policy={"actor_learning_rate": {"type": "float", "low": -1, "high": 1e-3}}), "policy.actor_learning_rate"),
+        (
+            _with(policy={"actor_learning_rate": {"type": "float", "low": -1, "high": 1e-3}}),
+            "policy.actor_learning_rate",
+        ),
         (_with(sampler={"name": "TPESampler", "kw": {}}), "sampler.kw: unknown key"),
         (_with(storage={"heartbeat_interval": 0}), "storage.heartbeat_interval:"),
     ],
@@ -99,7 +102,7 @@ def test_unknown_sampler_and_pruner_rejected_before_any_database(tmp_path: Path)
 
 
 def test_bad_kwargs_rejected_at_parse_time() -> None:
-    with pytest.raises(SpecError, match="sampler.kwargs: TPESampler"):
+    with pytest.raises(SpecError, match=r"sampler\.kwargs: TPESampler"):
         parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
     with pytest.raises(SpecError, match="wrapped_pruner"):
         parse_spec(_with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1}}))

@@ -42,9 +42,12 @@ def _check_study(url: str, name: str, expected: int) -> None:
 
 
 def _four_workers(spec_data: Any, url: str) -> None:
-    spec = parse_spec(spec_data(storage={"url": url, "artifacts": spec_data()["storage"]["artifacts"]},
-                                budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2,
-                                        "n_trials": 8}))
+    spec = parse_spec(
+        spec_data(
+            storage={"url": url, "artifacts": spec_data()["storage"]["artifacts"]},
+            budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 8},
+        )
+    )
     run_study(spec, workers=4, progress=False)
     _check_study(url, spec.name, 8)
 
