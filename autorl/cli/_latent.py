@@ -113,7 +113,8 @@ def _entry_table(rows: list[Any]) -> None:
     from rich.table import Table
 
     table = Table()
-    for col in ("key", "status", "gen", "task", "steps", "stop", "seconds", "recon", "uses", "saved s", "ready"):
+    table.add_column("key", no_wrap=True, min_width=12)
+    for col in ("status", "gen", "task", "steps", "stop", "seconds", "recon", "uses", "saved s", "ready (UTC)"):
         table.add_column(col)
     for e in rows:
         steps = e.steps if e.status == "ready" else f"{e.progress_steps}/{e.step_limit or '?'}"
