@@ -13,8 +13,6 @@ from pathlib import Path
 
 import optuna
 
-from autorl.study import create_storage
-
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -24,7 +22,7 @@ def _free_port() -> int:
 
 def test_dashboard_reads_the_study_back(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'd.db'}"
-    study = optuna.create_study(study_name="dash", storage=create_storage(url), direction="maximize")
+    study = optuna.create_study(study_name="dash", storage=url, direction="maximize")
     trial = study.ask()
     trial.set_user_attr("cvae_key", "ab" * 32)
     study.tell(trial, -3.5)
