@@ -69,9 +69,24 @@ class StoreHandle:
         self.store.remove(artifact_id)
 
 
-@pytest.fixture(params=["filesystem", "memory"])
-def store(request: pytest.FixtureRequest, tmp_path: Path) -> StoreHandle:
-    if request.param == "memory":
+BACKENDS = [
+    pytest.param(("sqlite", "filesystem"), id="sqlite-filesystem"),
+    pytest.param(("sqlite", "memory"), id="sqlite-memory"),
+    pytest.param(("postgresql", "filesystem"), id="postgresql-filesystem", marks=pytest.mark.postgres),
+]
+"""(database, byte store) pairs the contract suite runs over; the store is independent of the
+database, so PostgreSQL runs with one store to keep the suite fast."""
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> tuple[str, str]:
+    value: tuple[str, str] = request.param
+    return value
+
+
+@pytest.fixture
+def store(backend: tuple[str, str], tmp_path: Path) -> StoreHandle:
+    if backend[1] == "memory":
         return StoreHandle("memory", InMemoryArtifactStore())
     from optuna.artifacts import FileSystemArtifactStore
 
@@ -80,12 +95,22 @@ def store(request: pytest.FixtureRequest, tmp_path: Path) -> StoreHandle:
     return StoreHandle("filesystem", FileSystemArtifactStore(root), root)
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    if request.param == "sqlite":
+def _url(kind: str, request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if kind == "sqlite":
         return f"sqlite:///{tmp_path}/registry.db"
     url: str = request.getfixturevalue("postgres_url")
     return url
+
+
+@pytest.fixture
+def backend_url(backend: tuple[str, str], request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    return _url(backend[0], request, tmp_path)
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """A fresh database of each kind (for tests that do not need a byte store)."""
+    return _url(str(request.param), request, tmp_path)
 
 
 @dataclass
@@ -103,8 +128,8 @@ class RegistryFactory:
 
 
 @pytest.fixture
-def make_registry(db_url: str, store: StoreHandle) -> Iterator[RegistryFactory]:
-    factory = RegistryFactory(db_url, store)
+def make_registry(backend_url: str, store: StoreHandle) -> Iterator[RegistryFactory]:
+    factory = RegistryFactory(backend_url, store)
     yield factory
     for reg in factory.opened:
         reg.close()

@@ -158,9 +158,9 @@ def test_one_failure_then_success(
 
 
 def test_payload_lives_in_the_registry_study_and_survives_user_study_deletion(
-    make_registry: RegistryFactory, db_url: str, tiny_cfg: CVAEConfig, tiny_ds: OfflineDataset
+    make_registry: RegistryFactory, tiny_cfg: CVAEConfig, tiny_ds: OfflineDataset
 ) -> None:
-    storage = optuna.storages.RDBStorage(db_url)
+    storage = optuna.storages.RDBStorage(make_registry.url)
     user = optuna.create_study(study_name="user-study", storage=storage)
     reg = make_registry()
     built = reg.get_or_train(tiny_cfg, tiny_ds, consumer="user-study#0", progress=False)
@@ -175,13 +175,13 @@ def test_payload_lives_in_the_registry_study_and_survives_user_study_deletion(
 
 
 def test_gc_keeps_referenced_and_removes_the_rest(
-    make_registry: RegistryFactory, db_url: str, store: StoreHandle, tiny_ds: OfflineDataset
+    make_registry: RegistryFactory, store: StoreHandle, tiny_ds: OfflineDataset
 ) -> None:
     reg = make_registry()
     used = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=1), tiny_ds, consumer="s#1")
     by_trial = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=2), tiny_ds, progress=False)
     loose = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=3), tiny_ds, progress=False)
-    storage = optuna.storages.RDBStorage(db_url)
+    storage = optuna.storages.RDBStorage(make_registry.url)
     study = optuna.create_study(study_name="s", storage=storage)
     trial = study.ask()
     trial.set_user_attr("cvae_key", by_trial.key)
