@@ -8,12 +8,16 @@ state change is a single conditional statement whose row count says whether this
 claim          ``INSERT … ON CONFLICT DO NOTHING`` (status training, generation 1)
 take over      ``UPDATE … SET generation = generation + 1 WHERE generation = :seen AND
                (status = 'failed' OR (status = 'training' AND lease_expires < :now))``
-renew          ``UPDATE … SET lease_expires = :t WHERE generation = :mine AND status = 'training'``
-publish        ``UPDATE … SET status = 'ready' WHERE generation = :mine AND status = 'training'``
-fail           ``UPDATE … SET status = 'failed', failures = failures + 1 WHERE generation = :mine``
+renew          ``UPDATE … SET lease_expires = :t WHERE <mine>``
+publish        ``UPDATE … SET status = 'ready' WHERE <mine>``
+fail           ``UPDATE … SET status = 'failed', failures = failures + 1 WHERE <mine>``
 drop           ``DELETE … WHERE generation = :seen AND status = :seen_status``
 record use     ``INSERT … ON CONFLICT DO NOTHING`` on (key, consumer)
 =============  ===========================================================================
+
+``<mine>`` is ``generation = :mine AND owner = :me AND status = 'training'``: the owner token
+is fresh per claim, so a row deleted and claimed again (generation back to 1) cannot be
+mistaken for the old claim.
 
 Nothing here knows about torch, Optuna or the payload; :mod:`autorl.latent._registry`
 orchestrates.
@@ -90,25 +94,27 @@ def take_over(engine: sa.Engine, row: dict[str, Any], *, values: dict[str, Any],
     return bool(res.rowcount == 1)
 
 
-def publish_ready(engine: sa.Engine, key: str, generation: int, values: dict[str, Any]) -> bool:
-    """Turn ``generation``'s build ready; False when that generation is stale (refused)."""
+def _mine(key: str, generation: int, owner: str) -> Any:
+    # The owner (host:pid:uuid, fresh per claim) guards against ABA: if the row is deleted
+    # (``registry rm``/gc) and claimed again, the generation restarts at 1, the owner does not.
+    return sa.and_(_t.c.key == key, _t.c.generation == generation, _t.c.owner == owner, _t.c.status == TRAINING)
+
+
+def publish_ready(engine: sa.Engine, key: str, generation: int, owner: str, values: dict[str, Any]) -> bool:
+    """Turn this claim's build ready; False when the claim is stale (refused)."""
     with engine.begin() as conn:
-        res = conn.execute(
-            sa.update(_t)
-            .where(_t.c.key == key, _t.c.generation == generation, _t.c.status == TRAINING)
-            .values(status=READY, **values)
-        )
+        res = conn.execute(sa.update(_t).where(_mine(key, generation, owner)).values(status=READY, **values))
     return bool(res.rowcount == 1)
 
 
-def mark_failed(engine: sa.Engine, key: str, generation: int, message: str, *, count: bool) -> None:
-    """Record ``generation``'s build as failed (``count``: add one to the failure count)."""
+def mark_failed(engine: sa.Engine, key: str, generation: int, owner: str, message: str, *, count: bool) -> None:
+    """Record this claim's build as failed (``count``: add one to the failure count)."""
     now = time.time()
     try:
         with engine.begin() as conn:
             conn.execute(
                 sa.update(_t)
-                .where(_t.c.key == key, _t.c.generation == generation, _t.c.status == TRAINING)
+                .where(_mine(key, generation, owner))
                 .values(
                     status=FAILED,
                     failures=_t.c.failures + (1 if count else 0),
@@ -180,10 +186,13 @@ class Lease:
     of finishing a build it may no longer publish.
     """
 
-    def __init__(self, engine: sa.Engine, key: str, generation: int, *, seconds: float, every: float) -> None:
+    def __init__(
+        self, engine: sa.Engine, key: str, generation: int, owner: str, *, seconds: float, every: float
+    ) -> None:
         self._engine = engine
         self.key = key
         self.generation = generation
+        self.owner = owner
         self._seconds = seconds
         self._every = every
         self.progress = 0
@@ -205,7 +214,7 @@ class Lease:
         with self._engine.begin() as conn:
             res = conn.execute(
                 sa.update(_t)
-                .where(_t.c.key == self.key, _t.c.generation == self.generation, _t.c.status == TRAINING)
+                .where(_mine(self.key, self.generation, self.owner))
                 .values(
                     lease_expires=now + self._seconds,
                     heartbeat_at=now,

@@ -12,7 +12,9 @@ one row per key in ``autorl_cvae_artifacts`` and each step a single statement:
    saying who won; a killed trainer's build counts as failed, and after ``max_failed_builds``
    failed builds callers get a :class:`RegistryError` naming the last error;
 3. **renew** the lease from a background thread while training (``UPDATE … WHERE
-   generation = :mine``); when the renewal finds the generation moved on, training stops;
+   generation = :mine AND owner = :me``); when the renewal finds the claim gone, training
+   stops (the owner token, fresh per claim, also protects against a deleted row being
+   claimed again with generation 1);
 4. **publish**: payload to a temp file, then to the artifact store (``upload_artifact`` on
    the registry study), then ``UPDATE … SET status = 'ready' WHERE generation = :mine``. A
    stale builder (paused past its lease while someone else took over) is refused here; its
@@ -298,6 +300,7 @@ class CVAERegistry:
                 row = read_row(self._engine, key)
                 now = time.time()
                 generation: int | None = None
+                owner = ""
                 if row is None:
                     owner = self._owner()
                     if claim(self._engine, self._new_row(key, config, dataset, source_key, owner, now)):
@@ -329,7 +332,7 @@ class CVAERegistry:
                     continue
                 if generation is None:
                     continue  # lost a race: re-read the row
-                result = self._build(key, generation, config, dataset, source_key, consumer, progress, started)
+                result = self._build(key, generation, owner, config, dataset, source_key, consumer, progress, started)
                 if result is not None:
                     return result
                 superseded = True  # lost the lease mid-build: wait for the winner and load
@@ -467,7 +470,7 @@ class CVAERegistry:
         key = str(row["key"])
         last = row["last_error"] or f"trainer {row['owner']} stopped renewing its lease (killed?)"
         if row["status"] == TRAINING:  # a killed build: record it as the failure it was
-            mark_failed(self._engine, key, int(row["generation"]), last, count=True)
+            mark_failed(self._engine, key, int(row["generation"]), str(row["owner"]), last, count=True)
         raise RegistryError(
             f"CVAE {key[:12]}: {failures} failed builds (limit {self.max_failed_builds}); last error: {last}. "
             f"Fix the cause, then `autorl registry rm {key}` (or `autorl registry gc`) to try again"
@@ -477,6 +480,7 @@ class CVAERegistry:
         self,
         key: str,
         generation: int,
+        owner: str,
         config: CVAEConfig,
         dataset: OfflineDataset,
         source_key: str | None,
@@ -487,7 +491,7 @@ class CVAERegistry:
         """Train and publish as ``generation``; None when the lease was lost (superseded)."""
         from autorl.latent._train import fit_cvae
 
-        lease = Lease(self._engine, key, generation, seconds=self.lease_seconds, every=self.renew_seconds)
+        lease = Lease(self._engine, key, generation, owner, seconds=self.lease_seconds, every=self.renew_seconds)
         lease.start()
         try:
             try:
@@ -497,15 +501,15 @@ class CVAERegistry:
                 _log.warning("CVAE %s: generation %d was taken over; not publishing", key[:12], generation)
                 return None
             except Exception as exc:
-                mark_failed(self._engine, key, generation, f"{type(exc).__name__}: {exc}", count=True)
+                mark_failed(self._engine, key, generation, owner, f"{type(exc).__name__}: {exc}", count=True)
                 raise
             except BaseException as exc:  # Ctrl-C / SystemExit: free the key now, not counted
-                mark_failed(self._engine, key, generation, f"interrupted ({type(exc).__name__})", count=False)
+                mark_failed(self._engine, key, generation, owner, f"interrupted ({type(exc).__name__})", count=False)
                 raise
             try:
                 row = self._publish(key, generation, artifact, lease, store)
             except Exception as exc:
-                mark_failed(self._engine, key, generation, f"publishing failed: {root_cause(exc)}", count=True)
+                mark_failed(self._engine, key, generation, owner, f"publishing failed: {root_cause(exc)}", count=True)
                 if isinstance(exc, RegistryError):
                     raise
                 raise RegistryError(f"CVAE {key[:12]}: publishing failed ({root_cause(exc)})") from exc
@@ -558,7 +562,7 @@ class CVAERegistry:
             "ready_at": now,
             "updated_at": now,
         }
-        if not publish_ready(self._engine, key, generation, values):
+        if not publish_ready(self._engine, key, generation, lease.owner, values):
             _log.warning(
                 "CVAE %s: publish refused: generation %d is stale (another worker took the build over); "
                 "removing its upload %s",

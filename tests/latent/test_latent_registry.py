@@ -354,3 +354,37 @@ def test_bad_storage_urls(tmp_path: Any) -> None:
         CVAERegistry("sqlite://", tmp_path)
     with pytest.raises(RegistryError, match="artifacts:"):
         CVAERegistry(f"sqlite:///{tmp_path}/x.db", 42)  # type: ignore[arg-type]
+
+
+def test_deleted_and_reclaimed_key_refuses_the_old_builder(
+    make_registry: RegistryFactory, store: StoreHandle, tiny_cfg: CVAEConfig, tiny_ds: OfflineDataset
+) -> None:
+    # ABA: the row is removed mid-build (`registry rm`) and claimed again, so the generation is
+    # back to 1; the old builder must still be refused because the claim's owner differs
+    a_store, b_store = _BlockingStore(store.store), _BlockingStore(store.store)
+    reg_a = make_registry(a_store, renew_seconds=1000.0)
+    reg_b = make_registry(b_store, renew_seconds=1000.0)
+    out: dict[str, Any] = {}
+
+    def run(name: str, reg: CVAERegistry) -> None:
+        try:
+            out[name] = reg.get_or_train(tiny_cfg, tiny_ds, consumer=name, progress=False)
+        except BaseException as exc:
+            out[name] = exc
+
+    ta = threading.Thread(target=run, args=("a", reg_a))
+    ta.start()
+    assert a_store.entered.wait(60)
+    assert make_registry().delete(cvae_key(tiny_cfg, tiny_ds))
+    tb = threading.Thread(target=run, args=("b", reg_b))
+    tb.start()
+    assert b_store.entered.wait(60)  # B holds a fresh generation-1 claim, mid-publish
+    a_store.release.set()  # A (also generation 1) publishes first: refused, its upload removed
+    b_store.release.set()
+    ta.join(60)
+    tb.join(60)
+    a, b = out["a"], out["b"]
+    assert not isinstance(a, BaseException) and not isinstance(b, BaseException), out
+    assert (b.reused, b.generation) == (False, 1)
+    assert (a.reused, a.superseded, a.artifact_id) == (True, True, b.artifact_id)
+    assert store.ids() == [b.artifact_id]
