@@ -10,6 +10,7 @@ from autorl.cli import (
     _distill,  # noqa: F401  (registers commands)
     _latent,  # noqa: F401  (registers commands)
     _policy,  # noqa: F401  (registers commands)
+    _reproduce,  # noqa: F401  (registers commands)
 )
 from autorl.cli._app import app
 

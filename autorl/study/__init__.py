@@ -16,11 +16,41 @@ import optuna
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
 from autorl.study._objective import LATENT_PARAMS, Objective, SearchSpace, cvae_config_for
 from autorl.study._optuna import build_pruner, build_sampler, create_storage
+from autorl.study._reproduce import (
+    CONFIGURATION_NAMES,
+    ConfigurationPlan,
+    ConfigurationSummary,
+    ReproducePlan,
+    ReproduceResult,
+    ReproduceSpec,
+    RunResult,
+    load_reproduce_spec,
+    parse_reproduce_spec,
+    plan_reproduction,
+    reproduce,
+    results_markdown,
+    summarize_runs,
+    write_results,
+)
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
 from autorl.study._space import CategoricalParam, FloatParam, IntParam, suggest
 from autorl.study._spec import BUDGET_PRESETS, StudySpec, load_spec, parse_spec
 
 __all__ = [
+    "CONFIGURATION_NAMES",
+    "ConfigurationPlan",
+    "ConfigurationSummary",
+    "ReproducePlan",
+    "ReproduceResult",
+    "ReproduceSpec",
+    "RunResult",
+    "load_reproduce_spec",
+    "parse_reproduce_spec",
+    "plan_reproduction",
+    "reproduce",
+    "results_markdown",
+    "summarize_runs",
+    "write_results",
     "BUDGET_PRESETS",
     "LATENT_PARAMS",
     "CategoricalParam",

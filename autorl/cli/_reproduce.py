@@ -1,0 +1,69 @@
+"""``autorl reproduce``: the paper's five configurations, the results table and Figures 2–5.
+
+The command composes the study stage's driver (:func:`autorl.study.reproduce`, which runs and
+writes the table) with the report stage's figures (:func:`autorl.report.write_paper_figures`).
+"""
+
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from autorl.cli._app import app, cli_errors, fail, print_json
+
+
+def _command(spec: Path, scale: str, train_seeds: int, workers: int, out: Path | None) -> str:
+    parts = ["autorl", "reproduce", str(spec), "--scale", scale, "--train-seeds", str(train_seeds)]
+    parts += ["--workers", str(workers)]
+    if out is not None:
+        parts += ["--out", str(out)]
+    return shlex.join(parts)
+
+
+@app.command()
+@cli_errors
+def reproduce(
+    spec: Annotated[Path, typer.Argument(help="Reproduction spec, e.g. studies/reproduce-reach.yaml.")],
+    scale: Annotated[
+        str, typer.Option(help="Budget: smoke (CI minutes), cpu (a laptop) or paper (1M steps).")
+    ] = "smoke",
+    train_seeds: Annotated[int, typer.Option(help="Independent policies and CVAEs per configuration.")] = 1,
+    workers: Annotated[int, typer.Option(help="Processes running (configuration, seed) jobs in parallel.")] = 1,
+    out: Annotated[Path | None, typer.Option(help="Results root overriding the spec's output.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print results.json (plus figure paths) on stdout.")] = False,
+) -> None:
+    """Run the five configurations of Section 4.3 (resuming finished runs), then write the table and figures.
+
+    Writes results.{json,csv,md}, runs/*.json and Figures 2–5 (HTML; PNG when kaleido is
+    installed) into <output>/<task>-<scale>/.
+
+    Example: autorl reproduce studies/reproduce-reach.yaml --scale cpu --train-seeds 3 --workers 2
+    """
+    from autorl.report import write_paper_figures
+    from autorl.study import reproduce as run_reproduction
+
+    if scale not in ("smoke", "cpu", "paper"):
+        raise fail(f"--scale: must be smoke, cpu or paper, got {scale!r}")
+    log = None if json_out else (lambda m: typer.echo(m, err=True))
+    result = run_reproduction(
+        spec,
+        scale=scale,
+        train_seeds=train_seeds,
+        workers=workers,
+        out_root=out,
+        log=log,
+        progress=not json_out,
+        command=_command(spec, scale, train_seeds, workers, out),
+    )
+    figures = write_paper_figures(result)
+    doc: dict[str, Any] = result.to_dict()
+    if json_out:
+        print_json({**doc, "out_dir": str(result.out_dir), "figures": {k: str(v) for k, v in figures.items()}})
+    else:
+        typer.echo((result.out_dir / "results.md").read_text())
+        typer.echo(f"table and figures: {result.out_dir}  (open {figures['figures']})")
+    if result.failed_runs:
+        result.raise_for_failures()
