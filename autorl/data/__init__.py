@@ -16,6 +16,7 @@ from autorl.data._dataset import (
     save_dataset,
     summarize_dataset,
 )
+from autorl.data._ddpg_her import DDPGHERConfig, DDPGHERResult, SB3Behaviour, ddpg_her_behaviours, train_ddpg_her
 from autorl.data._envs import flatten_observation, make_env, register_fetch_envs
 from autorl.data._rollout import MIN_SUCCESS_STEPS, collect_dataset, rollout_episode
 from autorl.data._scripted import SCRIPTED_NOISE, ScriptedBehaviour, ScriptedNoise, scripted_behaviours
@@ -28,15 +29,19 @@ __all__ = [
     "SCRIPTED_NOISE",
     "TASKS",
     "BehaviourPolicy",
+    "DDPGHERConfig",
+    "DDPGHERResult",
     "DatasetMetadata",
     "DatasetSummary",
     "FetchTask",
     "ObsDict",
     "ObservationLayout",
     "OfflineDataset",
+    "SB3Behaviour",
     "ScriptedBehaviour",
     "ScriptedNoise",
     "collect_dataset",
+    "ddpg_her_behaviours",
     "flatten_observation",
     "load_dataset",
     "make_env",
@@ -48,4 +53,5 @@ __all__ = [
     "scripted_behaviours",
     "summarize_dataset",
     "task_names",
+    "train_ddpg_her",
 ]
