@@ -47,6 +47,7 @@ import math
 import multiprocessing as mp
 import os
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -742,10 +743,15 @@ class RunResult:
         d.pop("reward_mean", None)
         d.pop("reward_std", None)
         d["eval_seeds"] = tuple(int(x) for x in d["eval_seeds"])
-        d["per_seed"] = tuple(float(x) for x in d["per_seed"])
-        d["episode_rewards"] = tuple(tuple(float(x) for x in r) for r in d["episode_rewards"])
+        d["per_seed"] = tuple(_float(x) for x in d["per_seed"])
+        d["episode_rewards"] = tuple(tuple(_float(x) for x in r) for r in d["episode_rewards"])
         d["plateau_checks"] = tuple(dict(c) for c in d.get("plateau_checks", ()))
         return cls(**d)
+
+
+def _float(x: Any) -> float:
+    """A JSON number back to float (``null``, written for NaN, becomes NaN)."""
+    return float("nan") if x is None else float(x)
 
 
 def _finite(obj: Any) -> Any:
@@ -900,16 +906,18 @@ def _t_interval(x: Sequence[float], confidence: float = 0.95) -> tuple[float, fl
 def _test(runs: Sequence[RunResult], base: Sequence[RunResult]) -> dict[str, Any] | None:
     if not runs or not base:
         return None
-    if len(runs) >= 2 and len(base) >= 2:
-        a = [r.reward_mean for r in runs]
-        b = [r.reward_mean for r in base]
-        res = welch_t(a, b)
-        scope = WELCH_SCOPE
-    else:
-        a = list(runs[0].per_seed)
-        b = list(base[0].per_seed)
-        res = mann_whitney(a, b)
-        scope = MANN_WHITNEY_SCOPE
+    with warnings.catch_warnings():  # identical samples: SciPy warns and returns NaN (→ null)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if len(runs) >= 2 and len(base) >= 2:
+            a = [r.reward_mean for r in runs]
+            b = [r.reward_mean for r in base]
+            res = welch_t(a, b)
+            scope = WELCH_SCOPE
+        else:
+            a = list(runs[0].per_seed)
+            b = list(base[0].per_seed)
+            res = mann_whitney(a, b)
+            scope = MANN_WHITNEY_SCOPE
     return {"name": res.test, "statistic": res.statistic, "p_value": res.p_value, "n": [len(a), len(b)], "scope": scope}
 
 
