@@ -285,10 +285,13 @@ class EvaluationConfig:
     seed: int = 0
     """First env seed; the seeds are ``seed, seed + 1, …, seed + n_seeds - 1``."""
     vectorization: Literal["auto", "sync", "async"] = "auto"
-    """``async`` runs sub-envs in worker processes, ``sync`` in this process; ``auto`` picks
-    ``async`` when more than one core is usable and there are at least 2 sub-envs."""
+    """``async``: an ``AsyncVectorEnv`` of ``n_workers`` worker processes; ``sync``: one
+    ``SyncVectorEnv`` in this process; ``auto``: ``async`` when more than one core is usable."""
     n_envs: int | None = None
-    """Number of sub-envs (``None``: see :func:`autorl.policy.default_n_envs`)."""
+    """Fetch envs stepping at once, i.e. rows of each batched policy call (``None``: see
+    :func:`autorl.policy.default_n_envs`); rounded up to a multiple of ``n_workers``."""
+    n_workers: int | None = None
+    """Worker processes of the async vector env (``None``: one per usable core)."""
 
     def __post_init__(self) -> None:
         c = "EvaluationConfig"
@@ -299,8 +302,10 @@ class EvaluationConfig:
             raise _fail(c, "seed", "must be ≥ 0", self.seed)
         if self.vectorization not in ("auto", "sync", "async"):
             raise _fail(c, "vectorization", "must be auto, sync or async", self.vectorization)
-        if self.n_envs is not None and _check_number(c, "n_envs", self.n_envs, integer=True) < 1:
-            raise _fail(c, "n_envs", "must be ≥ 1 or None", self.n_envs)
+        for name in ("n_envs", "n_workers"):
+            value = getattr(self, name)
+            if value is not None and _check_number(c, name, value, integer=True) < 1:
+                raise _fail(c, name, "must be ≥ 1 or None", value)
 
     @property
     def seeds(self) -> tuple[int, ...]:

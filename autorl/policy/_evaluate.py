@@ -13,21 +13,27 @@ return (a dense reward summed up to success or the limit) and the two can be com
 the rule a successful policy would keep collecting ≈0 rewards until step 50 and its returns
 would not be comparable with the data's.
 
-**Vectorisation.** All episodes of a call run in one ``gymnasium.vector`` env of ``n_envs``
-sub-envs (``AsyncVectorEnv``: one worker process per sub-env, or ``SyncVectorEnv``), with one
-batched policy call per vector step. Episodes are assigned to sub-envs statically (episode
-``e`` to sub-env ``e mod n_envs``); each sub-env is wrapped in :class:`_ScheduledEpisodes`,
-which resets each of its episodes with that episode's own seed and, once its episodes are done,
-idles without simulating, so a finished sub-env costs no physics while the others finish.
+**Vectorisation.** All episodes of a call run in one ``gymnasium.vector`` env with one batched
+policy call per vector step. Its sub-envs are ``EpisodeBatchEnv`` blocks, each stepping a
+block of Fetch envs in one process: ``AsyncVectorEnv`` with one worker per core (default), or
+one ``SyncVectorEnv`` sub-env in this process. One fat worker per core instead of one process
+per Fetch env keeps the lock-step synchronisation of a vector env to one round trip per core
+per step, and lets each worker run its queue of episodes with no wasted steps: an env that ends
+an episode resets for the worker's next episode within the same step; with the queue empty it
+idles without simulating. Episodes are dealt to workers round-robin (episode ``e`` to worker
+``e mod n_workers``); within a worker its envs take episodes from the worker's queue in order.
 
 **Determinism.** Episode ``j`` of env seed ``s`` resets with :func:`episode_reset_seed`
-``(s, j)``, so an episode depends only on ``(s, j)`` and the policy, never on which sub-env or
-process ran it; for a fixed ``n_envs`` the policy's input batches are identical from run to run,
-so results are bit-for-bit repeatable (sync and async give the same numbers).
+``(s, j)``, so an episode depends only on ``(s, j)`` and the actions the policy returns for it.
+For a fixed ``(n_envs, n_workers)`` every policy call sees the same rows in the same places from
+run to run, so results are bit-for-bit repeatable (``sync`` with one block equals ``async``
+whenever the policy treats rows independently, as any deterministic MLP does up to
+floating-point summation order across batch shapes).
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
@@ -71,15 +77,15 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def default_n_envs(n_total: int, cores: int | None = None) -> int:
-    """Sub-envs for ``n_total`` episodes: 5 per core (measured best on 2 cores), at most ``n_total``.
+def default_n_envs(n_total: int, workers: int | None = None) -> int:
+    """Fetch envs in flight for ``n_total`` episodes: 10 per worker, at most ``n_total``.
 
-    More sub-envs than cores keeps every core busy while some sub-envs wait for their next
-    action, and makes the batched policy call cover more episodes; ``benchmarks/policy.py``
-    measured 10 sub-envs on 2 cores within a few percent of bare env stepping.
+    Each vector step costs one policy call and one round trip per worker; 10 envs per worker
+    make that overhead small against the env steps, while env creation (≈0.13 s per Fetch env)
+    stays a second or so per worker. ``benchmarks/policy.py`` times other values.
     """
-    cores = usable_cores() if cores is None else cores
-    return max(1, min(n_total, 5 * cores))
+    workers = usable_cores() if workers is None else workers
+    return max(1, min(n_total, 10 * workers))
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -102,7 +108,9 @@ class EvaluationResult:
     seconds: float = 0.0
     """Wall-clock seconds of the evaluation."""
     n_envs: int = 1
-    """Sub-envs of the vector env."""
+    """Fetch envs stepping at once (rows of each policy call)."""
+    n_workers: int = 1
+    """Sub-envs (worker processes when async) of the vector env."""
     vectorization: str = "sync"
     """``sync`` or ``async``."""
 
@@ -170,6 +178,7 @@ class EvaluationResult:
             "env_steps": self.env_steps,
             "seconds": self.seconds,
             "n_envs": self.n_envs,
+            "n_workers": self.n_workers,
             "vectorization": self.vectorization,
         }
 
@@ -183,78 +192,101 @@ class EvaluationResult:
             episode_success=np.asarray(data["episode_success"], dtype=np.bool_),
             seconds=float(data.get("seconds", 0.0)),
             n_envs=int(data.get("n_envs", 1)),
+            n_workers=int(data.get("n_workers", 1)),
             vectorization=str(data.get("vectorization", "sync")),
         )
 
 
-def _scheduled_wrapper_class() -> type:
+def _episode_batch_env_class() -> type:
     import gymnasium as gym
 
-    class ScheduledEpisodes(gym.Wrapper):  # type: ignore[misc,type-arg]
-        """Runs this sub-env's share of the episodes, each from its own reset seed.
+    class EpisodeBatchEnv(gym.Env):  # type: ignore[misc,type-arg]
+        """A block of Fetch envs in one process, running this worker's queue of episodes.
 
-        ``reset(options={"schedule": rows})`` takes row ``index`` of ``rows`` (a list of reset
-        seeds) and starts its first episode; the vector env's autoreset (a plain ``reset()``)
-        starts the next one; with the row used up the sub-env idles (returns its last
-        observation, reward 0, never ends) without stepping the simulator. Success after
-        ``MIN_SUCCESS_STEPS`` steps terminates an episode, exactly as in data collection.
+        Observations are the flat states of the block, ``(n_envs, state_size)``; actions
+        ``(n_envs, action_size)``. ``reset(options={"episodes": [(index, reset_seed), ...]})``
+        takes this worker's share (every ``n_workers``-th pair from ``worker``) and starts one
+        episode per env. ``step`` steps every busy env; an env whose episode ends (success
+        after ``MIN_SUCCESS_STEPS`` steps, exactly as in data collection, or the step limit)
+        records it and resets for the next queued episode at once; with the queue empty the
+        env idles. The vector env never sees an episode end (``terminated``/``truncated`` stay
+        false, so no autoreset); ``info["idle"]`` turns true once every env is idle, and
+        :meth:`episode_results` returns ``{index: (return, length, success)}``.
         """
 
-        def __init__(self, env: Any, index: int) -> None:
-            super().__init__(env)
-            self._index = index
-            self._queue: list[int] = []
-            self._idle = True
-            self._t = 0
-            self._last_obs: Any = None
+        def __init__(self, task: str, n_envs: int, worker: int, n_workers: int) -> None:
+            spec = resolve_task(task)
+            self._envs = [make_env(spec) for _ in range(n_envs)]
+            self._worker, self._n_workers = worker, n_workers
+            size, act = spec.state_size, spec.action_size
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_envs, size), np.float32)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (n_envs, act), np.float32)
+            self._obs = np.zeros((n_envs, size), np.float32)
+            self._episode = np.full(n_envs, -1, np.int64)
+            self._t = np.zeros(n_envs, np.int64)
+            self._return = np.zeros(n_envs, np.float64)
+            self._queue: list[tuple[int, int]] = []
+            self._results: dict[int, tuple[float, int, bool]] = {}
+
+        def _start(self, i: int) -> None:
+            if not self._queue:
+                self._episode[i] = -1
+                return
+            index, seed = self._queue.pop()
+            obs, _ = self._envs[i].reset(seed=seed)
+            self._obs[i] = flatten_observation(obs)
+            self._episode[i], self._t[i], self._return[i] = index, 0, 0.0
 
         def reset(
             self, *, seed: int | None = None, options: dict[str, Any] | None = None
-        ) -> tuple[Any, dict[str, Any]]:
-            if options is not None and "schedule" in options:
-                self._queue = list(options["schedule"][self._index])
-            if not self._queue:
-                self._idle = True
-                if self._last_obs is None:
-                    self._last_obs, _ = self.env.reset(seed=0)
-                return self._last_obs, {}
-            self._idle = False
-            self._t = 0
-            obs, info = self.env.reset(seed=self._queue.pop(0))
-            self._last_obs = obs
-            return obs, info
+        ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+            episodes = (options or {}).get("episodes", [])
+            self._queue = [tuple(e) for e in episodes[self._worker :: self._n_workers]][::-1]  # type: ignore[misc]
+            self._results = {}
+            for i in range(len(self._envs)):
+                self._start(i)
+            return self._obs.copy(), {"idle": bool((self._episode < 0).all())}
 
-        def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-            if self._idle:
-                return self._last_obs, 0.0, False, False, {}
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            self._t += 1
-            if bool(info.get("is_success", 0.0)) and self._t >= MIN_SUCCESS_STEPS:
-                terminated, truncated = True, False
-            self._last_obs = obs
-            return obs, float(reward), bool(terminated), bool(truncated), {}
+        def step(
+            self, action: npt.NDArray[np.float32]
+        ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+            for i in np.flatnonzero(self._episode >= 0):
+                obs, reward, _terminated, truncated, info = self._envs[i].step(action[i])
+                self._t[i] += 1
+                self._return[i] += float(reward)
+                self._obs[i] = flatten_observation(obs)
+                success = bool(info.get("is_success", 0.0)) and self._t[i] >= MIN_SUCCESS_STEPS
+                if success or truncated:
+                    self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), success)
+                    self._start(int(i))
+            return self._obs.copy(), 0.0, False, False, {"idle": bool((self._episode < 0).all())}
 
-    return ScheduledEpisodes
+        def episode_results(self) -> dict[int, tuple[float, int, bool]]:
+            return dict(self._results)
+
+        def close(self) -> None:
+            for env in self._envs:
+                env.close()
+
+    return EpisodeBatchEnv
 
 
-class _EnvFactory:
-    """Picklable ``env_fn`` for sub-env ``index`` (AsyncVectorEnv may pickle it)."""
+class _BatchFactory:
+    """Picklable ``env_fn`` for worker ``worker`` (AsyncVectorEnv may pickle it)."""
 
-    def __init__(self, task: str, index: int) -> None:
-        self.task = task
-        self.index = index
+    def __init__(self, task: str, n_envs: int, worker: int, n_workers: int) -> None:
+        self.args = (task, n_envs, worker, n_workers)
 
     def __call__(self) -> Any:
-        wrapper = _scheduled_wrapper_class()
-        return wrapper(make_env(self.task), self.index)
+        return _episode_batch_env_class()(*self.args)
 
 
 class PolicyEvaluator:
     """Evaluates policies on one task with a vector env that lives across calls.
 
-    Creating worker processes costs about a second, so a training run builds one evaluator
-    and reuses it for every periodic evaluation. Use as a context manager or call
-    :meth:`close`.
+    Creating the envs costs ≈0.13 s each (spread over the workers), so a training run builds
+    one evaluator and reuses it for every periodic evaluation (and a study worker may reuse it
+    across trials). Use as a context manager or call :meth:`close`.
 
     Example:
         >>> import numpy as np
@@ -270,22 +302,33 @@ class PolicyEvaluator:
         task: str | FetchTask,
         config: EvaluationConfig | None = None,
         *,
-        context: str | None = "forkserver",
+        context: str | None = None,
     ) -> None:
         """Args:
         task: short name, Gymnasium id, or :class:`~autorl.data.FetchTask`.
         config: seeds, episodes and vectorisation (default: 10 × 10, auto).
-        context: multiprocessing start method of async workers (``forkserver`` keeps workers
-            free of the parent's threads, sockets and torch state).
+        context: multiprocessing start method of the async workers; default ``fork`` where
+            the platform has it. Workers only run the MuJoCo env loop (no torch, no database
+            handles), and ``fork`` starts one in ≈0.1 s of CPU, whereas ``forkserver`` and
+            ``spawn`` re-import the parent's ``__main__`` in every worker (measured ≈1.9 s of
+            CPU per worker when ``__main__`` imports torch and d3rlpy). Pass ``"forkserver"``
+            for a parent whose threads could hold locks a forked worker needs.
         """
         self.task = task if isinstance(task, FetchTask) else resolve_task(task)
         self.config = config or EvaluationConfig()
-        n = self.config.n_envs or default_n_envs(self.config.n_total)
-        self.n_envs = max(1, min(n, self.config.n_total))
+        total = self.config.n_total
         mode = self.config.vectorization
+        cores = usable_cores()
         if mode == "auto":
-            mode = "async" if self.n_envs > 1 and usable_cores() > 1 else "sync"
+            mode = "async" if cores > 1 and (self.config.n_workers or cores) > 1 and total > 1 else "sync"
         self.vectorization = mode
+        workers = 1 if mode == "sync" else min(self.config.n_workers or cores, total)
+        n = min(self.config.n_envs or default_n_envs(total, workers), total)
+        self.n_workers = max(1, min(workers, n))
+        self.envs_per_worker = -(-n // self.n_workers)
+        self.n_envs = self.envs_per_worker * self.n_workers
+        if context is None and "fork" in mp.get_all_start_methods():
+            context = "fork"
         self._context = context
         self._venv: Any = None
 
@@ -293,16 +336,14 @@ class PolicyEvaluator:
         if self._venv is None:
             import gymnasium as gym
 
-            fns = [_EnvFactory(self.task.name, k) for k in range(self.n_envs)]
+            fns = [
+                _BatchFactory(self.task.name, self.envs_per_worker, w, self.n_workers) for w in range(self.n_workers)
+            ]
             if self.vectorization == "async":
                 self._venv = gym.vector.AsyncVectorEnv(fns, shared_memory=True, copy=False, context=self._context)
             else:
                 self._venv = gym.vector.SyncVectorEnv(fns, copy=False)
         return self._venv
-
-    def schedule(self) -> list[list[int]]:
-        """Episode indices (``seed_index * n_episodes + j``) of each sub-env, in run order."""
-        return [list(range(k, self.config.n_total, self.n_envs)) for k in range(self.n_envs)]
 
     def evaluate(self, policy: ActFn) -> EvaluationResult:
         """Run every episode of the protocol with ``policy`` (one batched call per vector step).
@@ -313,52 +354,35 @@ class PolicyEvaluator:
         start = time.perf_counter()
         cfg = self.config
         venv = self._ensure_env()
-        rows = self.schedule()
-        seeds = cfg.seeds
-        reset_seeds = [
-            [episode_reset_seed(seeds[e // cfg.n_episodes], e % cfg.n_episodes) for e in row] for row in rows
+        episodes = [
+            (e, episode_reset_seed(cfg.seeds[e // cfg.n_episodes], e % cfg.n_episodes)) for e in range(cfg.n_total)
         ]
-        rewards = np.zeros(cfg.n_total, dtype=np.float64)
-        lengths = np.zeros(cfg.n_total, dtype=np.int64)
-        success = np.zeros(cfg.n_total, dtype=np.bool_)
-
-        n = self.n_envs
-        counts = np.array([len(r) for r in rows], dtype=np.int64)
-        pos = np.zeros(n, dtype=np.int64)
-        running = counts > 0
-        acc = np.zeros(n, dtype=np.float64)
-        steps = np.zeros(n, dtype=np.int64)
-        # a sub-env that just ended an episode spends the next vector step on its autoreset
-        pending = np.zeros(n, dtype=np.bool_)
-        obs, _ = venv.reset(options={"schedule": reset_seeds})
-        action_size = self.task.action_size
-        while running.any():
-            actions = np.asarray(policy(flatten_observation(obs)), dtype=np.float32)
-            if actions.shape != (n, action_size):
-                raise ValueError(f"policy returned actions of shape {actions.shape}, expected {(n, action_size)}")
-            obs, reward, terminated, truncated, _ = venv.step(np.clip(actions, -1.0, 1.0))
-            active = running & ~pending
-            acc[active] += reward[active]
-            steps[active] += 1
-            done = active & (np.asarray(terminated) | np.asarray(truncated))
-            for k in np.flatnonzero(done):
-                e = rows[k][pos[k]]
-                rewards[e], lengths[e], success[e] = acc[k], steps[k], bool(terminated[k])
-                pos[k] += 1
-                acc[k] = 0.0
-                steps[k] = 0
-                if pos[k] == counts[k]:
-                    running[k] = False
-            pending = done & running
+        obs, info = venv.reset(options={"episodes": episodes})
+        idle = np.asarray(info["idle"], dtype=np.bool_)
+        rows = (self.n_envs, self.task.action_size)
+        block = (self.n_workers, self.envs_per_worker, self.task.action_size)
+        while not idle.all():
+            actions = np.asarray(policy(obs.reshape(self.n_envs, -1)), dtype=np.float32)
+            if actions.shape != rows:
+                raise ValueError(f"policy returned actions of shape {actions.shape}, expected {rows}")
+            obs, _, _, _, info = venv.step(np.clip(actions, -1.0, 1.0).reshape(block))
+            idle = np.asarray(info["idle"], dtype=np.bool_)
+        results: dict[int, tuple[float, int, bool]] = {}
+        for part in venv.call("episode_results"):
+            results.update(part)
+        rewards = np.array([results[e][0] for e in range(cfg.n_total)], dtype=np.float64)
+        lengths = np.array([results[e][1] for e in range(cfg.n_total)], dtype=np.int64)
+        success = np.array([results[e][2] for e in range(cfg.n_total)], dtype=np.bool_)
         shape = (cfg.n_seeds, cfg.n_episodes)
         return EvaluationResult(
             task=self.task.name,
-            seeds=seeds,
+            seeds=cfg.seeds,
             episode_rewards=rewards.reshape(shape),
             episode_lengths=lengths.reshape(shape),
             episode_success=success.reshape(shape),
             seconds=time.perf_counter() - start,
-            n_envs=n,
+            n_envs=self.n_envs,
+            n_workers=self.n_workers,
             vectorization=self.vectorization,
         )
 

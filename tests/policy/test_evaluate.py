@@ -89,12 +89,14 @@ def test_deterministic_and_independent_of_the_vectorisation() -> None:
 
 def test_async_matches_sync() -> None:
     sync = evaluate_policy(expert_reach, task="FetchReachDense", config=_sync(n_seeds=2, n_episodes=2, n_envs=2))
-    cfg = EvaluationConfig(n_seeds=2, n_episodes=2, vectorization="async", n_envs=2)
+    cfg = EvaluationConfig(n_seeds=2, n_episodes=2, vectorization="async", n_envs=2, n_workers=2)
     with PolicyEvaluator("FetchReachDense", cfg) as ev:
         assert ev.vectorization == "async"
         asyn = ev.evaluate(expert_reach)
+        again = ev.evaluate(expert_reach)
     np.testing.assert_array_equal(sync.episode_rewards, asyn.episode_rewards)
-    assert asyn.vectorization == "async" and asyn.n_envs == 2
+    np.testing.assert_array_equal(asyn.episode_lengths, again.episode_lengths)
+    assert asyn.vectorization == "async" and asyn.n_envs == 2 and asyn.n_workers == 2
 
 
 def test_one_batched_policy_call_per_vector_step() -> None:
@@ -107,6 +109,11 @@ def test_one_batched_policy_call_per_vector_step() -> None:
     r = evaluate_policy(policy, task="FetchReachDense", config=_sync(n_seeds=2, n_episodes=2, n_envs=4))
     assert set(calls) == {4}
     assert len(calls) == r.episode_lengths.max()  # 4 envs, one episode each: steps = longest episode
+    calls.clear()
+    r = evaluate_policy(policy, task="FetchReachDense", config=_sync(n_seeds=3, n_episodes=2, n_envs=2))
+    assert set(calls) == {2}
+    # an env that ends an episode starts the next one within the same step: no step is wasted
+    assert r.episode_lengths.sum() / 2 <= len(calls) < r.episode_lengths.sum()
 
 
 def test_bad_action_shape_is_reported() -> None:
