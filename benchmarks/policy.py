@@ -81,7 +81,6 @@ def bench_updates(ds: OfflineDataset, artifact: Any, *, steps: int, rounds: int)
         config, CoupledCVAEConfig(warmup_steps=warm), observation_size=obs, action_size=act, total_steps=10**9
     )
     sampler = TransitionSampler(ds, batch_size=config.batch_size, rng=np.random.default_rng(0))
-    import d3rlpy
 
     buffer = ds.to_d3rlpy()  # an MDPDataset is a d3rlpy ReplayBuffer
     for _ in range(warm):  # finish the stock warm-ups, then compare policy steps only
