@@ -11,6 +11,7 @@ from autorl.cli import (
     _latent,  # noqa: F401  (registers commands)
     _policy,  # noqa: F401  (registers commands)
     _reproduce,  # noqa: F401  (registers commands)
+    _study,  # noqa: F401  (registers commands)
 )
 from autorl.cli._app import app
 
