@@ -1214,6 +1214,33 @@ def results_markdown(doc: Mapping[str, Any]) -> str:
         lines.append(f"Tests: {MANN_WHITNEY_SCOPE}.")
     else:
         lines.append(f"Tests: Welch's t, {WELCH_SCOPE}.")
+    art, res = doc.get("cvae_artifacts", {}), doc.get("resume", {})
+    lines.append(
+        f"CVAE artifacts: {art.get('trained', 0)} trained, {art.get('reused', 0)} reused from the registry; runs: "
+        f"{res.get('resumed_runs', 0)} resumed from their files, {res.get('new_runs', 0)} run now"
+        + (f", {len(res['failed'])} failed" if res.get("failed") else "")
+        + "."
+    )
+    seeds = max((len(c["per_train_seed"]) for c in doc["configurations"]), default=0)
+    if seeds:
+        head = " | ".join(f"seed {i}" for i in range(seeds))
+        lines += [
+            "",
+            "Per training seed (mean reward of each seed's policy; CVAE steps and stop reason):",
+            "",
+            f"| configuration | {head} | std over seeds | 95% t-interval over seeds | CVAE steps per seed |",
+            "|---|" + "---|" * seeds + "---|---|---|",
+        ]
+        for c in doc["configurations"]:
+            vals = [_f(v) for v in c["per_train_seed"]] + ["–"] * (seeds - len(c["per_train_seed"]))
+            ci_t = c.get("ci95_train")
+            steps = ", ".join(
+                f"{n} ({why})" for n, why in zip(c["cvae_steps_per_seed"], c["cvae_stop_reasons"], strict=False)
+            )
+            lines.append(
+                f"| {c['name']} | {' | '.join(vals)} | {_f(c.get('reward_std_train'))} "
+                f"| {'–' if not ci_t else f'[{_f(ci_t[0])}, {_f(ci_t[1])}]'} | {steps} |"
+            )
     if doc.get("command"):
         lines += ["", f"Command: `{doc['command']}`"]
     return "\n".join(lines) + "\n"
