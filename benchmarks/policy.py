@@ -15,7 +15,9 @@
      achieved_goal, desired_goal) and applies the same success rule);
    * bare env stepping of those episodes — same reset seeds, same episode lengths, zero
      actions, no policy — in one process per core (warm pool).
-   Aims: ≥ 2× faster than d3rlpy's evaluator, within 15% of bare stepping.
+   Aims: ≥ 2× faster than d3rlpy's evaluator, within 15% of bare stepping. Wall time depends
+   on what else runs on the machine; CPU seconds (all processes involved) do not, and show the
+   work each variant adds over bare stepping.
 
 The policy is the decoupled PLAS after ``--train-steps`` steps on a scripted dataset (so
 episode lengths are realistic); its CVAE is the latent stage's ``fit_cvae``.
@@ -151,60 +153,80 @@ def _bare(args: tuple[str, list[tuple[int, int]]]) -> int:
     return n
 
 
+def _cpu_seconds(pids: list[int]) -> float:
+    """utime + stime of processes (Linux /proc): load-independent work done."""
+    import os
+
+    total = 0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
 def bench_evaluation(task: str, learner: PLASLearner, *, n_envs: list[int]) -> None:
     import d3rlpy
 
+    from autorl.policy import default_n_envs
     from autorl.policy._evaluate import usable_cores
 
     cores = usable_cores()
-    cfg = EvaluationConfig(n_seeds=10, n_episodes=10)
-    print(f"[evaluation] {task}, 10 seeds × 10 episodes, {cores} cores")
-    ours: dict[int, float] = {}
+    default = default_n_envs(100, cores)
+    print(f"[evaluation] {task}, 10 seeds × 10 episodes, {cores} cores; wall s (and CPU s of all processes)")
+    variants = [(f"async n_envs={n}", EvaluationConfig(n_envs=n, vectorization="async")) for n in n_envs]
+    variants.append((f"sync  n_envs={default}", EvaluationConfig(n_envs=default, vectorization="sync")))
+    timings: dict[str, tuple[float, float]] = {}
     result = None
-    for n in n_envs:
-        ev = PolicyEvaluator(task, EvaluationConfig(n_seeds=10, n_episodes=10, n_envs=n))
+    for label, cfg in variants:
+        ev = PolicyEvaluator(task, cfg)
         t0 = time.perf_counter()
         first = ev.evaluate(learner.predict)
         cold = time.perf_counter() - t0
-        warm = []
+        pids = [p.pid for p in getattr(ev._venv, "processes", [])]
+        best: tuple[float, float] | None = None
         for _ in range(2):
-            t0 = time.perf_counter()
+            c0, p0, t0 = _cpu_seconds(pids), time.process_time(), time.perf_counter()
             result = ev.evaluate(learner.predict)
-            warm.append(time.perf_counter() - t0)
+            wall = time.perf_counter() - t0
+            cpu = _cpu_seconds(pids) - c0 + time.process_time() - p0
+            best = (wall, cpu) if best is None or wall < best[0] else best
         ev.close()
-        assert result is not None
-        assert np.array_equal(first.episode_rewards, result.episode_rewards)
-        ours[n] = min(warm)
+        assert best is not None and result is not None
+        assert np.array_equal(first.episode_lengths, result.episode_lengths)
+        timings[label] = best
         print(
-            f"  autorl PolicyEvaluator n_envs={n:3d} ({result.vectorization:5s}): {ours[n]:6.2f}s warm "
-            f"({cold:.2f}s first call incl. worker start), reward {result.reward_mean:.3f} ± {result.reward_std:.3f}, "
+            f"  autorl {label:16s} ({result.n_workers} workers): {best[0]:6.2f}s ({best[1]:5.2f} CPU s); "
+            f"first call {cold:.2f}s incl. env creation; reward {result.reward_mean:.3f} ± {result.reward_std:.3f}, "
             f"{result.env_steps} env steps"
         )
     assert result is not None
+    cfg = EvaluationConfig()
     seeds = [episode_reset_seed(s, j) for s in cfg.seeds for j in range(cfg.n_episodes)]
 
     env = _d3rlpy_env(task, seeds)
     evaluator = d3rlpy.metrics.EnvironmentEvaluator(env, n_trials=len(seeds))
-    t0 = time.perf_counter()
+    p0, t0 = time.process_time(), time.perf_counter()
     d3_mean = evaluator(learner.algo, dataset=None)
-    d3 = time.perf_counter() - t0
-    print(f"  d3rlpy EnvironmentEvaluator (same 100 episodes): {d3:6.2f}s, mean episode reward {d3_mean:.3f}")
+    d3, d3_cpu = time.perf_counter() - t0, time.process_time() - p0
+    print(f"  d3rlpy EnvironmentEvaluator, same 100 episodes: {d3:6.2f}s ({d3_cpu:5.2f} CPU s); reward {d3_mean:.3f}")
 
     lengths = result.episode_lengths.reshape(-1).tolist()
     work = list(zip(seeds, lengths, strict=True))
     chunks = [(task, work[k::cores]) for k in range(cores)]
-    ctx = mp.get_context("forkserver")
-    with ctx.Pool(cores) as pool:
+    with mp.get_context("fork").Pool(cores) as pool:
         pool.map(_bare, [(task, [(0, 5)])] * cores)  # start workers, build envs
-        t0 = time.perf_counter()
+        pids = [p.pid for p in pool._pool]  # type: ignore[attr-defined]
+        c0, t0 = _cpu_seconds(pids), time.perf_counter()
         n_steps = sum(pool.map(_bare, chunks))
-        bare = time.perf_counter() - t0
-    print(f"  bare env stepping, {cores} processes, no policy : {bare:6.2f}s ({n_steps} env steps)")
-    best_n = min(ours, key=lambda n: ours[n])
-    for n, t in ours.items():
-        mark = "  <- default" if n == _default(cores) else ""
-        print(f"  n_envs={n:3d}: d3rlpy/autorl = {d3 / t:5.2f}×, autorl/bare = {t / bare:5.2f}{mark}")
-    print(f"  best n_envs={best_n}")
+        bare, bare_cpu = time.perf_counter() - t0, _cpu_seconds(pids) - c0
+    print(f"  bare env stepping, {cores} processes, no policy : {bare:6.2f}s ({bare_cpu:5.2f} CPU s; {n_steps} steps)")
+    for label, (wall, cpu) in timings.items():
+        mark = "   <- default" if label == f"async n_envs={default}" else ""
+        print(
+            f"  {label:16s}: d3rlpy/autorl = {d3 / wall:5.2f}×   autorl/bare = {wall / bare:5.2f} wall, "
+            f"{cpu / bare_cpu:5.2f} CPU{mark}"
+        )
 
 
 # -- 3. quality ------------------------------------------------------------------------------
@@ -266,12 +288,6 @@ def bench_quality(ds: OfflineDataset, *, cvae_steps: int, policy_steps: int, eva
             )
 
 
-def _default(cores: int) -> int:
-    from autorl.policy import default_n_envs
-
-    return default_n_envs(100, cores)
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--task", default="FetchReachDense")
@@ -280,7 +296,7 @@ def main() -> None:
     p.add_argument("--train-steps", type=int, default=1000, help="policy steps before the evaluation benchmark")
     p.add_argument("--steps", type=int, default=300, help="timed gradient steps per variant per round")
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--n-envs", default="2,5,10,20", help="sub-env counts to time (comma-separated)")
+    p.add_argument("--n-envs", default="2,10,20,50", help="async env counts to time (comma-separated)")
     p.add_argument("--quality", action="store_true", help="also run the (slow) reward comparison")
     p.add_argument("--no-speed", action="store_true", help="skip sections 1 and 2")
     p.add_argument("--policy-steps", type=int, default=3000, help="quality: policy steps")

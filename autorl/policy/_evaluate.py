@@ -25,10 +25,10 @@ idles without simulating. Episodes are dealt to workers round-robin (episode ``e
 
 **Determinism.** Episode ``j`` of env seed ``s`` resets with :func:`episode_reset_seed`
 ``(s, j)``, so an episode depends only on ``(s, j)`` and the actions the policy returns for it.
-For a fixed ``(n_envs, n_workers)`` every policy call sees the same rows in the same places from
-run to run, so results are bit-for-bit repeatable (``sync`` with one block equals ``async``
-whenever the policy treats rows independently, as any deterministic MLP does up to
-floating-point summation order across batch shapes).
+For a fixed ``(n_envs, n_workers)`` every policy call sees the same rows in the same places, so
+results are bit-for-bit repeatable. Across vectorisations (sync/async, other ``n_envs``) the
+episodes are identical for a policy that computes each row on its own (tested); a torch MLP may
+differ in the last bits across batch shapes, and so may its episodes.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -340,7 +341,11 @@ class PolicyEvaluator:
                 _BatchFactory(self.task.name, self.envs_per_worker, w, self.n_workers) for w in range(self.n_workers)
             ]
             if self.vectorization == "async":
-                self._venv = gym.vector.AsyncVectorEnv(fns, shared_memory=True, copy=False, context=self._context)
+                with warnings.catch_warnings():
+                    # Python ≥ 3.12 warns on fork() in a multi-threaded process (torch's pool);
+                    # the workers never touch torch (see ``context`` in __init__)
+                    warnings.filterwarnings("ignore", message=r".*fork\(\).*", category=DeprecationWarning)
+                    self._venv = gym.vector.AsyncVectorEnv(fns, shared_memory=True, copy=False, context=self._context)
             else:
                 self._venv = gym.vector.SyncVectorEnv(fns, copy=False)
         return self._venv

@@ -196,8 +196,9 @@ def train_policy(
         expected_architecture: decoupled only: the CVAE architecture the caller expects; by
             default the one PLAS builds for the dataset's sizes with the artifact's layers.
         final_eval: evaluate after the last step (if that step was not just evaluated).
-        evaluator: reuse an open evaluator (its task must be the dataset's); else one is
-            created and closed here.
+        evaluator: reuse an open :class:`PolicyEvaluator` (its task must be the dataset's; its
+            config replaces ``evaluation``), e.g. one per study worker across trials, which
+            saves creating the envs each time; else one is created and closed here.
         num_threads: ``torch.set_num_threads`` for this process (``None``: leave as is).
         device: torch device.
 
