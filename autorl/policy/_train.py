@@ -312,7 +312,7 @@ def train_policy(
             done_policy += 1
             if eval_every and done_policy % eval_every == 0:
                 policy_seconds += time.perf_counter() - t
-                if evaluate_now():
+                if evaluate_now() and done_policy < policy_total:
                     stop_reason = "callback"
                     break
                 t = time.perf_counter()
