@@ -25,7 +25,7 @@ from autorl.data import OfflineDataset, load_dataset
 from autorl.distill import DistillConfig, DistillResult, distill_dataset
 from autorl.errors import NonFiniteLossError, SpecError
 from autorl.latent import CVAEConfig, CVAERegistry
-from autorl.policy import EvaluationConfig, EvaluationResult, PolicyConfig, train_policy
+from autorl.policy import EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator, train_policy
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
@@ -82,6 +82,7 @@ class Objective:
         self._dataset: OfflineDataset | None = None
         self._registry: CVAERegistry | None = None
         self._ledger: Ledger | None = None
+        self._evaluator: PolicyEvaluator | None = None
 
     # -- lazily opened resources (one per worker process) ---------------------------------
     @property
@@ -104,6 +105,29 @@ class Objective:
         if self._ledger is None:
             self._ledger = Ledger(self.storage_url)
         return self._ledger
+
+    @property
+    def evaluation(self) -> EvaluationConfig:
+        b = self.spec.budget
+        return EvaluationConfig(
+            n_seeds=int(b.resolved("eval_seeds")), n_episodes=int(b.resolved("eval_episodes")), seed=self.spec.seed
+        )
+
+    @property
+    def evaluator(self) -> PolicyEvaluator:
+        """One vector env per worker, reused by every trial (building it costs seconds)."""
+        if self._evaluator is None:
+            self._evaluator = PolicyEvaluator(self.spec.task, self.evaluation)
+        return self._evaluator
+
+    def close(self) -> None:
+        """Release the evaluator's env workers and the database engines."""
+        if self._evaluator is not None:
+            self._evaluator.close()
+            self._evaluator = None
+        if self._ledger is not None:
+            self._ledger.dispose()
+            self._ledger = None
 
     # -- the trial -------------------------------------------------------------------------
     def suggest(self, trial: optuna.Trial) -> tuple[dict[str, Any], PolicyConfig]:
@@ -176,9 +200,6 @@ class Objective:
                 return True
             return False
 
-        evaluation = EvaluationConfig(
-            n_seeds=int(budget.resolved("eval_seeds")), n_episodes=int(budget.resolved("eval_episodes")), seed=spec.seed
-        )
         state = "complete"
         try:
             result = train_policy(
@@ -187,7 +208,8 @@ class Objective:
                 steps=policy_steps,
                 config=config,
                 eval_every=int(budget.resolved("eval_every")),
-                evaluation=evaluation,
+                evaluation=self.evaluation,
+                evaluator=self.evaluator,
                 callback=on_eval,
                 seed=spec.seed,
             )

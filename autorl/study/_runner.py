@@ -149,7 +149,10 @@ def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: in
     spec = StudySpec.model_validate_json(spec_json)
     study = _make_study(spec, study_name, storage_url, worker=worker, create=False)
     objective = Objective(spec, storage_url=storage_url, log=lambda m: print(f"[w{worker}] {m}", flush=True))
-    _optimize(study, objective, n_trials=n_trials, timeout=spec.budget.timeout)
+    try:
+        _optimize(study, objective, n_trials=n_trials, timeout=spec.budget.timeout)
+    finally:
+        objective.close()
 
 
 def run_study(
@@ -193,7 +196,10 @@ def run_study(
     reap_orphans(study, study._storage, spec.storage.grace_period)  # type: ignore[arg-type]
     if workers == 1:
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
-        _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)
+        try:
+            _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)
+        finally:
+            objective.close()
     else:
         ctx: Any = mp.get_context("spawn" if os.name == "nt" else "forkserver")
         procs = [
