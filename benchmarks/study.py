@@ -20,7 +20,7 @@ from pathlib import Path
 import optuna
 
 from autorl.data import load_dataset
-from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig, train_policy
+from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig, PolicyEvaluator, train_policy
 from autorl.study import compute_report, parse_spec, prepare_dataset, run_study
 
 
@@ -69,6 +69,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     warmup_seconds = 0.0
+    evaluation = EvaluationConfig(n_seeds=2, n_episodes=5, seed=spec.seed)
+    evaluator = PolicyEvaluator(spec.task, evaluation)  # reused across trials, as the study's workers do
     for trial in study.trials:
         params = {k: v for k, v in trial.params.items() if k not in ("delta", "window", "patience", "alpha")}
         r = train_policy(
@@ -77,10 +79,12 @@ def main() -> None:
             steps=2 * a.policy_steps,
             config=PolicyConfig(**params),
             eval_every=a.policy_steps,
-            evaluation=EvaluationConfig(n_seeds=2, n_episodes=5, seed=spec.seed),
+            evaluation=evaluation,
+            evaluator=evaluator,
             seed=spec.seed,
         )
         warmup_seconds += r.warmup_seconds
+    evaluator.close()
     wall_b = time.perf_counter() - t0
 
     print(
