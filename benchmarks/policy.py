@@ -13,8 +13,8 @@
    * d3rlpy's ``EnvironmentEvaluator`` over the *same* 100 episodes (an env wrapper replays
      the same reset seeds, flattens the dict observation as concat(observation,
      achieved_goal, desired_goal) and applies the same success rule);
-   * bare env stepping of those episodes — same reset seeds, same episode lengths, zero
-     actions, no policy — in one process per core (warm pool).
+   * bare env stepping of those episodes — same reset seeds, replaying the very actions the
+     policy took (recorded in the d3rlpy run), no policy — in one process per core (warm pool).
    Aims: ≥ 2× faster than d3rlpy's evaluator, within 15% of bare stepping. Wall time depends
    on what else runs on the machine; CPU seconds (all processes involved) do not, and show the
    work each variant adds over bare stepping.
@@ -116,17 +116,22 @@ def _d3rlpy_env(task: str, seeds: list[int]) -> Any:
             super().__init__(env)
             self._seeds = list(seeds)
             self._t = 0
+            self.episodes: list[tuple[int, list[np.ndarray]]] = []
             inner = env.observation_space
             size = sum(inner[k].shape[0] for k in ("observation", "achieved_goal", "desired_goal"))
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
         def reset(self, *, seed: int | None = None, options: Any = None) -> Any:
             self._t = 0
-            obs, info = self.env.reset(seed=self._seeds.pop(0))
+            seed = self._seeds.pop(0)
+            self.episodes.append((seed, []))
+            obs, info = self.env.reset(seed=seed)
             return flatten_observation(obs), info
 
         def step(self, action: Any) -> Any:
-            obs, r, term, trunc, info = self.env.step(np.clip(action, -1.0, 1.0))
+            action = np.clip(action, -1.0, 1.0).astype(np.float32)
+            self.episodes[-1][1].append(action)  # replayed by the bare-stepping baseline
+            obs, r, term, trunc, info = self.env.step(action)
             self._t += 1
             if bool(info.get("is_success", 0.0)) and self._t >= MIN_SUCCESS_STEPS:
                 term, trunc = True, False
@@ -138,17 +143,17 @@ def _d3rlpy_env(task: str, seeds: list[int]) -> Any:
 _POOL_ENV: dict[str, Any] = {}
 
 
-def _bare(args: tuple[str, list[tuple[int, int]]]) -> int:
+def _bare(args: tuple[str, list[tuple[int, list[np.ndarray]]]]) -> int:
+    """Replay recorded actions: the episodes' exact physics, no policy, no bookkeeping."""
     task, episodes = args
     env = _POOL_ENV.get(task)
     if env is None:
         env = _POOL_ENV[task] = make_env(task)
-    zero = np.zeros(4, np.float32)
     n = 0
-    for seed, length in episodes:
+    for seed, actions in episodes:
         env.reset(seed=seed)
-        for _ in range(length):
-            env.step(zero)
+        for action in actions:
+            env.step(action)
             n += 1
     return n
 
@@ -211,11 +216,12 @@ def bench_evaluation(task: str, learner: PLASLearner, *, n_envs: list[int]) -> N
     d3, d3_cpu = time.perf_counter() - t0, time.process_time() - p0
     print(f"  d3rlpy EnvironmentEvaluator, same 100 episodes: {d3:6.2f}s ({d3_cpu:5.2f} CPU s); reward {d3_mean:.3f}")
 
-    lengths = result.episode_lengths.reshape(-1).tolist()
-    work = list(zip(seeds, lengths, strict=True))
-    chunks = [(task, work[k::cores]) for k in range(cores)]
+    replay = env.episodes
+    d3_steps = sum(len(a) for _, a in replay)
+    print(f"    (d3rlpy ran {d3_steps} env steps; autorl {result.env_steps})")
+    chunks = [(task, replay[k::cores]) for k in range(cores)]
     with mp.get_context("fork").Pool(cores) as pool:
-        pool.map(_bare, [(task, [(0, 5)])] * cores)  # start workers, build envs
+        pool.map(_bare, [(task, [(0, [np.zeros(4, np.float32)] * 5)])] * cores)  # start workers, build envs
         pids = [p.pid for p in pool._pool]  # type: ignore[attr-defined]
         c0, t0 = _cpu_seconds(pids), time.perf_counter()
         n_steps = sum(pool.map(_bare, chunks))
@@ -299,6 +305,7 @@ def main() -> None:
     p.add_argument("--n-envs", default="2,10,20,50", help="async env counts to time (comma-separated)")
     p.add_argument("--quality", action="store_true", help="also run the (slow) reward comparison")
     p.add_argument("--no-speed", action="store_true", help="skip sections 1 and 2")
+    p.add_argument("--no-updates", action="store_true", help="skip section 1")
     p.add_argument("--policy-steps", type=int, default=3000, help="quality: policy steps")
     p.add_argument("--eval-every", type=int, default=1000, help="quality: evaluation interval")
     a = p.parse_args()
@@ -321,7 +328,8 @@ def main() -> None:
     if not a.no_speed:
         artifact = fit_cvae(ds, CVAEConfig(fixed_steps=a.cvae_steps), progress=False)
         print(f"setup: CVAE {a.cvae_steps} steps; {time.perf_counter() - t0:.1f}s")
-        bench_updates(ds, artifact, steps=a.steps, rounds=a.rounds)
+        if not a.no_updates:
+            bench_updates(ds, artifact, steps=a.steps, rounds=a.rounds)
         obs, act = ds.observations.shape[1], ds.actions.shape[1]
         learner = build_decoupled(PolicyConfig(), artifact, observation_size=obs, action_size=act)
         sampler = TransitionSampler(ds, batch_size=100, rng=np.random.default_rng(1))
