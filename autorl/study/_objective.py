@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import optuna
 
@@ -60,6 +60,10 @@ def cvae_config_for(spec: StudySpec, latent: dict[str, Any]) -> CVAEConfig:
 class Objective:
     """Callable objective for ``study.optimize`` (maximises the final mean evaluation reward).
 
+    ``vectorization`` is the evaluation's: ``auto`` spreads episodes over every core, which is
+    right for one worker; the runner passes ``sync`` to each of several local workers so that
+    they do not oversubscribe the cores.
+
     Example:
         >>> import optuna, autorl
         >>> spec = autorl.load_spec("studies/quickstart.yaml")  # doctest: +SKIP
@@ -74,8 +78,10 @@ class Objective:
         search_space: SearchSpace | None = None,
         storage_url: str | None = None,
         log: Callable[[str], None] | None = None,
+        vectorization: Literal["auto", "sync", "async"] = "auto",
     ) -> None:
         self.spec = spec
+        self.vectorization = vectorization
         self.search_space = search_space
         self.storage_url = storage_url or spec.storage_url
         self._log = log or (lambda _msg: None)
@@ -110,7 +116,10 @@ class Objective:
     def evaluation(self) -> EvaluationConfig:
         b = self.spec.budget
         return EvaluationConfig(
-            n_seeds=int(b.resolved("eval_seeds")), n_episodes=int(b.resolved("eval_episodes")), seed=self.spec.seed
+            n_seeds=int(b.resolved("eval_seeds")),
+            n_episodes=int(b.resolved("eval_episodes")),
+            seed=self.spec.seed,
+            vectorization=self.vectorization,
         )
 
     @property

@@ -141,14 +141,21 @@ def _optimize(
             time.sleep(1.0)
 
 
-def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: int, worker: int) -> None:
+def _worker_main(
+    spec_json: str, study_name: str, storage_url: str, n_trials: int, worker: int, vectorization: str = "sync"
+) -> None:
     import torch
 
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = StudySpec.model_validate_json(spec_json)
     study = _make_study(spec, study_name, storage_url, worker=worker, create=False)
-    objective = Objective(spec, storage_url=storage_url, log=lambda m: print(f"[w{worker}] {m}", flush=True))
+    objective = Objective(
+        spec,
+        storage_url=storage_url,
+        log=lambda m: print(f"[w{worker}] {m}", flush=True),
+        vectorization="sync" if vectorization == "sync" else "auto",
+    )
     try:
         _optimize(study, objective, n_trials=n_trials, timeout=spec.budget.timeout)
     finally:
@@ -233,7 +240,7 @@ def join_study(spec: StudySpec, *, storage: str, study_name: str | None = None, 
     except KeyError:
         raise AutorlError(f"no study {name!r} in {storage}; start it with `autorl optimize` first") from None
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))
-    _worker_main(spec.model_dump_json(), name, storage, total, worker=os.getpid() % 1000)
+    _worker_main(spec.model_dump_json(), name, storage, total, worker=os.getpid() % 1000, vectorization="auto")
 
 
 @dataclass(frozen=True, kw_only=True)
