@@ -121,3 +121,23 @@ def test_cli_compute_unknown_study(tiny_spec: StudySpec) -> None:
     res = CliRunner().invoke(app, ["compute", "nope", "--storage", tiny_spec.storage_url])
     assert res.exit_code == 2
     assert "no ledger rows" in res.stderr
+
+
+def test_reap_orphans_fails_and_requeues_a_trial_without_heartbeat(tiny_spec: StudySpec) -> None:
+    import time
+
+    from autorl.study import create_storage, reap_orphans
+
+    storage = create_storage(tiny_spec.storage_url, tiny_spec.storage)
+    study = optuna.create_study(study_name="orphan", storage=storage, direction="maximize")
+    # a worker that died between creating its trial and its first heartbeat leaves this behind
+    trial_id = storage.create_new_trial(study._study_id)
+    storage.set_trial_param(trial_id, "x", 0.5, optuna.distributions.FloatDistribution(0.0, 1.0))
+    assert reap_orphans(study, storage, grace_period=60.0) == []  # too young to call dead
+    time.sleep(1.2)
+    assert reap_orphans(study, storage, grace_period=1.0) == [0]
+    trials = study.get_trials()
+    assert trials[0].state == TrialState.FAIL
+    assert trials[1].state == TrialState.WAITING
+    assert trials[1].system_attrs["fixed_params"] == {"x": 0.5}  # the retry re-uses its parameters
+    assert trials[1].user_attrs["retried_from"] == 0
