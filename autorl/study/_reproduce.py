@@ -88,6 +88,7 @@ __all__ = [
     "read_run",
     "reproduce",
     "results_markdown",
+    "run_correlations",
     "run_path",
     "scaled_window",
     "summarize_runs",
@@ -1005,6 +1006,31 @@ def summarize_runs(
     return tuple(rows)
 
 
+def run_correlations(runs: Sequence[RunResult]) -> dict[str, Any]:
+    """Spearman correlations over the decoupled runs (one point per configuration × training seed).
+
+    ``recon_vs_reward`` tests Section 5.2's claim that a lower reconstruction loss does not mean
+    a better policy (a negative ρ means lower loss went with higher reward);
+    ``cvae_steps_vs_reward`` relates the reward to how long the CVAE trained.
+    """
+    from scipy import stats
+
+    dec = [r for r in runs if r.final_recon_loss is not None and math.isfinite(r.final_recon_loss)]
+    out: dict[str, Any] = {"n_runs": len(dec)}
+    pairs = {
+        "recon_vs_reward": [float(r.final_recon_loss or 0.0) for r in dec],
+        "cvae_steps_vs_reward": [float(r.cvae_steps) for r in dec],
+    }
+    rewards = [r.reward_mean for r in dec]
+    for name, xs in pairs.items():
+        if len(dec) < 3 or len(set(xs)) < 2 or len(set(rewards)) < 2:
+            out[name] = None
+            continue
+        res = stats.spearmanr(xs, rewards)
+        out[name] = {"rho": float(res.statistic), "p_value": float(res.pvalue)}
+    return out
+
+
 # ==========================================================================================
 # The result and its table files
 # ==========================================================================================
@@ -1113,6 +1139,14 @@ class ReproduceResult:
                 "counted over runs executed, including earlier sessions' runs",
             },
             "resume": {"resumed_runs": self.resumed_runs, "new_runs": self.new_runs, "failed": list(self.failed_runs)},
+            "compute": {
+                "runs_wall_seconds": sum(r.wall_seconds for r in self.runs),
+                "cvae_seconds": sum(r.cvae_seconds for r in self.runs),
+                "policy_seconds": sum(r.policy_seconds for r in self.runs),
+                "eval_seconds": sum(r.eval_seconds for r in self.runs),
+                "note": "summed over the runs in the table, whichever call ran them (seconds: this call only)",
+            },
+            "correlations": run_correlations(self.runs),
             "k_sweep": None if self.k_sweep is None else self.k_sweep.to_dict(),
             "k_sweep_error": self.k_sweep_error,
             "seconds": self.seconds,
@@ -1221,6 +1255,15 @@ def results_markdown(doc: Mapping[str, Any]) -> str:
         + (f", {len(res['failed'])} failed" if res.get("failed") else "")
         + "."
     )
+    cor = doc.get("correlations") or {}
+    if cor.get("recon_vs_reward"):
+        rv, sv = cor["recon_vs_reward"], cor.get("cvae_steps_vs_reward") or {}
+        lines.append(
+            f"Spearman over the {cor['n_runs']} decoupled runs: final recon loss vs reward ρ = {rv['rho']:+.2f} "
+            f"(p = {rv['p_value']:.3g}; negative: lower loss, higher reward)"
+            + (f"; CVAE steps vs reward ρ = {sv['rho']:+.2f} (p = {sv['p_value']:.3g})" if sv else "")
+            + "."
+        )
     seeds = max((len(c["per_train_seed"]) for c in doc["configurations"]), default=0)
     if seeds:
         head = " | ".join(f"seed {i}" for i in range(seeds))

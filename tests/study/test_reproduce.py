@@ -257,6 +257,15 @@ def test_multi_seed_table_uses_welch_on_training_seed_means() -> None:
     assert list(rows) == list(CONFIGURATION_NAMES)
 
 
+def test_correlations_need_varied_decoupled_runs() -> None:
+    runs = [_run("fixed", s, (-1.0 - s, -1.0 - s), steps=100 * (s + 1), recon=0.1 + 0.01 * s) for s in range(4)]
+    cor = rp.run_correlations([*runs, _run("baseline", 0, (-1.0, -1.0), recon=None)])
+    assert cor["n_runs"] == 4
+    assert cor["recon_vs_reward"]["rho"] == pytest.approx(-1.0)  # lower loss, higher reward
+    assert cor["cvae_steps_vs_reward"]["rho"] == pytest.approx(-1.0)
+    assert rp.run_correlations(runs[:2]) == {"n_runs": 2, "recon_vs_reward": None, "cvae_steps_vs_reward": None}
+
+
 def test_table_without_baseline_has_no_changes() -> None:
     rows = summarize_runs([_run("fixed", 0, (-1.0, -2.0))], rng=np.random.default_rng(0))
     assert rows[0].change_vs_baseline_pct is None and rows[0].test is None
@@ -292,6 +301,12 @@ def test_results_files(tmp_path: Path) -> None:
     assert adaptive["window"] == 40 and adaptive["window_paper"] == 10_000
     assert doc["configurations"][0]["final_recon_loss"] is None  # NaN never reaches JSON
     assert doc["cvae_artifacts"] == {"trained": 8, "reused": 0, "note": doc["cvae_artifacts"]["note"]}
+    cor = doc["correlations"]
+    assert cor["n_runs"] == 8 and cor["recon_vs_reward"] is None  # every fake run has the same loss
+    assert cor["cvae_steps_vs_reward"]["rho"] == pytest.approx(
+        rp.run_correlations(result.runs)["cvae_steps_vs_reward"]["rho"]
+    )
+    assert doc["compute"]["cvae_seconds"] == pytest.approx(sum(r.cvae_seconds for r in result.runs))
     csv_lines = paths["csv"].read_text().splitlines()
     assert csv_lines[0].startswith("name,label,reward_mean") and len(csv_lines) == 6
     md = paths["markdown"].read_text()
