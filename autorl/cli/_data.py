@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
 from autorl.cli._app import app, cli_errors, print_json
-
-if TYPE_CHECKING:
-    from autorl.data import BehaviourPolicy
 
 dataset_app = typer.Typer(help="Inspect offline datasets.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -46,35 +42,19 @@ def collect(
 
     Example: autorl collect --task FetchReachDense --behaviour scripted --episodes 200 --out reach.h5
     """
-    from autorl.data import collect_dataset, resolve_task, save_dataset, scripted_behaviours, summarize_dataset
-    from autorl.errors import DatasetError
+    from autorl.data import collect_to_file, summarize_dataset
 
-    spec = resolve_task(task)
-    extra: dict[str, object] = {}
-    behaviours: Sequence[BehaviourPolicy]
-    if behaviour == "scripted":
-        behaviours = scripted_behaviours(spec.name)
-        extra["note"] = "scripted controllers: not the paper's DDPG+HER protocol"
-    elif behaviour == "ddpg-her":
-        from autorl.data._ddpg_her import DDPGHERConfig, ddpg_her_behaviours
-
-        config = DDPGHERConfig() if timesteps is None else DDPGHERConfig(total_timesteps=timesteps)
-        root = models_dir or out.with_suffix("").with_name(out.stem + "-agents")
-        behaviours = ddpg_her_behaviours(spec.name, config, out_dir=root)
-        extra["agents_dir"] = str(root)
-    else:
-        raise DatasetError(f"--behaviour must be 'scripted' or 'ddpg-her', got {behaviour!r}")
-    ds = collect_dataset(
-        task=spec.name,
-        behaviours=behaviours,
+    ds = collect_to_file(
+        out,
+        task=task,
+        behaviour=behaviour,
         n_episodes=episodes,
         seed=seed,
-        behaviour_policy=behaviour,
         workers=workers,
+        timesteps=timesteps,
+        agents_dir=models_dir,
         progress=not json_out,
-        extra=extra,
     )
-    save_dataset(ds, out)
     summary = summarize_dataset(ds, path=str(out)).to_dict()
     if json_out:
         print_json(summary)

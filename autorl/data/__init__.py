@@ -7,6 +7,7 @@ by its :meth:`~OfflineDataset.fingerprint`.
 from __future__ import annotations
 
 from autorl.data._behaviour import BehaviourPolicy, ObsDict
+from autorl.data._collect import BEHAVIOUR_FAMILIES, behaviours_for, collect_to_file
 from autorl.data._dataset import (
     FORMAT_VERSION,
     DatasetMetadata,
@@ -24,6 +25,7 @@ from autorl.data._synthetic import make_synthetic_dataset
 from autorl.data._tasks import TASKS, FetchTask, ObservationLayout, resolve_task, task_names
 
 __all__ = [
+    "BEHAVIOUR_FAMILIES",
     "FORMAT_VERSION",
     "MIN_SUCCESS_STEPS",
     "SCRIPTED_NOISE",
@@ -40,7 +42,9 @@ __all__ = [
     "SB3Behaviour",
     "ScriptedBehaviour",
     "ScriptedNoise",
+    "behaviours_for",
     "collect_dataset",
+    "collect_to_file",
     "ddpg_her_behaviours",
     "flatten_observation",
     "load_dataset",

@@ -90,9 +90,7 @@ _WORKER_ENVS: dict[str, Any] = {}
 
 def _collect_chunk(args: tuple[str, Sequence[BehaviourPolicy], int, int, int]) -> list[EpisodeRecord]:
     task_name, behaviours, seed, start, stop = args
-    import torch
-
-    torch.set_num_threads(1)
+    # no torch here: scripted controllers are numpy; SB3 behaviours set their own thread count
     task = resolve_task(task_name)
     env = _WORKER_ENVS.get(task_name)
     if env is None:

@@ -23,7 +23,7 @@ import optuna
 import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl.data import OfflineDataset, collect_dataset, load_dataset, save_dataset, scripted_behaviours
+from autorl.data import OfflineDataset, collect_to_file, load_dataset
 from autorl.errors import AutorlError, SpecError
 from autorl.study._ledger import Ledger, compute_report
 from autorl.study._objective import Objective, SearchSpace
@@ -47,27 +47,17 @@ def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset
     c = spec.dataset.collect
     if c is None:
         raise SpecError(f"dataset.path: {path} does not exist and the spec has no dataset.collect section")
-    extra: dict[str, Any] = {"study": spec.name}
-    if c.behaviour == "scripted":
-        behaviours: Any = scripted_behaviours(spec.task)
-        extra["note"] = "scripted controllers: not the paper's DDPG+HER protocol"
-    else:
-        from autorl.data._ddpg_her import DDPGHERConfig, ddpg_her_behaviours
-
-        cfg = DDPGHERConfig() if c.timesteps is None else DDPGHERConfig(total_timesteps=c.timesteps)
-        behaviours = ddpg_her_behaviours(spec.task, cfg, out_dir=path.with_name(path.stem + "-agents"))
-    ds = collect_dataset(
+    return collect_to_file(
+        path,
         task=spec.task,
-        behaviours=behaviours,
+        behaviour=c.behaviour,
         n_episodes=c.episodes,
         seed=c.seed,
-        behaviour_policy=c.behaviour,
         workers=c.workers,
+        timesteps=c.timesteps,
         progress=progress,
-        extra=extra,
+        extra={"study": spec.name},
     )
-    save_dataset(ds, path)
-    return ds
 
 
 def _counted(study: optuna.Study) -> int:
