@@ -16,18 +16,13 @@ import optuna
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
 from autorl.study._objective import LATENT_PARAMS, Objective, SearchSpace, cvae_config_for
 from autorl.study._optuna import build_pruner, build_sampler, create_storage
-from autorl.study._reproduce import (
-    CONFIGURATION_NAMES,
-    ConfigurationPlan,
+from autorl.study._reproduce import reproduce
+from autorl.study._reproduce_plan import ConfigurationPlan, ReproducePlan, plan_reproduction
+from autorl.study._reproduce_runs import RunResult
+from autorl.study._reproduce_spec import CONFIGURATION_NAMES, ReproduceSpec, load_reproduce_spec, parse_reproduce_spec
+from autorl.study._reproduce_table import (
     ConfigurationSummary,
-    ReproducePlan,
     ReproduceResult,
-    ReproduceSpec,
-    RunResult,
-    load_reproduce_spec,
-    parse_reproduce_spec,
-    plan_reproduction,
-    reproduce,
     results_markdown,
     summarize_runs,
     write_results,

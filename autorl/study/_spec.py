@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -275,17 +276,6 @@ class StudySpec(_Spec):
         return parse_spec(data, source="<overrides>")
 
 
-def _format(exc: ValidationError) -> str:
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(x) for x in err["loc"] if not (isinstance(x, str) and x in _UNION_TAGS))
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key (remove it or check its spelling)"
-        parts.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(dict.fromkeys(parts))
-
-
 # pydantic names union members in error locations; they mean nothing to a user
 _UNION_TAGS = {
     "float",
@@ -299,6 +289,35 @@ _UNION_TAGS = {
     "function-after[_check(), IntParam]",
     "tagged-union[FloatParam,IntParam,CategoricalParam]",
 }
+
+_MESSAGES: Mapping[str, Callable[[dict[str, Any]], str]] = {
+    "extra_forbidden": lambda ctx: "unknown key (remove it or check its spelling)",
+}
+
+
+def _format(
+    exc: ValidationError,
+    *,
+    hidden: Callable[[str], bool] = _UNION_TAGS.__contains__,
+    messages: Mapping[str, Callable[[dict[str, Any]], str]] = _MESSAGES,
+) -> str:
+    """One line for a pydantic error: ``<key path>: <message>`` per problem, joined by ``; ``.
+
+    Shared by every spec schema of the study stage (study specs, reproduction specs).
+
+    Args:
+        exc: the validation error.
+        hidden: location parts that are not keys (pydantic's union/validator tags) to leave out.
+        messages: error type → message built from the error's ``ctx``; other types keep
+            pydantic's message without its ``Value error, `` prefix.
+    """
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(x) for x in err["loc"] if not (isinstance(x, str) and hidden(x)))
+        make = messages.get(err["type"])
+        msg = make(err.get("ctx", {})) if make else str(err["msg"]).removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}" if loc else msg)  # model validators name the key path themselves
+    return "; ".join(dict.fromkeys(parts))
 
 
 def parse_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None) -> StudySpec:

@@ -1,0 +1,365 @@
+"""The reproduction spec: YAML under ``reproduce:`` → a validated :class:`ReproduceSpec`.
+
+This module owns the schema of ``studies/reproduce-<task>.yaml`` (one task, its budgets per
+scale, the five configurations' settings) and the names of the configurations it defines
+(Section 4.3). Errors name the key path, e.g. ``scales.smoke.total_steps: must be ≥ 2``. What a
+spec *means* at one scale is :func:`~autorl.study._reproduce_plan.plan_reproduction`'s job.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from autorl.data import resolve_task
+from autorl.distill import DEFAULT_KS
+from autorl.errors import AutorlError, SpecError
+from autorl.study._spec import _format
+
+__all__ = [
+    "BASELINE",
+    "CONFIGURATION_NAMES",
+    "CONSERVATIVE",
+    "FIXED",
+    "SCALES",
+    "AdaptiveSpec",
+    "CVAESettings",
+    "DataSpec",
+    "DistillSettings",
+    "EvalSpec",
+    "KSweepSettings",
+    "ReproduceSpec",
+    "ScaleSpec",
+    "StorageSettings",
+    "adaptive_name",
+    "load_reproduce_spec",
+    "parse_reproduce_spec",
+    "scaled_window",
+]
+
+SCALES = ("smoke", "cpu", "paper")
+"""Budget presets: CI minutes on 2 cores, under an hour on a laptop, the paper's protocol."""
+BASELINE = "baseline"
+"""Name of the coupled PLAS baseline (Section 4.3, configuration 1)."""
+FIXED = "fixed"
+"""Name of Decoupled (Fixed) (Section 4.3, configuration 2)."""
+CONSERVATIVE = "adaptive-3-5k"
+"""The conservative adaptive setting (δ = 3 %, W = 5k) the speed-ups are measured against (Appendix B)."""
+CONFIGURATION_NAMES = (BASELINE, FIXED, "adaptive-3-5k", "adaptive-6-10k", "adaptive-10-15k")
+"""The paper's five configurations, in the order of Section 4.3 and Figure 2."""
+
+
+def adaptive_name(delta: float, window: int) -> str:
+    """``adaptive-<δ in %>-<W in thousands>k``, from the paper's (unscaled) W.
+
+    Example:
+        >>> adaptive_name(0.06, 10_000), adaptive_name(0.1, 15_000), adaptive_name(0.025, 2_500)
+        ('adaptive-6-10k', 'adaptive-10-15k', 'adaptive-2.5-2.5k')
+    """
+    return f"adaptive-{round(delta * 100, 6):g}-{window / 1000:g}k"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DataSpec(_Model):
+    """How D_full is obtained at one scale: loaded from ``path``, collected there first if missing."""
+
+    behaviour: Literal["scripted", "ddpg-her"] = "scripted"
+    """``scripted`` controllers (fast, not the paper's) or DDPG+HER expert/medium (Section 4.2)."""
+    episodes: int = Field(ge=1)
+    """Episodes to collect (Table 1's sizes at ``paper`` scale)."""
+    seed: int = Field(default=0, ge=0)
+    path: str | None = None
+    """HDF5 file; default ``studies/data/reproduce-<name>-<scale>.h5``."""
+    timesteps: int | None = Field(default=None, ge=1)
+    """``ddpg-her`` only: cap on the behaviour agents' training timesteps."""
+    workers: int | None = Field(default=None, ge=1)
+    """Rollout processes (default: the run's ``workers``)."""
+
+
+class EvalSpec(_Model):
+    """Evaluation protocol (Appendix A.3: 10 env seeds × 10 episodes)."""
+
+    seeds: int = Field(default=10, ge=1)
+    episodes: int = Field(default=10, ge=1)
+    seed: int = Field(default=0, ge=0)
+    """First env seed; every configuration and training seed uses the same seeds."""
+    vectorization: Literal["auto", "sync", "async"] = "sync"
+    """Sub-envs in this process (``sync``, the default: the worker processes already fill the cores)."""
+    n_envs: int | None = Field(default=None, ge=1)
+
+
+class ScaleSpec(_Model):
+    """One budget: total steps, window scaling, data size, evaluation and K scaling."""
+
+    total_steps: int = Field(ge=2)
+    """T: the baseline's warm-up + policy steps; every configuration's policy gets T − warm-up."""
+    window_scale: float = Field(gt=0, le=1)
+    """W used = max(1, round(W_paper · window_scale)) (1.0 at the paper's budget)."""
+    cvae_max_steps: int | None = Field(default=None, ge=1)
+    """Cap of the adaptive CVAE runs; default the baseline's warm-up steps."""
+    k_scale: float = Field(default=1.0, gt=0, le=1)
+    """Algorithm 1's K and the K sweep's Ks are multiplied by this (rounded, at least 2)."""
+    eval_every: int = Field(default=0, ge=0)
+    """Periodic evaluations every this many policy steps (0: only the final one)."""
+    eval: EvalSpec = Field(default_factory=EvalSpec)
+    dataset: DataSpec
+
+
+class AdaptiveSpec(_Model):
+    """One adaptive setting (δ, W) at the paper's scale (Section 4.3, configuration 3)."""
+
+    delta: float = Field(gt=0, lt=1)
+    """Plateau threshold δ on the relative improvement Δ (Equation 8)."""
+    window: int = Field(ge=1)
+    """The paper's W in updates (scaled by ``window_scale`` below the paper's budget)."""
+
+
+class DistillSettings(_Model):
+    """Algorithm 1 settings other than α."""
+
+    k: int = Field(default=2000, ge=2)
+    """K at the paper's scale (Appendix C); multiplied by the scale's ``k_scale``."""
+    w_tq: float = Field(default=1.0, ge=0)
+    w_saco: float = Field(default=1.0, ge=0)
+    tau: float = Field(default=0.05, gt=0)
+    min_length: int = Field(default=2, ge=1)
+
+
+class KSweepSettings(_Model):
+    """The K-sensitivity analysis of Appendix C (Figure 5)."""
+
+    enabled: bool = True
+    ks: tuple[int, ...] = DEFAULT_KS
+    """Ks at the paper's scale; multiplied by the scale's ``k_scale``."""
+    n_neighbors: int = Field(default=50, ge=1)
+    grid_size: int = Field(default=50, ge=1)
+    max_points: int = Field(default=20_000, ge=2)
+
+    @field_validator("ks")
+    @classmethod
+    def _ks(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if not v or any(k < 2 for k in v):
+            raise ValueError("must be a non-empty list of integers ≥ 2")
+        return v
+
+
+class CVAESettings(_Model):
+    """The CVAE shared by every configuration (d3rlpy's PLAS defaults, Appendix A.3)."""
+
+    learning_rate: float = Field(default=1e-4, gt=0)
+    beta: float = Field(default=0.5, ge=0)
+    hidden_units: tuple[int, ...] = (256, 256)
+
+    @field_validator("hidden_units")
+    @classmethod
+    def _hidden(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if not v or any(h < 1 for h in v):
+            raise ValueError("must be a non-empty list of integers ≥ 1")
+        return v
+
+
+class StorageSettings(_Model):
+    """Where the CVAE registry lives."""
+
+    url: str = "sqlite:///studies/reproduce.db"
+    """SQLAlchemy URL of the registry database."""
+    artifacts: str = "studies/artifacts"
+    """Artifact store root (CVAE payloads; the distillation cache goes under ``distill-cache``)."""
+
+
+_PAPER_ADAPTIVE = (
+    AdaptiveSpec(delta=0.03, window=5_000),
+    AdaptiveSpec(delta=0.06, window=10_000),
+    AdaptiveSpec(delta=0.10, window=15_000),
+)
+
+
+class ReproduceSpec(_Model):
+    """A reproduction of Section 4.3 for one task, at the budgets of ``scales``.
+
+    Example:
+        >>> from autorl.study import plan_reproduction
+        >>> spec = parse_reproduce_spec({"reproduce": {
+        ...     "name": "reach", "task": "FetchReachDense",
+        ...     "scales": {"smoke": {"total_steps": 600, "window_scale": 0.004,
+        ...                          "dataset": {"episodes": 200}}}}})
+        >>> [c.name for c in plan_reproduction(spec, "smoke").configurations]
+        ['baseline', 'fixed', 'adaptive-3-5k', 'adaptive-6-10k', 'adaptive-10-15k']
+        >>> parse_reproduce_spec({"reproduce": {"name": "r", "task": "FetchReachDense",
+        ...     "scales": {"smoke": {"total_steps": 1, "window_scale": 0.1, "dataset": {"episodes": 2}}}}})
+        Traceback (most recent call last):
+        ...
+        autorl.errors.SpecError: <spec>: scales.smoke.total_steps: must be ≥ 2
+    """
+
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
+    """Short name (file names: data, run directories)."""
+    task: str
+    """Fetch task (short name or Gymnasium id)."""
+    seed: int = Field(default=0, ge=0)
+    """Training seed s uses ``seed + s`` for the CVAE, the policy and batch sampling."""
+    alpha: float = Field(default=0.5, gt=0, le=1)
+    """Distillation ratio α of D′ (Section 4.3, Stage 1)."""
+    warmup_fraction: float = Field(default=0.5, gt=0, lt=1)
+    """The baseline's warm-up share of T (Appendix A.3: 50 %)."""
+    patience: int = Field(default=2, ge=1)
+    """P of every adaptive setting (Section 4.3: P = 2)."""
+    adaptive: tuple[AdaptiveSpec, ...] = _PAPER_ADAPTIVE
+    """The adaptive settings; the first is the conservative one speed-ups are measured against."""
+    distill: DistillSettings = Field(default_factory=DistillSettings)
+    k_sweep: KSweepSettings = Field(default_factory=KSweepSettings)
+    cvae: CVAESettings = Field(default_factory=CVAESettings)
+    policy: dict[str, Any] = Field(default_factory=dict)
+    """Literal :class:`~autorl.policy.PolicyConfig` fields (default: d3rlpy's, as the paper)."""
+    storage: StorageSettings = Field(default_factory=StorageSettings)
+    output: str = "dashboards/results"
+    """Results root; a run writes ``<output>/<task>-<scale>/``."""
+    scales: dict[Literal["smoke", "cpu", "paper"], ScaleSpec]
+    base_dir: str = "."
+    """Directory relative paths resolve against."""
+
+    @field_validator("task")
+    @classmethod
+    def _task(cls, v: str) -> str:
+        try:
+            return resolve_task(v).name
+        except AutorlError as exc:
+            raise ValueError(str(exc)) from None
+
+    @field_validator("adaptive")
+    @classmethod
+    def _adaptive(cls, v: tuple[AdaptiveSpec, ...]) -> tuple[AdaptiveSpec, ...]:
+        if not v:
+            raise ValueError("must list at least one (delta, window) setting")
+        names = [adaptive_name(a.delta, a.window) for a in v]
+        if len(set(names)) != len(names):
+            raise ValueError(f"settings must be distinct, got {', '.join(names)}")
+        return v
+
+    @field_validator("scales")
+    @classmethod
+    def _scales(cls, v: dict[str, ScaleSpec]) -> dict[str, ScaleSpec]:
+        if not v:
+            raise ValueError("must define at least one of smoke, cpu, paper")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ReproduceSpec:
+        from autorl.policy import PolicyConfig
+
+        try:
+            PolicyConfig(**self.policy)
+        except TypeError as exc:
+            raise ValueError(f"policy: {exc}") from None
+        except SpecError as exc:
+            raise ValueError(f"policy.{str(exc).removeprefix('PolicyConfig.')}") from None
+        for scale, s in self.scales.items():
+            warmup = round(self.warmup_fraction * s.total_steps)
+            if warmup < 1 or warmup >= s.total_steps:
+                raise ValueError(f"scales.{scale}.total_steps: warm-up {warmup} must leave ≥ 1 policy step and be ≥ 1")
+            cap = s.cvae_max_steps or warmup
+            for a in self.adaptive:
+                w = scaled_window(a.window, s.window_scale)
+                if (self.patience + 1) * w > cap:
+                    raise ValueError(
+                        f"scales.{scale}.window_scale: {adaptive_name(a.delta, a.window)} uses W = {w}, which "
+                        f"needs ≥ (P + 1)·W = {(self.patience + 1) * w} CVAE steps to stop on a plateau, "
+                        f"but the cap is {cap}; lower window_scale or raise total_steps / cvae_max_steps"
+                    )
+        return self
+
+    # -- resolved paths ----------------------------------------------------------------------
+    def path(self, p: str) -> Path:
+        """``p`` resolved against :attr:`base_dir` (``~`` expanded)."""
+        q = Path(os.path.expanduser(p))
+        return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def dataset_path(self, scale: str) -> Path:
+        s = self.scale(scale)
+        return self.path(s.dataset.path or f"studies/data/reproduce-{self.name}-{scale}.h5")
+
+    @property
+    def storage_url(self) -> str:
+        url = self.storage.url
+        prefix = "sqlite:///"
+        if url.startswith(prefix) and not url.startswith(prefix + "/") and url != prefix + ":memory:":
+            return prefix + str(self.path(url[len(prefix) :]))
+        return url
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.path(self.storage.artifacts)
+
+    @property
+    def cache_dir(self) -> Path:
+        return self.artifacts_dir / "distill-cache"
+
+    def scale(self, scale: str) -> ScaleSpec:
+        """The settings of ``scale``; :class:`SpecError` when the spec does not define it."""
+        if scale not in SCALES:
+            raise SpecError(f"scale: must be one of {', '.join(SCALES)}, got {scale!r}")
+        s = self.scales.get(scale)  # type: ignore[call-overload]
+        if s is None:
+            raise SpecError(f"scales.{scale}: this spec defines only {', '.join(self.scales)}")
+        return s  # type: ignore[no-any-return]
+
+
+def scaled_window(window: int, scale: float) -> int:
+    """W at a reduced budget: ``max(1, round(window · scale))``."""
+    return max(1, round(window * scale))
+
+
+_PYDANTIC_MESSAGES: dict[str, Callable[[dict[str, Any]], str]] = {
+    "greater_than_equal": lambda c: f"must be ≥ {c['ge']}",
+    "greater_than": lambda c: f"must be > {c['gt']}",
+    "less_than_equal": lambda c: f"must be ≤ {c['le']}",
+    "less_than": lambda c: f"must be < {c['lt']}",
+    "extra_forbidden": lambda c: "unknown key (remove it or check its spelling)",
+    "missing": lambda c: "required",
+}
+
+
+def _hidden(part: str) -> bool:
+    """pydantic's dict-key, validator and literal tags in error locations (not key path parts)."""
+    return part == "[key]" or part.startswith(("function-", "literal["))
+
+
+def parse_reproduce_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None) -> ReproduceSpec:
+    """Validate ``{"reproduce": {...}}`` into a :class:`ReproduceSpec`.
+
+    Raises:
+        SpecError: one line, ``<source>: <key path>: <problem>`` (paths relative to ``reproduce``).
+    """
+    if not isinstance(data, dict) or set(data) != {"reproduce"}:
+        raise SpecError(f"{source}: a reproduction spec is a mapping with the single top-level key 'reproduce'")
+    body = data["reproduce"]
+    if not isinstance(body, dict):
+        raise SpecError(f"{source}: reproduce: must be a mapping, got {type(body).__name__}")
+    if base_dir is not None:
+        body = {**body, "base_dir": base_dir}
+    try:
+        return ReproduceSpec.model_validate(body)
+    except ValidationError as exc:
+        raise SpecError(f"{source}: {_format(exc, hidden=_hidden, messages=_PYDANTIC_MESSAGES)}") from None
+
+
+def load_reproduce_spec(path: str | os.PathLike[str]) -> ReproduceSpec:
+    """Read a reproduction spec (``studies/reproduce-<task>.yaml``); paths resolve against the cwd."""
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"{p}: no such reproduction spec")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise SpecError(f"{p}: not valid YAML{where}") from None
+    return parse_reproduce_spec(data, source=str(p), base_dir=".")
