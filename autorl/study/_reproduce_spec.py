@@ -13,13 +13,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from autorl.data import resolve_task
 from autorl.distill import DEFAULT_KS
 from autorl.errors import AutorlError, SpecError
-from autorl.study._spec import _format
+from autorl.study._spec import _format, read_yaml
 
 __all__ = [
     "BASELINE",
@@ -353,13 +352,5 @@ def parse_reproduce_spec(data: Any, *, source: str = "<spec>", base_dir: str | N
 
 def load_reproduce_spec(path: str | os.PathLike[str]) -> ReproduceSpec:
     """Read a reproduction spec (``studies/reproduce-<task>.yaml``); paths resolve against the cwd."""
-    p = Path(path)
-    if not p.is_file():
-        raise SpecError(f"{p}: no such reproduction spec")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark is not None else ""
-        raise SpecError(f"{p}: not valid YAML{where}") from None
+    p, data = read_yaml(path, what="reproduction spec")
     return parse_reproduce_spec(data, source=str(p), base_dir=".")

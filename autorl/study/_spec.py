@@ -336,19 +336,24 @@ def parse_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None
         raise SpecError(f"{source}: {_format(exc)}") from None
 
 
+def read_yaml(path: str | os.PathLike[str], *, what: str = "study spec") -> tuple[Path, Any]:
+    """``yaml.safe_load`` a spec file; a missing file or bad YAML is a one-line :class:`SpecError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise SpecError(f"{p}: no such {what}")
+    try:
+        return p, yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise SpecError(f"{p}: not valid YAML{where}") from None
+
+
 def load_spec(path: str | os.PathLike[str]) -> StudySpec:
     """Read a YAML study spec; relative paths in it resolve against the current directory.
 
     Example:
         >>> spec = load_spec("studies/quickstart.yaml")  # doctest: +SKIP
     """
-    p = Path(path)
-    if not p.is_file():
-        raise SpecError(f"{p}: no such study spec")
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark is not None else ""
-        raise SpecError(f"{p}: not valid YAML{where}") from None
+    p, data = read_yaml(path)
     return parse_spec(data, source=str(p), base_dir=".")
