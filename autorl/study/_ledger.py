@@ -18,6 +18,8 @@ from typing import Any
 
 import sqlalchemy as sa
 
+from autorl.latent._db import create_engine, retrying
+
 __all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report"]
 
 _metadata = sa.MetaData()
@@ -89,17 +91,9 @@ class Ledger:
     """Writes and reads ``autorl_trial_compute`` in the database at ``url``."""
 
     def __init__(self, url: str) -> None:
-        from autorl.study._optuna import engine_kwargs
-
-        self._engine = sa.create_engine(url, **engine_kwargs(url))
-        for attempt in range(5):  # concurrent first-time creation on a fresh DB (DESIGN.md §5)
-            try:
-                _metadata.create_all(self._engine, checkfirst=True)
-                break
-            except (sa.exc.OperationalError, sa.exc.IntegrityError, sa.exc.ProgrammingError):
-                if attempt == 4:
-                    raise
-                time.sleep(0.2 * (attempt + 1))
+        self._engine = create_engine(url)
+        # concurrent first-time creation on a fresh DB races (DESIGN.md §5): same retry as the registry's tables
+        retrying("creating the ledger table", lambda: _metadata.create_all(self._engine, checkfirst=True))
 
     def record(self, row: TrialCompute) -> None:
         """Insert or replace the row of (study, trial number): a retried write never double-counts."""

@@ -7,16 +7,15 @@ killed worker's trial once someone calls ``fail_stale_trials``.
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any
 
 import optuna
-import sqlalchemy as sa
 
 from autorl.errors import SpecError
+from autorl.latent._db import create_engine, engine_kwargs_for
 from autorl.study._spec import OptunaComponentSpec, StorageSpec
 
-__all__ = ["build_pruner", "build_sampler", "create_storage", "engine_kwargs", "uses_wilcoxon"]
+__all__ = ["build_pruner", "build_sampler", "create_storage", "uses_wilcoxon"]
 
 
 def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: Any) -> Any:
@@ -70,37 +69,19 @@ def uses_wilcoxon(spec: OptunaComponentSpec) -> bool:
     return spec.name == "PatientPruner" and isinstance(wrapped, dict) and wrapped.get("name") == "WilcoxonPruner"
 
 
-def engine_kwargs(url: str) -> dict[str, Any]:
-    """SQLAlchemy engine settings per backend (DESIGN.md §5)."""
-    if url.startswith("sqlite"):
-        return {"connect_args": {"timeout": 60}}
-    return {"pool_pre_ping": True}
-
-
-def _enable_wal(url: str) -> None:
-    if not url.startswith("sqlite:///") or url == "sqlite:///:memory:":
-        return
-    engine = sa.create_engine(url, **engine_kwargs(url))
-    with contextlib.suppress(sa.exc.OperationalError), engine.connect() as conn:
-        conn.exec_driver_sql("PRAGMA journal_mode=WAL")
-    engine.dispose()
-
-
 def create_storage(url: str, settings: StorageSpec | None = None) -> optuna.storages.RDBStorage:
     """An ``RDBStorage`` with heartbeats and retry of failed trials, on SQLite or PostgreSQL."""
-    from pathlib import Path
+    import warnings
 
     settings = settings or StorageSpec()
-    if url.startswith("sqlite:///") and url != "sqlite:///:memory:":
-        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
-    _enable_wal(url)
-    import warnings
+    # the registry's engine factory creates a SQLite file's folder and switches it to WAL
+    create_engine(url).dispose()
 
     with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna since 2.9; we rely on them knowingly
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.storages.RDBStorage(
             url,
-            engine_kwargs=engine_kwargs(url),
+            engine_kwargs=engine_kwargs_for(url),
             heartbeat_interval=settings.heartbeat_interval,
             grace_period=settings.grace_period,
             heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
