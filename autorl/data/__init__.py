@@ -19,7 +19,8 @@ from autorl.data._dataset import (
 )
 from autorl.data._ddpg_her import DDPGHERConfig, DDPGHERResult, SB3Behaviour, ddpg_her_behaviours, train_ddpg_her
 from autorl.data._envs import flatten_observation, make_env, register_fetch_envs
-from autorl.data._rollout import MIN_SUCCESS_STEPS, collect_dataset, rollout_episode
+from autorl.data._episodes import MIN_SUCCESS_STEPS, EpisodeEnd, episode_end
+from autorl.data._rollout import collect_dataset, rollout_episode
 from autorl.data._scripted import SCRIPTED_NOISE, ScriptedBehaviour, ScriptedNoise, scripted_behaviours
 from autorl.data._synthetic import make_synthetic_dataset
 from autorl.data._tasks import TASKS, FetchTask, ObservationLayout, resolve_task, task_names
@@ -35,6 +36,7 @@ __all__ = [
     "DDPGHERResult",
     "DatasetMetadata",
     "DatasetSummary",
+    "EpisodeEnd",
     "FetchTask",
     "ObsDict",
     "ObservationLayout",
@@ -46,6 +48,7 @@ __all__ = [
     "collect_dataset",
     "collect_to_file",
     "ddpg_her_behaviours",
+    "episode_end",
     "flatten_observation",
     "load_dataset",
     "make_env",

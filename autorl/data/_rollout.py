@@ -7,7 +7,7 @@ Conversion rules, as in the paper:
   ``info["is_success"]`` and, after at least 2 steps, ends the episode with
   ``terminal=True, timeout=False``;
 * an episode that reaches the step limit without success ends ``terminal=False,
-  timeout=True``; never both;
+  timeout=True``; never both (both rules: :func:`~autorl.data.episode_end`);
 * episodes alternate expert / medium-expert, so the mix is 50/50.
 
 Episode ``j`` is fully determined by ``(seed, j)``: its env reset seed and its policy noise
@@ -29,13 +29,11 @@ from autorl import __version__
 from autorl.data._behaviour import BehaviourPolicy
 from autorl.data._dataset import DatasetMetadata, OfflineDataset
 from autorl.data._envs import flatten_observation, make_env
+from autorl.data._episodes import episode_end
 from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError
 
-__all__ = ["MIN_SUCCESS_STEPS", "EpisodeRecord", "collect_dataset", "rollout_episode"]
-
-MIN_SUCCESS_STEPS = 2
-"""Success ends an episode only after at least this many steps (Section 4.2)."""
+__all__ = ["EpisodeRecord", "collect_dataset", "rollout_episode"]
 
 
 @dataclass(frozen=True)
@@ -69,10 +67,9 @@ def rollout_episode(
         actions.append(action)
         obs, reward, _terminated, truncated, info = env.step(action)
         rewards.append(float(reward))
-        if bool(info.get("is_success", 0.0)) and t + 1 >= MIN_SUCCESS_STEPS:
-            success = True
-            break
-        if truncated:
+        end = episode_end(info, steps=t + 1, truncated=truncated, max_steps=task.max_episode_steps)
+        if end.done:
+            success = end.terminal
             break
     return EpisodeRecord(
         observations=np.stack(observations),

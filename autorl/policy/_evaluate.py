@@ -5,13 +5,14 @@ and we report mean ± standard deviation across the 10 seed-wise average episode
 :class:`EvaluationResult` keeps every episode's reward, length and success, the per-seed
 means and that statistic (population std, ``ddof=0``, of the per-seed means).
 
-**Episodes follow the dataset's conversion rule** (Section 4.2, :mod:`autorl.data._rollout`):
-Fetch dense envs never terminate by themselves, so an episode ends on success
-(``info["is_success"]`` after at least :data:`~autorl.data.MIN_SUCCESS_STEPS` steps) or at the
-task's step limit. An evaluation return is therefore the same quantity as a dataset episode
-return (a dense reward summed up to success or the limit) and the two can be compared. Without
-the rule a successful policy would keep collecting ≈0 rewards until step 50 and its returns
-would not be comparable with the data's.
+**Episodes follow the dataset's conversion rule** (Section 4.2, :func:`autorl.data.episode_end`,
+the one helper data collection also calls): Fetch dense envs never terminate by themselves, so
+an episode ends on success (``info["is_success"]`` after at least
+:data:`~autorl.data.MIN_SUCCESS_STEPS` steps) or at the task's step limit. An evaluation
+return is therefore the same quantity as a dataset episode return (a dense reward summed up
+to success or the limit) and the two can be compared. Without the rule a successful policy
+would keep collecting ≈0 rewards until step 50 and its returns would not be comparable with
+the data's.
 
 **Vectorisation.** All episodes of a call run in one ``gymnasium.vector`` env with one batched
 policy call per vector step. Its sub-envs are ``EpisodeBatchEnv`` blocks, each stepping a
@@ -44,7 +45,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from autorl.data import MIN_SUCCESS_STEPS, FetchTask, flatten_observation, make_env, resolve_task
+from autorl.data import FetchTask, episode_end, flatten_observation, make_env, resolve_task
 from autorl.policy._config import EvaluationConfig
 
 __all__ = [
@@ -207,11 +208,11 @@ def _episode_batch_env_class() -> type:
         Observations are the flat states of the block, ``(n_envs, state_size)``; actions
         ``(n_envs, action_size)``. ``reset(options={"episodes": [(index, reset_seed), ...]})``
         takes this worker's share (every ``n_workers``-th pair from ``worker``) and starts one
-        episode per env. ``step`` steps every busy env; an env whose episode ends (success
-        after ``MIN_SUCCESS_STEPS`` steps, exactly as in data collection, or the step limit)
-        records it and resets for the next queued episode at once; with the queue empty the
-        env idles. The vector env never sees an episode end (``terminated``/``truncated`` stay
-        false, so no autoreset); ``info["idle"]`` turns true once every env is idle, and
+        episode per env. ``step`` steps every busy env; an env whose episode ends
+        (:func:`~autorl.data.episode_end`, exactly as in data collection) records it and
+        resets for the next queued episode at once; with the queue empty the env idles. The
+        vector env never sees an episode end (``terminated``/``truncated`` stay false, so no
+        autoreset); ``info["idle"]`` turns true once every env is idle, and
         :meth:`episode_results` returns ``{index: (return, length, success)}``.
         """
 
@@ -219,6 +220,7 @@ def _episode_batch_env_class() -> type:
             spec = resolve_task(task)
             self._envs = [make_env(spec) for _ in range(n_envs)]
             self._worker, self._n_workers = worker, n_workers
+            self._max_steps = spec.max_episode_steps
             size, act = spec.state_size, spec.action_size
             self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n_envs, size), np.float32)
             self.action_space = gym.spaces.Box(-1.0, 1.0, (n_envs, act), np.float32)
@@ -256,9 +258,9 @@ def _episode_batch_env_class() -> type:
                 self._t[i] += 1
                 self._return[i] += float(reward)
                 self._obs[i] = flatten_observation(obs)
-                success = bool(info.get("is_success", 0.0)) and self._t[i] >= MIN_SUCCESS_STEPS
-                if success or truncated:
-                    self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), success)
+                end = episode_end(info, steps=int(self._t[i]), truncated=truncated, max_steps=self._max_steps)
+                if end.done:
+                    self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), end.terminal)
                     self._start(int(i))
             return self._obs.copy(), 0.0, False, False, {"idle": bool((self._episode < 0).all())}
 

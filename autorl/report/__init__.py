@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 from autorl.report._k_sensitivity import KSensitivityInfo, KSensitivitySeries, k_sensitivity_info, plot_k_sensitivity
+from autorl.report._loss import LossCurveLine, LossCurvesInfo, loss_curves_info, plot_loss_curves
 from autorl.report._paper import (
-    CVAELossCurve,
-    CVAELossInfo,
     PlateauInfo,
     PlateauSeries,
     RewardBar,
@@ -13,7 +12,6 @@ from autorl.report._paper import (
     cvae_loss_info,
     paper_figures,
     plateau_info,
-    plot_cvae_loss,
     plot_plateau,
     plot_results_table,
     plot_rewards,
@@ -22,40 +20,33 @@ from autorl.report._paper import (
 )
 from autorl.report._study import (
     ComputeSavedInfo,
-    CVAECurve,
-    CVAECurvesInfo,
     compute_saved_info,
-    cvae_curves_info,
     figures_to_html,
     plot_compute_saved,
-    plot_cvae_curves,
     serve_dashboard,
     write_study_report,
 )
 
 __all__ = [
-    "CVAECurve",
-    "CVAECurvesInfo",
-    "CVAELossCurve",
-    "CVAELossInfo",
     "ComputeSavedInfo",
     "KSensitivityInfo",
     "KSensitivitySeries",
+    "LossCurveLine",
+    "LossCurvesInfo",
     "PlateauInfo",
     "PlateauSeries",
     "RewardBar",
     "RewardInfo",
     "compute_saved_info",
-    "cvae_curves_info",
     "cvae_loss_info",
     "figures_to_html",
     "k_sensitivity_info",
+    "loss_curves_info",
     "paper_figures",
     "plateau_info",
     "plot_compute_saved",
-    "plot_cvae_curves",
-    "plot_cvae_loss",
     "plot_k_sensitivity",
+    "plot_loss_curves",
     "plot_plateau",
     "plot_results_table",
     "plot_rewards",

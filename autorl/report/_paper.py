@@ -7,9 +7,10 @@ draws them:
 * Figure 2 — :func:`reward_info` / :func:`plot_rewards`: mean reward per configuration with
   the paper's ± std error bars (Appendix A.3), the % change against the baseline, and with
   N ≥ 2 training seeds each seed's mean and the 95 % stratified-bootstrap interval;
-* Figure 3 — :func:`cvae_loss_info` / :func:`plot_cvae_loss`: the CVAE reconstruction-loss
-  curves of the decoupled configurations (the coupled baseline's CVAE trains inside d3rlpy's
-  PLAS, which reports no per-step reconstruction loss);
+* Figure 3 — :func:`cvae_loss_info` / :func:`autorl.report.plot_loss_curves` (the study
+  report's loss-curve plot): the CVAE reconstruction-loss curves of the decoupled
+  configurations, one line per training seed (the coupled baseline's CVAE trains inside
+  d3rlpy's PLAS, which reports no per-step reconstruction loss);
 * Figure 4 — :func:`plateau_info` / :func:`plot_plateau`: the CVAE step at each plateau check
   of every adaptive setting (Algorithm 2, lines 5–10; Appendix B) and its speed-up against the
   conservative setting (δ = 3 %, W = 5k);
@@ -28,13 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from autorl._fs import atomic_write_text
+from autorl.latent import LossCurve
 from autorl.report._k_sensitivity import plot_k_sensitivity
+from autorl.report._loss import LossCurveLine, LossCurvesInfo, palette_color, plot_loss_curves
 from autorl.report._study import figures_to_html
 from autorl.study import ReproduceResult
 
 __all__ = [
-    "CVAELossCurve",
-    "CVAELossInfo",
     "PlateauInfo",
     "PlateauSeries",
     "RewardBar",
@@ -42,7 +43,6 @@ __all__ = [
     "cvae_loss_info",
     "paper_figures",
     "plateau_info",
-    "plot_cvae_loss",
     "plot_plateau",
     "plot_results_table",
     "plot_rewards",
@@ -50,17 +50,12 @@ __all__ = [
     "write_paper_figures",
 ]
 
-_PALETTE = ("#636efa", "#ef553b", "#00cc96", "#ab63fa", "#ffa15a", "#19d3f3", "#ff6692", "#b6e880")
 _FIGURE_FILES = {
     "figure2": "figure2-reward.html",
     "figure3": "figure3-cvae-loss.html",
     "figure4": "figure4-plateau-checks.html",
     "figure5": "figure5-k-sensitivity.html",
 }
-
-
-def _color(i: int) -> str:
-    return _PALETTE[i % len(_PALETTE)]
 
 
 def _subtitle(result: ReproduceResult) -> str:
@@ -143,7 +138,7 @@ def plot_rewards(info: RewardInfo) -> Any:
             x=x,
             y=[b.mean for b in info.bars],
             error_y={"type": "data", "array": [b.std for b in info.bars], "visible": True},
-            marker_color=[_color(i) for i in range(len(info.bars))],
+            marker_color=[palette_color(i) for i in range(len(info.bars))],
             text=text,
             textposition="outside",
             name="mean ± std (paper's statistic)",
@@ -192,105 +187,42 @@ def plot_rewards(info: RewardInfo) -> Any:
 
 
 # -- Figure 3 ------------------------------------------------------------------------------
-@dataclass(frozen=True, kw_only=True)
-class CVAELossCurve:
-    """One run's reconstruction-loss curve (block means)."""
+def cvae_loss_info(result: ReproduceResult) -> LossCurvesInfo:
+    """Figure 3's curves: every decoupled run's stored reconstruction loss (Section 5.2).
 
-    name: str
-    label: str
-    seed_index: int
-    steps: tuple[int, ...]
-    recon: tuple[float, ...]
-    stop_step: int
-    stop_reason: str
-    final_recon_loss: float | None
-
-
-@dataclass(frozen=True, kw_only=True)
-class CVAELossInfo:
-    """Everything Figure 3 shows."""
-
-    curves: tuple[CVAELossCurve, ...]
-    final_recon: dict[str, float | None]
-    """Configuration → mean final reconstruction loss (over training seeds)."""
-    title: str
-    subtitle: str
-    note: str
-
-
-def cvae_loss_info(result: ReproduceResult) -> CVAELossInfo:
-    """Figure 3's curves: every decoupled run's stored reconstruction loss (Section 5.2)."""
+    One line per (configuration, training seed), coloured per configuration as in Figures 2
+    and 4, the legend giving the configuration's mean final loss; drawn by
+    :func:`~autorl.report.plot_loss_curves` with stop marks and a log axis.
+    """
+    final = {c.name: c.final_recon_loss for c in result.configurations if c.name != "baseline"}
     curves = []
     for run in result.runs:
         if run.cvae_key is None or not run.loss_curve:
             continue
-        every = int(run.loss_curve.get("every", 1)) or 1
-        recon = tuple(float(v) for v in run.loss_curve.get("recon", []))
+        label = result.plan.configuration(run.name).label
+        f = final.get(run.name)
         curves.append(
-            CVAELossCurve(
+            LossCurveLine(
                 name=run.name,
-                label=result.plan.configuration(run.name).label,
-                seed_index=run.seed_index,
-                steps=tuple(min(every * (i + 1), run.cvae_steps) for i in range(len(recon))),
-                recon=recon,
+                label=label,
+                legend=label + ("" if f is None else f" (final {f:.4f})"),
+                curve=LossCurve.from_dict(run.loss_curve, last_step=run.cvae_steps or None),
                 stop_step=run.cvae_steps,
                 stop_reason=run.cvae_stop_reason,
-                final_recon_loss=run.final_recon_loss,
+                seed_index=run.seed_index,
+                key=run.cvae_key,
             )
         )
-    return CVAELossInfo(
+    return LossCurvesInfo(
         curves=tuple(curves),
-        final_recon={c.name: c.final_recon_loss for c in result.configurations if c.name != "baseline"},
         title=f"Figure 3: CVAE reconstruction loss ({result.plan.task})",
         subtitle=_subtitle(result),
         note="The coupled baseline is not drawn: its CVAE trains inside d3rlpy's PLAS on D_full, "
         "which reports no per-step reconstruction loss.",
+        log_y=True,
+        stop_marks=True,
+        color_offset=1,
     )
-
-
-def plot_cvae_loss(info: CVAELossInfo) -> Any:
-    """Reconstruction loss against CVAE step, one colour per configuration, one line per seed (log y)."""
-    import plotly.graph_objects as go
-
-    fig = go.Figure()
-    names = list(dict.fromkeys(c.name for c in info.curves))
-    for curve in info.curves:
-        i = names.index(curve.name)
-        final = info.final_recon.get(curve.name)
-        legend = curve.label + ("" if final is None else f" (final {final:.4f})")
-        fig.add_trace(
-            go.Scatter(
-                x=list(curve.steps),
-                y=list(curve.recon),
-                mode="lines",
-                line={"color": _color(i + 1), "width": 1.5},
-                name=legend,
-                legendgroup=curve.name,
-                showlegend=curve.seed_index == min(c.seed_index for c in info.curves if c.name == curve.name),
-                hovertemplate=f"{curve.label} seed {curve.seed_index}<br>step %{{x}}<br>recon %{{y:.4f}}"
-                f"<br>stop: {curve.stop_reason} at {curve.stop_step}<extra></extra>",
-            )
-        )
-        if curve.steps:
-            fig.add_trace(
-                go.Scatter(
-                    x=[curve.stop_step],
-                    y=[curve.recon[-1]],
-                    mode="markers",
-                    marker={"color": _color(i + 1), "size": 8, "symbol": "x"},
-                    legendgroup=curve.name,
-                    showlegend=False,
-                    hovertemplate=f"{curve.label} seed {curve.seed_index}: stopped ({curve.stop_reason}) at "
-                    f"{curve.stop_step}<extra></extra>",
-                )
-            )
-    fig.update_layout(
-        title={"text": f"{info.title}<br><sup>{info.subtitle}. {info.note}</sup>"},
-        xaxis_title="CVAE update",
-        yaxis_title="reconstruction loss (MSE, block means)",
-        yaxis_type="log",
-    )
-    return fig
 
 
 # -- Figure 4 ------------------------------------------------------------------------------
@@ -390,7 +322,7 @@ def plot_plateau(info: PlateauInfo) -> Any:
                 x=list(range(1, len(s.check_steps) + 1)),
                 y=list(s.check_steps),
                 mode="lines+markers",
-                line={"color": _color(i + 2)},
+                line={"color": palette_color(i + 2)},
                 marker={"symbol": ["diamond" if b else "circle" for b in below], "size": 8},
                 name=s.label,
                 legendgroup=s.name,
@@ -411,7 +343,7 @@ def plot_plateau(info: PlateauInfo) -> Any:
         go.Bar(
             x=list(info.labels),
             y=list(info.mean_steps),
-            marker_color=[_color(i + 2) for i in range(len(info.names))],
+            marker_color=[palette_color(i + 2) for i in range(len(info.names))],
             text=text,
             textposition="outside",
             showlegend=False,
@@ -506,7 +438,7 @@ def paper_figures(result: ReproduceResult) -> dict[str, Any]:
         fig5 = _note_figure(f"K sweep not available: {result.k_sweep_error or 'disabled in the spec'}")
     return {
         "figure2": plot_rewards(reward_info(result)),
-        "figure3": plot_cvae_loss(cvae_loss_info(result)),
+        "figure3": plot_loss_curves(cvae_loss_info(result)),
         "figure4": plot_plateau(plateau_info(result)),
         "figure5": fig5,
     }

@@ -2,8 +2,9 @@
 
 * :func:`compute_saved_info` / :func:`plot_compute_saved` — cumulative actual vs
   coupled-equivalent seconds and CVAE seconds saved, over trials (from the ledger);
-* :func:`cvae_curves_info` / :func:`plot_cvae_curves` — reconstruction-loss curves of CVAE
-  artifacts, with their plateau checks (from the artifacts' metadata);
+* :func:`autorl.report.loss_curves_info` / :func:`autorl.report.plot_loss_curves` — the
+  reconstruction-loss curves of the study's CVAE artifacts (the same plot as the paper's
+  Figure 3, from :meth:`autorl.latent.CVAEArtifact.loss_curve`);
 * :func:`write_study_report` — one self-contained HTML page: optimisation history, parameter
   importances, compute saved, CVAE curves;
 * :func:`serve_dashboard` — optuna-dashboard on the study storage with the artifact store.
@@ -12,7 +13,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,17 +21,14 @@ import numpy as np
 
 from autorl._fs import atomic_write_text
 from autorl.latent import CVAEArtifact, CVAERegistry
+from autorl.report._loss import loss_curves_info, plot_loss_curves
 from autorl.study import ComputeReport, compute_report, create_storage
 
 __all__ = [
-    "CVAECurve",
-    "CVAECurvesInfo",
     "ComputeSavedInfo",
     "compute_saved_info",
-    "cvae_curves_info",
     "figures_to_html",
     "plot_compute_saved",
-    "plot_cvae_curves",
     "serve_dashboard",
     "write_study_report",
 ]
@@ -67,53 +65,6 @@ def plot_compute_saved(info: ComputeSavedInfo) -> Any:
     fig.add_trace(go.Scatter(x=x, y=info.actual_seconds, name="autorl (registry)"))
     fig.add_trace(go.Scatter(x=x, y=info.cvae_seconds_saved, name="CVAE seconds saved by reuse", line={"dash": "dot"}))
     fig.update_layout(title="Compute over trials (cumulative)", xaxis_title="trial", yaxis_title="seconds")
-    return fig
-
-
-@dataclass(frozen=True, kw_only=True)
-class CVAECurve:
-    """One artifact's reconstruction-loss curve and plateau checks."""
-
-    label: str
-    key: str
-    steps: list[int]
-    recon: list[float]
-    check_steps: list[int] = field(default_factory=list)
-    stop_reason: str = ""
-
-
-@dataclass(frozen=True, kw_only=True)
-class CVAECurvesInfo:
-    curves: list[CVAECurve]
-
-
-def cvae_curves_info(artifacts: dict[str, CVAEArtifact]) -> CVAECurvesInfo:
-    """Curves from ``{label: artifact}`` (the loss history is stored block-averaged)."""
-    curves = []
-    for label, art in artifacts.items():
-        hist = art.metadata.get("loss_history", {})
-        every = int(hist.get("every", 1)) or 1
-        recon = [float(v) for v in hist.get("recon", [])]
-        curves.append(
-            CVAECurve(
-                label=label,
-                key=art.key,
-                steps=[every * (i + 1) for i in range(len(recon))],
-                recon=recon,
-                check_steps=[int(c["step"]) for c in art.metadata.get("plateau_checks", [])],
-                stop_reason=str(art.metadata.get("stop_reason", "")),
-            )
-        )
-    return CVAECurvesInfo(curves=curves)
-
-
-def plot_cvae_curves(info: CVAECurvesInfo, *, title: str = "CVAE reconstruction loss") -> Any:
-    import plotly.graph_objects as go
-
-    fig = go.Figure()
-    for c in info.curves:
-        fig.add_trace(go.Scatter(x=c.steps, y=c.recon, mode="lines", name=f"{c.label} ({c.stop_reason})"))
-    fig.update_layout(title=title, xaxis_title="CVAE step", yaxis_title="reconstruction loss (MSE)", yaxis_type="log")
     return fig
 
 
@@ -154,14 +105,14 @@ def write_study_report(
     figures.append(("Compute saved", plot_compute_saved(compute_saved_info(report))))
     keys = sorted({r.cvae_key for r in report.trials})
     if keys:
-        registry = CVAERegistry(storage=storage, artifacts=artifacts)
-        arts = {}
-        for key in keys:
-            try:
-                arts[key[:10]] = registry.load(key)
-            except AutorlError:
-                continue
-        figures.append(("CVAE loss curves of this study's artifacts", plot_cvae_curves(cvae_curves_info(arts))))
+        arts: dict[str, CVAEArtifact] = {}
+        with CVAERegistry(storage=storage, artifacts=artifacts) as registry:
+            for key in keys:
+                try:
+                    arts[key[:10]] = registry.load(key)
+                except AutorlError:
+                    continue
+        figures.append(("CVAE loss curves of this study's artifacts", plot_loss_curves(loss_curves_info(arts))))
     path = Path(out)
     atomic_write_text(path, figures_to_html(figures, title=f"autorl study {study_name}"))
     return path

@@ -325,7 +325,8 @@ def test_reduced_run_stops_at_the_expert_and_picks_the_medium(tmp_path: Path, mo
         calls.append(int(model.num_timesteps))
         return next(outcomes)
 
-    monkeypatch.setattr(_ddpg_her, "evaluate_success", scripted_success)
+    # patched where the training run looks it up (the package re-exports it, but calls go via _trainer)
+    monkeypatch.setattr(_ddpg_her._trainer, "evaluate_success", scripted_success)
     out = tmp_path / "agents"
     cfg = DDPGHERConfig(total_timesteps=5_000, medium_basis="timesteps", **_SMALL)
     res = train_ddpg_her("FetchReachDense", cfg, out_dir=out, progress=False)
