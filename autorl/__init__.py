@@ -35,6 +35,7 @@ _LAZY: dict[str, str] = {
     "load_spec": "autorl.study",
     "optimize": "autorl.study",
     "compute_report": "autorl.study",
+    "RunSpec": "autorl.run",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -2,8 +2,8 @@
 
 Low in the house (imports nothing from autorl) so that nothing needs to import upwards:
 mean ± std over seeds (the paper's statistic, Appendix A.3), the interquartile mean, stratified
-bootstrap confidence intervals over training seeds (rliable's recommendation), and two-sample
-significance tests (Welch's t, Mann–Whitney U) via SciPy.
+bootstrap confidence intervals over training seeds (rliable's recommendation), t-intervals,
+two-sample significance tests (Welch's t, Mann–Whitney U) and Spearman's rank correlation via SciPy.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "Correlation",
     "MeanStd",
     "TestResult",
     "bootstrap_ci",
@@ -22,6 +23,8 @@ __all__ = [
     "mann_whitney",
     "mean_std",
     "percent_change",
+    "spearman",
+    "t_interval",
     "welch_t",
 ]
 
@@ -117,3 +120,37 @@ def mann_whitney(a: ArrayLike, b: ArrayLike) -> TestResult:
 
     res = stats.mannwhitneyu(np.asarray(a, float), np.asarray(b, float), alternative="two-sided")
     return TestResult(test="mann_whitney_u", statistic=float(res.statistic), p_value=float(res.pvalue))
+
+
+def t_interval(values: ArrayLike, confidence: float = 0.95) -> tuple[float, float] | None:
+    """Two-sided Student-t interval of the mean (``None`` for fewer than 2 values).
+
+    Example:
+        >>> lo, hi = t_interval([1.0, 2.0, 3.0])
+        >>> round(lo, 3), round(hi, 3)
+        (-0.484, 4.484)
+    """
+    from scipy import stats
+
+    a = np.asarray(values, dtype=np.float64)
+    if a.size < 2:
+        return None
+    half = float(stats.t.ppf(0.5 + confidence / 2, a.size - 1)) * float(a.std(ddof=1)) / float(np.sqrt(a.size))
+    m = float(a.mean())
+    return (m - half, m + half)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Correlation:
+    """A rank correlation and its two-sided p-value."""
+
+    rho: float
+    p_value: float
+
+
+def spearman(x: ArrayLike, y: ArrayLike) -> Correlation:
+    """Spearman's ρ between ``x`` and ``y`` (SciPy)."""
+    from scipy import stats
+
+    res = stats.spearmanr(np.asarray(x, float), np.asarray(y, float))
+    return Correlation(rho=float(res.statistic), p_value=float(res.pvalue))

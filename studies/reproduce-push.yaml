@@ -32,15 +32,15 @@ reproduce:
       total_steps: 600
       window_scale: 0.004
       k_scale: 0.02       # K = 40; sweep Ks 10 / 20 / 40 / 80 / 100
-      eval: {seeds: 2, episodes: 5}
-      dataset: {behaviour: scripted, episodes: 150, seed: 0}
+      eval: {n_seeds: 2, n_episodes: 5}
+      dataset: {collect: {behaviour: scripted, episodes: 150, seed: 0}}
     cpu:                  # a laptop: T = 20k, W = 500 / 1000 / 1500, 10 x 10 evaluation
       total_steps: 20000
       window_scale: 0.1
-      eval: {seeds: 10, episodes: 10}
-      dataset: {behaviour: scripted, episodes: 2000, seed: 0}
+      eval: {n_seeds: 10, n_episodes: 10}
+      dataset: {collect: {behaviour: scripted, episodes: 2000, seed: 0}}
     paper:                # the paper's protocol: 1M steps, W unscaled, DDPG+HER data of Table 1's size
       total_steps: 1000000
       window_scale: 1.0
-      eval: {seeds: 10, episodes: 10}
-      dataset: {behaviour: ddpg-her, episodes: 300000, seed: 0}
+      eval: {n_seeds: 10, n_episodes: 10}
+      dataset: {collect: {behaviour: ddpg-her, episodes: 300000, seed: 0}}

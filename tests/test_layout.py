@@ -3,12 +3,41 @@
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import autorl
 
-ORDER = ["_fs", "errors", "stats", "data", "distill", "latent", "policy", "study", "report", "cli"]
+ORDER = [
+    "_fs",
+    "errors",
+    "_validate",
+    "_db",
+    "_optuna_compat",
+    "stats",
+    "data",
+    "distill",
+    "latent",
+    "policy",
+    "run",
+    "study",
+    "reproduce",
+    "report",
+    "cli",
+]
 """Lowest first; a module may import only from its own stage or stages before it."""
+
+BOTTOM = {
+    "_fs": set(),
+    "errors": set(),
+    "_validate": set(),
+    "_db": {"sqlalchemy", "optuna"},
+    "_optuna_compat": {"sqlalchemy", "optuna"},
+}
+"""The bottom of the house and the third-party packages each may import (besides the stdlib)."""
+
+OPTUNA_PRIVATE_ATTRS = {"_storage", "_study_id", "_trial_id", "_backend", "_base_path", "_VersionManager"}
+"""Private Optuna attributes that only :mod:`autorl._optuna_compat` may touch."""
 
 ROOT = Path(autorl.__file__).parent
 
@@ -54,3 +83,49 @@ def test_nothing_imports_the_cli() -> None:
         if p.relative_to(ROOT).parts[0] != "cli" and any(m.startswith("autorl.cli") for m in _imports(p))
     ]
     assert offenders == []
+
+
+def test_bottom_modules_import_only_the_stdlib_and_their_packages() -> None:
+    offenders = []
+    for name, allowed in BOTTOM.items():
+        path = ROOT / f"{name}.py"
+        for module in _imports(path):
+            top = module.split(".")[0]
+            if top == "autorl":
+                if _stage(module) not in BOTTOM:
+                    offenders.append(f"autorl/{name}.py imports {module}")
+            elif top not in sys.stdlib_module_names and top not in allowed and top != "__future__":
+                offenders.append(f"autorl/{name}.py imports {module}")
+    assert offenders == []
+
+
+def test_only_the_compat_module_touches_optuna_private_names() -> None:
+    offenders = []
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel == "_optuna_compat.py":
+            continue
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("optuna"):
+                names = [*node.module.split("."), *(alias.name for alias in node.names)]
+                if any(part.startswith("_") for part in names):
+                    offenders.append(f"autorl/{rel}:{node.lineno} imports {node.module}")
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.startswith("optuna") and any(p.startswith("_") for p in alias.name.split(".")):
+                        offenders.append(f"autorl/{rel}:{node.lineno} imports {alias.name}")
+            elif isinstance(node, ast.Attribute) and node.attr in OPTUNA_PRIVATE_ATTRS:
+                owner = node.value
+                if not (isinstance(owner, ast.Name) and owner.id in ("self", "cls")):
+                    offenders.append(f"autorl/{rel}:{node.lineno} uses .{node.attr}")
+    assert offenders == []
+
+
+def test_study_and_reproduce_are_siblings() -> None:
+    """Both sit on the run layer; neither drives runs through the other (DESIGN.md §1)."""
+    crossing = []
+    for own, other in (("study", "reproduce"), ("reproduce", "study")):
+        for path in (ROOT / own).rglob("*.py"):
+            crossing += [f"{own}/{path.name} imports {m}" for m in _imports(path) if _stage(m) == other]
+    assert crossing == []

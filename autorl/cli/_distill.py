@@ -55,7 +55,7 @@ def _parse_ks(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(part) for part in text.split(",") if part.strip())
     except ValueError:
-        raise DistillError(f"ks={text!r}: must be comma-separated integers, e.g. 500,1000,2000") from None
+        raise DistillError(f"--ks: must be comma-separated integers, e.g. 500,1000,2000, got {text!r}") from None
 
 
 DatasetArg = Annotated[Path, typer.Argument(help="Input dataset HDF5 file (written by `autorl collect`).")]

@@ -26,7 +26,7 @@ def _hidden_units(text: str) -> tuple[int, ...]:
     try:
         units = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise SpecError(f"hidden_units: expected comma-separated integers such as 256,256, got {text!r}") from None
+        raise SpecError(f"--hidden-units: must be comma-separated integers such as 256,256, got {text!r}") from None
     return units
 
 

@@ -1,7 +1,8 @@
 """``autorl reproduce``: the paper's five configurations, the results table and Figures 2–5.
 
-The command composes the study stage's driver (:func:`autorl.study.reproduce`, which runs and
-writes the table) with the report stage's figures (:func:`autorl.report.write_paper_figures`).
+The command composes the reproduction stage's driver (:func:`autorl.reproduce.reproduce`, which
+runs the grid and writes ``results.json``) with the report stage's tables and figures
+(:func:`autorl.report.write_results_tables`, :func:`autorl.report.write_paper_figures`).
 """
 
 from __future__ import annotations
@@ -42,8 +43,8 @@ def reproduce(
 
     Example: autorl reproduce studies/reproduce-reach.yaml --scale cpu --train-seeds 3 --workers 2
     """
-    from autorl.report import write_paper_figures
-    from autorl.study import reproduce as run_reproduction
+    from autorl.report import write_paper_figures, write_results_tables
+    from autorl.reproduce import reproduce as run_reproduction
 
     if scale not in ("smoke", "cpu", "paper"):
         raise fail(f"--scale: must be smoke, cpu or paper, got {scale!r}")
@@ -58,6 +59,7 @@ def reproduce(
         progress=not json_out,
         command=_command(spec, scale, train_seeds, workers, out),
     )
+    write_results_tables(result)
     figures = write_paper_figures(result)
     doc: dict[str, Any] = result.to_dict()
     if json_out:

@@ -112,7 +112,7 @@ def fit_state_action_clusters(
     total = int(counts.sum())
     if k > total:
         raise DistillError(
-            f"k={k}: exceeds the {total} state-action pairs (t ≥ 1) of the unique episodes; use k ≤ {total}"
+            f"DistillConfig.k: must be ≤ {total} (the state-action pairs with t ≥ 1 of the unique episodes), got {k}"
         )
     kmeans = MiniBatchKMeans(
         n_clusters=k,

@@ -6,11 +6,10 @@ distilled subset exactly (DESIGN.md §3), so every field here is part of the cac
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from autorl.errors import DistillError
+from autorl._validate import from_dict, number, store_floats
 
 __all__ = ["CONFIG_SCHEMA", "DistillConfig"]
 
@@ -18,19 +17,6 @@ CONFIG_SCHEMA = 1
 """Version of :meth:`DistillConfig.to_dict`'s layout."""
 
 _MAX_SEED = 2**32 - 1  # scikit-learn's random_state must fit an unsigned 32-bit int
-
-
-def _require(ok: bool, field: str, value: object, rule: str) -> None:
-    if not ok:
-        raise DistillError(f"{field}={value!r}: must be {rule}")
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_real(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(float(value))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,7 +29,7 @@ class DistillConfig:
         >>> DistillConfig(alpha=0.0)
         Traceback (most recent call last):
         ...
-        autorl.errors.DistillError: alpha=0.0: must be in (0, 1]
+        autorl.errors.ConfigError: DistillConfig.alpha: must be in (0, 1], got 0.0
     """
 
     alpha: float = 0.5
@@ -73,21 +59,19 @@ class DistillConfig:
     """Passes of ``partial_fit`` over all state–action pairs before assignment; ≥ 1."""
 
     def __post_init__(self) -> None:
-        _require(_is_real(self.alpha) and 0.0 < float(self.alpha) <= 1.0, "alpha", self.alpha, "in (0, 1]")
-        _require(_is_int(self.k) and self.k >= 1, "k", self.k, "an integer ≥ 1")
-        _require(_is_real(self.w_tq) and float(self.w_tq) >= 0.0, "w_tq", self.w_tq, "a finite number ≥ 0")
-        _require(_is_real(self.w_saco) and float(self.w_saco) >= 0.0, "w_saco", self.w_saco, "a finite number ≥ 0")
-        _require(_is_real(self.tau) and float(self.tau) > 0.0, "tau", self.tau, "a finite number > 0")
-        _require(_is_int(self.min_length) and self.min_length >= 1, "min_length", self.min_length, "an integer ≥ 1")
-        _require(_is_real(self.gamma) and 0.0 < float(self.gamma) <= 1.0, "gamma", self.gamma, "in (0, 1]")
-        _require(
-            _is_int(self.seed) and 0 <= self.seed <= _MAX_SEED, "seed", self.seed, f"an integer in [0, {_MAX_SEED}]"
-        )
-        _require(_is_int(self.chunk_size) and self.chunk_size >= 1, "chunk_size", self.chunk_size, "an integer ≥ 1")
-        _require(_is_int(self.n_passes) and self.n_passes >= 1, "n_passes", self.n_passes, "an integer ≥ 1")
+        c = "DistillConfig"
+        number(c, "alpha", self.alpha, gt=0, le=1)
+        number(c, "k", self.k, integer=True, ge=1)
+        number(c, "w_tq", self.w_tq, ge=0)
+        number(c, "w_saco", self.w_saco, ge=0)
+        number(c, "tau", self.tau, gt=0)
+        number(c, "min_length", self.min_length, integer=True, ge=1)
+        number(c, "gamma", self.gamma, gt=0, le=1)
+        number(c, "seed", self.seed, integer=True, ge=0, le=_MAX_SEED)
+        number(c, "chunk_size", self.chunk_size, integer=True, ge=1)
+        number(c, "n_passes", self.n_passes, integer=True, ge=1)
         # store floats as floats so that 1 and 1.0 give the same cache key
-        for name in ("alpha", "w_tq", "w_saco", "tau", "gamma"):
-            object.__setattr__(self, name, float(getattr(self, name)))
+        store_floats(self, ("alpha", "w_tq", "w_saco", "tau", "gamma"))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able dict with a schema version (the cache key hashes it)."""
@@ -96,12 +80,4 @@ class DistillConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DistillConfig:
         """Inverse of :meth:`to_dict`; unknown keys are rejected naming the key."""
-        values = dict(data)
-        schema = values.pop("schema", CONFIG_SCHEMA)
-        if schema != CONFIG_SCHEMA:
-            raise DistillError(f"schema={schema!r}: unsupported DistillConfig schema (expected {CONFIG_SCHEMA})")
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise DistillError(f"{unknown[0]}: unknown DistillConfig field (known: {', '.join(sorted(known))})")
-        return cls(**values)
+        return from_dict(cls, data, schema=CONFIG_SCHEMA)

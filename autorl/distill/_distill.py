@@ -147,7 +147,7 @@ class DistillResult:
             return np.asarray([np.nan if x is None else float(x) for x in xs], dtype=np.float64)
 
         if data.get("schema") != RESULT_SCHEMA:
-            raise DistillError(f"schema={data.get('schema')!r}: unsupported DistillResult schema")
+            raise DistillError(f"DistillResult.schema: must be {RESULT_SCHEMA}, got {data.get('schema')!r}")
         return cls(
             config=DistillConfig.from_dict(data["config"]),
             cache_key=str(data["cache_key"]),
@@ -231,7 +231,8 @@ def _compute(
     long_idx = np.flatnonzero(~short)
     if long_idx.size == 0:
         raise DistillError(
-            f"min_length={config.min_length}: no episode is that long (longest has {int(lengths.max(initial=0))} steps)"
+            f"DistillConfig.min_length: must be ≤ {int(lengths.max(initial=0))} (the longest episode's steps; "
+            f"no episode is that long), got {config.min_length}"
         )
     digests = hash_episodes(dataset.observations, dataset.actions, starts[long_idx], ends[long_idx])
     dup_local = find_duplicates(digests)
@@ -246,14 +247,14 @@ def _compute(
     n_pairs = int(np.maximum(lengths[unique_idx] - 1, 0).sum())
     if config.k > n_pairs:
         raise DistillError(
-            f"k={config.k}: exceeds the {n_pairs} state-action pairs (t ≥ 1) of the {n_unique} unique "
-            f"episodes; use k ≤ {n_pairs}"
+            f"DistillConfig.k: must be ≤ {n_pairs} (the state-action pairs with t ≥ 1 of the {n_unique} unique "
+            f"episodes), got {config.k}"
         )
     n_keep = retained_count(config.alpha, n_unique)
     if n_keep == 0:
         raise DistillError(
-            f"alpha={config.alpha}: keeps ⌊α·{n_unique}⌋ = 0 of {n_unique} unique episodes; "
-            f"use alpha ≥ {1.0 / n_unique:.6g}"
+            f"DistillConfig.alpha: must be ≥ {1.0 / n_unique:.6g} (it keeps ⌊α·{n_unique}⌋ = 0 of {n_unique} "
+            f"unique episodes), got {config.alpha}"
         )
 
     # Lines 3, 6–7: cluster in content-hash order so the fit does not depend on file order.

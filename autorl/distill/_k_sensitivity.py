@@ -21,10 +21,11 @@ import numpy as np
 import numpy.typing as npt
 from sklearn.neighbors import NearestNeighbors
 
+from autorl._validate import number, positive_ints
 from autorl.data import OfflineDataset
 from autorl.distill._config import DistillConfig
 from autorl.distill._distill import distill_dataset
-from autorl.errors import DistillError
+from autorl.errors import ConfigError, DistillError
 
 __all__ = [
     "DEFAULT_KS",
@@ -170,23 +171,17 @@ class KSweepConfig:
     """Seed of the subsample (the same for every K)."""
 
     def __post_init__(self) -> None:
-        ks = tuple(self.ks)
-        if not ks or any(not isinstance(k, int) or isinstance(k, bool) or k < 1 for k in ks):
-            raise DistillError(f"ks={list(ks)!r}: must be a non-empty list of integers ≥ 1")
+        c = "KSweepConfig"
+        ks = positive_ints(c, "ks", tuple(self.ks) if isinstance(self.ks, (list, tuple)) else self.ks)
         if len(set(ks)) != len(ks):
-            raise DistillError(f"ks={list(ks)!r}: values must be distinct")
+            raise ConfigError(c, "ks", "values must be distinct", list(ks))
         object.__setattr__(self, "ks", ks)
         if not isinstance(self.distill, DistillConfig):
-            raise DistillError(f"distill={self.distill!r}: must be a DistillConfig")
-        for name in ("n_neighbors", "grid_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise DistillError(f"{name}={v!r}: must be an integer ≥ 1")
-        mp = self.max_points
-        if not isinstance(mp, int) or isinstance(mp, bool) or mp <= self.n_neighbors:
-            raise DistillError(f"max_points={mp!r}: must be an integer > n_neighbors ({self.n_neighbors})")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise DistillError(f"seed={self.seed!r}: must be an integer ≥ 0")
+            raise ConfigError(c, "distill", "must be a DistillConfig", self.distill)
+        number(c, "n_neighbors", self.n_neighbors, integer=True, ge=1)
+        number(c, "grid_size", self.grid_size, integer=True, ge=1)
+        number(c, "max_points", self.max_points, integer=True, gt=self.n_neighbors)
+        number(c, "seed", self.seed, integer=True, ge=0)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -5,6 +5,7 @@
   optimiser, stopped on a reconstruction-loss plateau, at ``max_steps``, or after
   ``fixed_steps``;
 * :class:`CVAEArtifact` — the frozen weights + training record the policy stage loads;
+  :class:`LossCurve` / :func:`loss_curve_from_history` — its loss curve, as the reports draw it;
 * :class:`CVAERegistry` and :func:`cvae_key` — content-addressed, exactly-once training
   shared by every trial, process and machine on one database.
 
@@ -13,8 +14,8 @@ Only :mod:`autorl.latent._d3rlpy` touches d3rlpy's torch internals.
 
 from __future__ import annotations
 
-from autorl.latent._artifact import CVAEArchitecture, CVAEArtifact
-from autorl.latent._config import DEFAULT_MAX_STEPS, CVAEConfig
+from autorl.latent._artifact import CVAEArchitecture, CVAEArtifact, LossCurve, loss_curve_from_history
+from autorl.latent._config import DEFAULT_MAX_STEPS, CVAEConfig, CVAENetworkConfig
 from autorl.latent._key import KEY_SCHEMA_VERSION, cvae_key, key_document, validate_key
 from autorl.latent._plateau import PlateauCheck, PlateauDetector, replay_plateau
 from autorl.latent._registry import (
@@ -38,9 +39,11 @@ __all__ = [
     "CVAEArchitecture",
     "CVAEArtifact",
     "CVAEConfig",
+    "CVAENetworkConfig",
     "CVAERegistry",
     "GCReport",
     "InMemoryArtifactStore",
+    "LossCurve",
     "PlateauCheck",
     "PlateauDetector",
     "RegistryEntry",
@@ -49,6 +52,7 @@ __all__ = [
     "cvae_key",
     "fit_cvae",
     "key_document",
+    "loss_curve_from_history",
     "open_registry",
     "replay_plateau",
     "resolve_artifact_store",

@@ -32,8 +32,9 @@ from typing import Any
 
 import sqlalchemy as sa
 
+from autorl._db import insert_ignore, root_cause
 from autorl.errors import RegistryError
-from autorl.latent._db import artifacts_table, insert_ignore, root_cause, uses_table
+from autorl.latent._db import artifacts_table, uses_table
 from autorl.latent._results import RegistryUse
 
 __all__ = [

@@ -11,13 +11,13 @@ paper's middle adaptive setting (δ = 6 %, W = 10k, P = 2; Appendix A.3).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from autorl._fs import canonical_json
-from autorl.errors import SpecError
+from autorl._validate import choice, from_dict, number, positive_ints, store_floats
+from autorl.errors import ConfigError
 
 __all__ = [
     "ACTIVATIONS",
@@ -25,6 +25,7 @@ __all__ = [
     "DEFAULT_MAX_STEPS",
     "OPTIMIZER_KWARGS",
     "CVAEConfig",
+    "CVAENetworkConfig",
 ]
 
 CONFIG_SCHEMA_VERSION = 1
@@ -49,16 +50,35 @@ OPTIMIZER_KWARGS: dict[str, frozenset[str]] = {
 Mode = Literal["adaptive", "fixed"]
 
 
-def _is_int(x: object) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+@dataclass(frozen=True, kw_only=True)
+class CVAENetworkConfig:
+    """The CVAE's network and loss: what the decoupled artifact and the coupled baseline share.
 
+    :class:`CVAEConfig` (the registry's pre-training) and
+    :class:`~autorl.policy.CoupledCVAEConfig` (stock PLAS's in-loop warm-up) both extend it, so
+    the two can be given the same network with the same fields and one validation.
+    """
 
-def _is_number(x: object) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+    learning_rate: float = 1e-4
+    """Imitator learning rate (d3rlpy ``imitator_learning_rate``)."""
+    beta: float = 0.5
+    """Weight of the KL term in the optimised loss (d3rlpy PLAS ``beta``)."""
+    hidden_units: tuple[int, ...] = (256, 256)
+    """Hidden layers of the imitator ``VectorEncoderFactory``."""
+    activation: str = "relu"
+    """Activation of the imitator ``VectorEncoderFactory``."""
+
+    def __post_init__(self) -> None:
+        c = type(self).__name__
+        store_floats(self, ("learning_rate", "beta"))
+        number(c, "learning_rate", self.learning_rate, gt=0)
+        number(c, "beta", self.beta, ge=0)
+        object.__setattr__(self, "hidden_units", positive_ints(c, "hidden_units", self.hidden_units))
+        choice(c, "activation", self.activation, ACTIVATIONS)
 
 
 @dataclass(frozen=True, kw_only=True)
-class CVAEConfig:
+class CVAEConfig(CVAENetworkConfig):
     """How to pre-train one CVAE (Algorithm 2, lines 1–14).
 
     Either adaptive (stop on a reconstruction-loss plateau, capped at ``max_steps``) or fixed
@@ -74,20 +94,12 @@ class CVAEConfig:
         'fixed'
     """
 
-    learning_rate: float = 1e-4
-    """Imitator learning rate (d3rlpy ``imitator_learning_rate``)."""
     optimizer: str = "adam"
     """d3rlpy optimizer factory type: ``adam``, ``adam_w``, ``sgd`` or ``rmsprop``."""
     optimizer_kwargs: Mapping[str, Any] = field(default_factory=dict)
     """Keyword arguments of that factory (e.g. ``{"weight_decay": 1e-4}``); JSON values only."""
-    beta: float = 0.5
-    """Weight of the KL term in the optimised loss (d3rlpy PLAS ``beta``)."""
     batch_size: int = 100
     """Transitions per update, sampled uniformly with replacement (d3rlpy PLAS ``batch_size``)."""
-    hidden_units: tuple[int, ...] = (256, 256)
-    """Hidden layers of the imitator ``VectorEncoderFactory``."""
-    activation: str = "relu"
-    """Activation of the imitator ``VectorEncoderFactory``."""
     delta: float = 0.06
     """Plateau threshold δ on the relative improvement Δ (Equation 8)."""
     window: int = 10_000
@@ -104,67 +116,48 @@ class CVAEConfig:
     """Torch device; not part of the key. Runs are bit-for-bit reproducible on CPU only."""
 
     def __post_init__(self) -> None:
-        # normalise containers so equal configs compare and serialise equally
+        super().__post_init__()
+        c = "CVAEConfig"
         object.__setattr__(self, "optimizer_kwargs", dict(self.optimizer_kwargs))
-        if isinstance(self.hidden_units, (list, tuple)):
-            object.__setattr__(self, "hidden_units", tuple(self.hidden_units))
-        self._validate()
-
-    def __hash__(self) -> int:
-        return hash(canonical_json(self.to_dict()))
-
-    # -- validation ------------------------------------------------------------------------
-    def _validate(self) -> None:
-        def bad(name: str, problem: str) -> SpecError:
-            return SpecError(f"{name}: {problem}, got {getattr(self, name)!r}")
-
-        if not _is_number(self.learning_rate) or self.learning_rate <= 0:
-            raise bad("learning_rate", "must be a positive number")
-        if self.optimizer not in OPTIMIZER_KWARGS:
-            raise bad("optimizer", f"must be one of {', '.join(OPTIMIZER_KWARGS)}")
+        store_floats(self, ("delta",))
+        choice(c, "optimizer", self.optimizer, OPTIMIZER_KWARGS)
         allowed = OPTIMIZER_KWARGS[self.optimizer]
         unknown = sorted(set(self.optimizer_kwargs) - allowed)
         if unknown:
-            raise SpecError(
-                f"optimizer_kwargs: unknown key(s) {', '.join(unknown)} for {self.optimizer}; "
-                f"allowed: {', '.join(sorted(allowed))}"
+            raise ConfigError(
+                c,
+                "optimizer_kwargs",
+                f"has unknown key(s) for {self.optimizer}; allowed: {', '.join(sorted(allowed))}",
+                unknown,
             )
         try:
             canonical_json(self.optimizer_kwargs)
-        except (TypeError, ValueError) as exc:
-            raise SpecError(f"optimizer_kwargs: values must be finite JSON values ({exc})") from None
-        if not _is_number(self.beta) or self.beta < 0:
-            raise bad("beta", "must be a number ≥ 0")
-        if not _is_int(self.batch_size) or self.batch_size < 1:
-            raise bad("batch_size", "must be an integer ≥ 1")
-        if (
-            not isinstance(self.hidden_units, tuple)
-            or not self.hidden_units
-            or not all(_is_int(h) and h >= 1 for h in self.hidden_units)
-        ):
-            raise bad("hidden_units", "must be a non-empty sequence of integers ≥ 1")
-        if self.activation not in ACTIVATIONS:
-            raise bad("activation", f"must be one of {', '.join(ACTIVATIONS)}")
-        if not _is_number(self.delta) or not 0.0 <= self.delta < 1.0:
-            raise bad("delta", "must be a number in [0, 1)")
-        if not _is_int(self.window) or self.window < 1:
-            raise bad("window", "must be an integer ≥ 1")
-        if not _is_int(self.patience) or self.patience < 1:
-            raise bad("patience", "must be an integer ≥ 1")
-        if self.max_steps is not None and (not _is_int(self.max_steps) or self.max_steps < 1):
-            raise bad("max_steps", "must be an integer ≥ 1 or None")
+        except (TypeError, ValueError):
+            raise ConfigError(
+                c, "optimizer_kwargs", "values must be finite JSON values", self.optimizer_kwargs
+            ) from None
+        number(c, "batch_size", self.batch_size, integer=True, ge=1)
+        number(c, "delta", self.delta, ge=0, lt=1)
+        number(c, "window", self.window, integer=True, ge=1)
+        number(c, "patience", self.patience, integer=True, ge=1)
+        if self.max_steps is not None:
+            number(c, "max_steps", self.max_steps, integer=True, ge=1)
         if self.fixed_steps is not None:
-            if not _is_int(self.fixed_steps) or self.fixed_steps < 1:
-                raise bad("fixed_steps", "must be an integer ≥ 1 or None")
+            number(c, "fixed_steps", self.fixed_steps, integer=True, ge=1)
             if self.max_steps is not None:
-                raise SpecError(
-                    "fixed_steps: mutually exclusive with max_steps (fixed mode trains exactly "
-                    "fixed_steps updates; adaptive mode stops on a plateau or at max_steps)"
+                raise ConfigError(
+                    c,
+                    "fixed_steps",
+                    "must be None when max_steps is set (fixed mode trains exactly fixed_steps updates; "
+                    "adaptive mode stops on a plateau or at max_steps)",
+                    self.fixed_steps,
                 )
-        if not _is_int(self.seed) or self.seed < 0:
-            raise bad("seed", "must be an integer ≥ 0")
+        number(c, "seed", self.seed, integer=True, ge=0)
         if not isinstance(self.device, str) or not self.device:
-            raise bad("device", "must be a torch device string such as 'cpu' or 'cuda:0'")
+            raise ConfigError(c, "device", "must be a torch device string such as 'cpu' or 'cuda:0'", self.device)
+
+    def __hash__(self) -> int:
+        return hash(canonical_json(self.to_dict()))
 
     # -- derived ---------------------------------------------------------------------------
     @property
@@ -222,13 +215,6 @@ class CVAEConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> CVAEConfig:
         """Inverse of :meth:`to_dict`; rejects unknown keys and other schema versions."""
         data = dict(data)
-        schema = data.pop("schema", CONFIG_SCHEMA_VERSION)
-        if schema != CONFIG_SCHEMA_VERSION:
-            raise SpecError(f"schema: CVAEConfig schema {schema!r} is not supported (expected {CONFIG_SCHEMA_VERSION})")
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise SpecError(f"{unknown[0]}: unknown CVAE config field (known: {', '.join(sorted(names))})")
-        if "hidden_units" in data and isinstance(data["hidden_units"], list):
+        if isinstance(data.get("hidden_units"), list):
             data["hidden_units"] = tuple(data["hidden_units"])
-        return cls(**data)
+        return from_dict(cls, data, schema=CONFIG_SCHEMA_VERSION)

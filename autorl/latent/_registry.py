@@ -50,7 +50,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from autorl._db import create_engine, open_optuna_storage, retrying, root_cause
 from autorl._fs import canonical_json
+from autorl._optuna_compat import rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
 from autorl.errors import ArtifactError, RegistryError
 from autorl.latent._artifact import CVAEArtifact
@@ -71,13 +73,13 @@ from autorl.latent._claims import (
     uses_by_key,
 )
 from autorl.latent._config import CVAEConfig
-from autorl.latent._db import create_engine, create_optuna_storage, ensure_tables, retrying, root_cause
+from autorl.latent._db import ensure_tables
 from autorl.latent._key import cvae_key, key_document, validate_key
 from autorl.latent._results import GCReport, RegistryEntry, RegistryResult, RegistryUse, entry_from_row
 from autorl.latent._store import describe_store, resolve_artifact_store, validate_artifact_id
 
 if TYPE_CHECKING:
-    from optuna.artifacts._protocol import ArtifactStore
+    from autorl._optuna_compat import ArtifactStore
 
 __all__ = [
     "REGISTRY_STUDY",
@@ -207,7 +209,7 @@ class CVAERegistry:
         self._engine.dispose()
         if self._optuna is not None:
             with contextlib.suppress(Exception):
-                self._optuna.engine.dispose()
+                rdb_engine(self._optuna).dispose()
 
     @property
     def store(self) -> ArtifactStore:
@@ -225,7 +227,7 @@ class CVAERegistry:
     def _optuna_storage(self) -> Any:
         with self._lock:
             if self._optuna is None:
-                self._optuna = create_optuna_storage(self.storage_url)
+                self._optuna = open_optuna_storage(self.storage_url)
             return self._optuna
 
     def _registry_study(self) -> Any:
@@ -589,13 +591,15 @@ class CVAERegistry:
 
     def _discard_payload(self, artifact_id: str, *, study: Any = None) -> None:
         """Remove a payload from the store and tombstone its study attribute (as optuna-dashboard does)."""
-        from optuna.artifacts._upload import ARTIFACTS_ATTR_PREFIX
+        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
 
         with contextlib.suppress(Exception):
             self.store.remove(artifact_id)
         with contextlib.suppress(Exception):
             study = study if study is not None else self._registry_study()
-            study._storage.set_study_system_attr(study._study_id, ARTIFACTS_ATTR_PREFIX + artifact_id, json.dumps(None))
+            study_storage(study).set_study_system_attr(
+                study_id(study), ARTIFACTS_ATTR_PREFIX + artifact_id, json.dumps(None)
+            )
 
     # -- load ---------------------------------------------------------------------------------
     def _load_row(self, row: dict[str, Any]) -> CVAEArtifact:
@@ -679,7 +683,7 @@ class CVAERegistry:
             for study in storage.get_all_studies():
                 if study.study_name == self.study_name:
                     continue
-                for trial in storage.get_all_trials(study._study_id, deepcopy=False):
+                for trial in storage.get_all_trials(study_id(study), deepcopy=False):
                     value = trial.user_attrs.get(TRIAL_ATTR_CVAE_KEY)
                     if isinstance(value, str):
                         keys.add(value)
@@ -691,12 +695,12 @@ class CVAERegistry:
 
     def _orphan_payloads(self, *, remove: bool) -> builtins.list[str]:
         """Registry-study artifacts that no row points to (uploads of refused builds)."""
-        from optuna.artifacts._upload import ARTIFACTS_ATTR_PREFIX
+        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
 
         if self._store is None:
             return []
         study = self._registry_study()
-        attrs = study._storage.get_study_system_attrs(study._study_id)
+        attrs = study_storage(study).get_study_system_attrs(study_id(study))
         rows = {str(r["key"]): r for r in read_rows(self._engine)}
         live = {str(r["artifact_id"]) for r in rows.values() if r["artifact_id"]}
         orphans = []

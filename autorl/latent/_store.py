@@ -16,10 +16,11 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
 
+from autorl._optuna_compat import filesystem_store_root
 from autorl.errors import ArtifactError, RegistryError
 
 if TYPE_CHECKING:
-    from optuna.artifacts._protocol import ArtifactStore
+    from autorl._optuna_compat import ArtifactStore
 
 __all__ = ["InMemoryArtifactStore", "describe_store", "resolve_artifact_store", "validate_artifact_id"]
 
@@ -120,9 +121,9 @@ def resolve_artifact_store(artifacts: str | os.PathLike[str] | ArtifactStore | A
 
 def describe_store(store: object) -> str:
     """A short human description (recorded in registry rows; not used to reopen the store)."""
-    base = getattr(store, "_base_path", None)
+    base = filesystem_store_root(store)
     if base is not None:
-        return f"file:{Path(base).resolve()}"
+        return f"file:{base.resolve()}"
     bucket = getattr(store, "bucket", None)
     if isinstance(bucket, str):
         return f"s3://{bucket}"

@@ -9,16 +9,16 @@ critic hyperparameters"). Its field names are the Optuna parameter names, so
 :class:`CoupledCVAEConfig` describes the coupled baseline's in-loop CVAE warm-up (Section 4.3,
 configuration (1)); :class:`EvaluationConfig` the evaluation protocol (Appendix A.3: 10 env
 seeds × 10 episodes). All three validate on construction and raise
-:class:`~autorl.errors.SpecError` whose message starts with ``<Class>.<field>``.
+:class:`~autorl.errors.ConfigError` (``<Class>.<field>: must be …, got …``).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
-from autorl.errors import SpecError
+from autorl._validate import choice, flag, from_dict, number, optional_number, store_floats
+from autorl.latent._config import CVAENetworkConfig
 
 __all__ = [
     "ACTIVATIONS",
@@ -33,41 +33,10 @@ CONFIG_SCHEMA_VERSION = 1
 """Version of the ``to_dict`` layout of the configs in this module."""
 
 ACTIVATIONS = ("relu", "tanh", "swish", "gelu")
-"""Activations d3rlpy's ``VectorEncoderFactory`` accepts that make sense for an MLP."""
+"""Actor/critic activations (d3rlpy ``VectorEncoderFactory`` names that make sense for an MLP)."""
 
 OPTIMIZERS = ("adam", "adamw")
 """Optimiser families for actor and critic (d3rlpy ``AdamFactory`` / ``AdamWFactory``)."""
-
-
-def _fail(cls: str, name: str, problem: str, value: Any) -> SpecError:
-    return SpecError(f"{cls}.{name}: {problem}, got {value!r}")
-
-
-def _check_number(cls: str, name: str, value: Any, *, integer: bool = False) -> float:
-    """Reject bools, strings and non-finite numbers; return the value as float."""
-    ok = isinstance(value, int) if integer else isinstance(value, int | float)
-    if isinstance(value, bool) or not ok:
-        raise _fail(cls, name, "must be an integer" if integer else "must be a number", value)
-    if not math.isfinite(float(value)):
-        raise _fail(cls, name, "must be finite", value)
-    return float(value)
-
-
-def _coerce_floats(obj: Any, names: tuple[str, ...]) -> None:
-    """Store ints given for float fields as floats (Optuna and YAML may give ``1`` for ``1.0``)."""
-    for name in names:
-        value = getattr(obj, name)
-        if isinstance(value, int) and not isinstance(value, bool):
-            object.__setattr__(obj, name, float(value))
-
-
-def _from_dict(cls: Any, data: dict[str, Any]) -> Any:
-    known = {f.name for f in fields(cls)}
-    body = {k: v for k, v in data.items() if k != "schema"}
-    unknown = sorted(set(body) - known)
-    if unknown:
-        raise SpecError(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    return cls(**body)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,7 +99,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         c = "PolicyConfig"
-        _coerce_floats(
+        store_floats(
             self,
             (
                 "actor_learning_rate",
@@ -143,11 +112,11 @@ class PolicyConfig:
                 "adam_eps",
                 "actor_weight_decay",
                 "critic_weight_decay",
+                "clip_grad_norm",
             ),
         )
         for name in ("actor_learning_rate", "critic_learning_rate", "adam_eps"):
-            if _check_number(c, name, getattr(self, name)) <= 0:
-                raise _fail(c, name, "must be > 0", getattr(self, name))
+            number(c, name, getattr(self, name), gt=0)
         for name in (
             "batch_size",
             "n_critics",
@@ -156,31 +125,18 @@ class PolicyConfig:
             "critic_hidden_size",
             "critic_hidden_layers",
         ):
-            if _check_number(c, name, getattr(self, name), integer=True) < 1:
-                raise _fail(c, name, "must be ≥ 1", getattr(self, name))
-        if not 0 < _check_number(c, "gamma", self.gamma) <= 1:
-            raise _fail(c, "gamma", "must be in (0, 1]", self.gamma)
-        if not 0 < _check_number(c, "tau", self.tau) <= 1:
-            raise _fail(c, "tau", "must be in (0, 1]", self.tau)
-        if not 0 <= _check_number(c, "lam", self.lam) <= 1:
-            raise _fail(c, "lam", "must be in [0, 1]", self.lam)
+            number(c, name, getattr(self, name), integer=True, ge=1)
+        number(c, "gamma", self.gamma, gt=0, le=1)
+        number(c, "tau", self.tau, gt=0, le=1)
+        number(c, "lam", self.lam, ge=0, le=1)
         for name in ("adam_beta1", "adam_beta2"):
-            if not 0 <= _check_number(c, name, getattr(self, name)) < 1:
-                raise _fail(c, name, "must be in [0, 1)", getattr(self, name))
+            number(c, name, getattr(self, name), ge=0, lt=1)
         for name in ("actor_weight_decay", "critic_weight_decay"):
-            if _check_number(c, name, getattr(self, name)) < 0:
-                raise _fail(c, name, "must be ≥ 0", getattr(self, name))
-        if self.activation not in ACTIVATIONS:
-            raise _fail(c, "activation", f"must be one of {', '.join(ACTIVATIONS)}", self.activation)
-        if self.optimizer not in OPTIMIZERS:
-            raise _fail(c, "optimizer", f"must be one of {', '.join(OPTIMIZERS)}", self.optimizer)
-        if not isinstance(self.critic_layer_norm, bool):
-            raise _fail(c, "critic_layer_norm", "must be a bool", self.critic_layer_norm)
-        if self.clip_grad_norm is not None:
-            if isinstance(self.clip_grad_norm, int) and not isinstance(self.clip_grad_norm, bool):
-                object.__setattr__(self, "clip_grad_norm", float(self.clip_grad_norm))
-            if _check_number(c, "clip_grad_norm", self.clip_grad_norm) <= 0:
-                raise _fail(c, "clip_grad_norm", "must be > 0 or None", self.clip_grad_norm)
+            number(c, name, getattr(self, name), ge=0)
+        choice(c, "activation", self.activation, ACTIVATIONS)
+        choice(c, "optimizer", self.optimizer, OPTIMIZERS)
+        flag(c, "critic_layer_norm", self.critic_layer_norm)
+        optional_number(c, "clip_grad_norm", self.clip_grad_norm, gt=0)
 
     @property
     def actor_hidden_units(self) -> tuple[int, ...]:
@@ -198,55 +154,36 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        """Rebuild from :meth:`to_dict` output; unknown keys raise :class:`SpecError`."""
-        result: PolicyConfig = _from_dict(cls, data)
-        return result
+        """Rebuild from :meth:`to_dict` output; unknown keys raise :class:`~autorl.errors.ConfigError`."""
+        return from_dict(cls, data, schema=CONFIG_SCHEMA_VERSION)
 
 
 @dataclass(frozen=True, kw_only=True)
-class CoupledCVAEConfig:
+class CoupledCVAEConfig(CVAENetworkConfig):
     """The coupled baseline's CVAE: trained inside PLAS's own warm-up (Section 4.3, config (1)).
 
     Stock d3rlpy PLAS: the first ``warmup_steps`` gradient steps train only the CVAE on D_full
     (here ``warmup_fraction`` × the run's total steps, Appendix A.3: "50% of the total steps"),
-    the rest train only actor and critics. Known d3rlpy 2.8.1 quirk kept on purpose (this *is*
-    the stock baseline): the CVAE optimiser is built from the critic's optimiser factory, so
-    it inherits :class:`PolicyConfig`'s critic optimiser settings (family, betas, eps, critic
-    weight decay, grad clipping) with :attr:`learning_rate` as its learning rate. At d3rlpy
-    defaults the two factories are identical, so the paper's baseline is unaffected.
+    the rest train only actor and critics. The network fields (``learning_rate``, ``beta``,
+    ``hidden_units``, ``activation``) are :class:`~autorl.latent.CVAENetworkConfig`'s, the same
+    ones a decoupled :class:`~autorl.latent.CVAEConfig` has. Known d3rlpy 2.8.1 quirk kept on
+    purpose (this *is* the stock baseline): the CVAE optimiser is built from the critic's
+    optimiser factory, so it inherits :class:`PolicyConfig`'s critic optimiser settings (family,
+    betas, eps, critic weight decay, grad clipping) with :attr:`learning_rate` as its learning
+    rate. At d3rlpy defaults the two factories are identical, so the paper's baseline is unaffected.
     """
 
     warmup_fraction: float = 0.5
     """Fraction of the total steps spent on the CVAE warm-up (ignored if ``warmup_steps`` set)."""
     warmup_steps: int | None = None
     """Absolute warm-up steps, overriding ``warmup_fraction``."""
-    hidden_units: tuple[int, ...] = (256, 256)
-    """Hidden layers of the CVAE encoder and decoder (d3rlpy's imitator encoder factory)."""
-    activation: str = "relu"
-    """Activation of the CVAE encoder and decoder."""
-    learning_rate: float = 1e-4
-    """CVAE learning rate (d3rlpy's ``imitator_learning_rate``)."""
-    beta: float = 0.5
-    """KL weight of the CVAE loss (d3rlpy's ``beta``)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         c = "CoupledCVAEConfig"
-        _coerce_floats(self, ("warmup_fraction", "learning_rate", "beta"))
-        object.__setattr__(self, "hidden_units", tuple(self.hidden_units))
-        if not 0 <= _check_number(c, "warmup_fraction", self.warmup_fraction) < 1:
-            raise _fail(c, "warmup_fraction", "must be in [0, 1)", self.warmup_fraction)
-        if self.warmup_steps is not None and _check_number(c, "warmup_steps", self.warmup_steps, integer=True) < 0:
-            raise _fail(c, "warmup_steps", "must be ≥ 0 or None", self.warmup_steps)
-        if not self.hidden_units or any(
-            isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden_units
-        ):
-            raise _fail(c, "hidden_units", "must be a non-empty tuple of positive ints", self.hidden_units)
-        if self.activation not in ACTIVATIONS:
-            raise _fail(c, "activation", f"must be one of {', '.join(ACTIVATIONS)}", self.activation)
-        if _check_number(c, "learning_rate", self.learning_rate) <= 0:
-            raise _fail(c, "learning_rate", "must be > 0", self.learning_rate)
-        if _check_number(c, "beta", self.beta) < 0:
-            raise _fail(c, "beta", "must be ≥ 0", self.beta)
+        store_floats(self, ("warmup_fraction",))
+        number(c, "warmup_fraction", self.warmup_fraction, ge=0, lt=1)
+        optional_number(c, "warmup_steps", self.warmup_steps, integer=True, ge=0)
 
     def resolve_warmup(self, total_steps: int) -> int:
         """Warm-up steps for a run of ``total_steps`` gradient steps."""
@@ -264,8 +201,7 @@ class CoupledCVAEConfig:
         data = dict(data)
         if "hidden_units" in data:
             data["hidden_units"] = tuple(data["hidden_units"])
-        result: CoupledCVAEConfig = _from_dict(cls, data)
-        return result
+        return from_dict(cls, data, schema=CONFIG_SCHEMA_VERSION)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -295,17 +231,12 @@ class EvaluationConfig:
 
     def __post_init__(self) -> None:
         c = "EvaluationConfig"
-        for name in ("n_seeds", "n_episodes"):
-            if _check_number(c, name, getattr(self, name), integer=True) < 1:
-                raise _fail(c, name, "must be ≥ 1", getattr(self, name))
-        if _check_number(c, "seed", self.seed, integer=True) < 0:
-            raise _fail(c, "seed", "must be ≥ 0", self.seed)
-        if self.vectorization not in ("auto", "sync", "async"):
-            raise _fail(c, "vectorization", "must be auto, sync or async", self.vectorization)
-        for name in ("n_envs", "n_workers"):
-            value = getattr(self, name)
-            if value is not None and _check_number(c, name, value, integer=True) < 1:
-                raise _fail(c, name, "must be ≥ 1 or None", value)
+        number(c, "n_seeds", self.n_seeds, integer=True, ge=1)
+        number(c, "n_episodes", self.n_episodes, integer=True, ge=1)
+        number(c, "seed", self.seed, integer=True, ge=0)
+        choice(c, "vectorization", self.vectorization, ("auto", "sync", "async"))
+        optional_number(c, "n_envs", self.n_envs, integer=True, ge=1)
+        optional_number(c, "n_workers", self.n_workers, integer=True, ge=1)
 
     @property
     def seeds(self) -> tuple[int, ...]:
@@ -321,5 +252,4 @@ class EvaluationConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EvaluationConfig:
-        result: EvaluationConfig = _from_dict(cls, data)
-        return result
+        return from_dict(cls, data, schema=CONFIG_SCHEMA_VERSION)

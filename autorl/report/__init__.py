@@ -26,6 +26,7 @@ from autorl.report._study import (
     serve_dashboard,
     write_study_report,
 )
+from autorl.report._tables import results_csv, results_markdown, write_results_tables
 
 __all__ = [
     "ComputeSavedInfo",
@@ -50,8 +51,11 @@ __all__ = [
     "plot_plateau",
     "plot_results_table",
     "plot_rewards",
+    "results_csv",
+    "results_markdown",
     "reward_info",
     "serve_dashboard",
     "write_paper_figures",
+    "write_results_tables",
     "write_study_report",
 ]

@@ -33,7 +33,7 @@ from autorl.latent import LossCurve
 from autorl.report._k_sensitivity import plot_k_sensitivity
 from autorl.report._loss import LossCurveLine, LossCurvesInfo, palette_color, plot_loss_curves
 from autorl.report._study import figures_to_html
-from autorl.study import ReproduceResult
+from autorl.reproduce import ReproduceResult
 
 __all__ = [
     "PlateauInfo",

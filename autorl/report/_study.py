@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from autorl._db import open_optuna_storage
 from autorl._fs import atomic_write_text
 from autorl.latent import CVAEArtifact, CVAERegistry
 from autorl.report._loss import loss_curves_info, plot_loss_curves
-from autorl.study import ComputeReport, compute_report, create_storage
+from autorl.study import ComputeReport, compute_report
 
 __all__ = [
     "ComputeSavedInfo",
@@ -88,7 +89,7 @@ def write_study_report(
     from autorl.errors import AutorlError
 
     try:
-        study = optuna.load_study(study_name=study_name, storage=create_storage(storage))
+        study = optuna.load_study(study_name=study_name, storage=open_optuna_storage(storage))
     except KeyError:
         raise AutorlError(f"no study {study_name!r} in {storage}") from None
     figures: list[tuple[str, Any]] = [
@@ -136,5 +137,5 @@ def serve_dashboard(
     root = Path(artifacts)
     root.mkdir(parents=True, exist_ok=True)
     optuna_dashboard.run_server(
-        create_storage(storage), host=host, port=port, artifact_store=FileSystemArtifactStore(str(root))
+        open_optuna_storage(storage), host=host, port=port, artifact_store=FileSystemArtifactStore(str(root))
     )

@@ -14,39 +14,21 @@ from typing import Any
 import optuna
 
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
-from autorl.study._objective import LATENT_PARAMS, Objective, SearchSpace, cvae_config_for
-from autorl.study._optuna import build_pruner, build_sampler, create_storage
-from autorl.study._reproduce import reproduce
-from autorl.study._reproduce_plan import ConfigurationPlan, ReproducePlan, plan_reproduction
-from autorl.study._reproduce_runs import RunResult
-from autorl.study._reproduce_spec import CONFIGURATION_NAMES, ReproduceSpec, load_reproduce_spec, parse_reproduce_spec
-from autorl.study._reproduce_table import (
-    ConfigurationSummary,
-    ReproduceResult,
-    results_markdown,
-    summarize_runs,
-    write_results,
-)
+from autorl.study._objective import Objective, SearchSpace
+from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
-from autorl.study._space import CategoricalParam, FloatParam, IntParam, suggest
-from autorl.study._spec import BUDGET_PRESETS, StudySpec, load_spec, parse_spec
+from autorl.study._space import CategoricalParam, FloatParam, IntParam, space_section, suggest
+from autorl.study._spec import BUDGET_PRESETS, LATENT_PARAMS, StudySpec, load_spec, parse_spec
 
 __all__ = [
     "BUDGET_PRESETS",
-    "CONFIGURATION_NAMES",
     "LATENT_PARAMS",
     "CategoricalParam",
     "ComputeReport",
-    "ConfigurationPlan",
-    "ConfigurationSummary",
     "FloatParam",
     "IntParam",
     "Ledger",
     "Objective",
-    "ReproducePlan",
-    "ReproduceResult",
-    "ReproduceSpec",
-    "RunResult",
     "SearchSpace",
     "StudySpec",
     "StudySummary",
@@ -54,24 +36,16 @@ __all__ = [
     "build_pruner",
     "build_sampler",
     "compute_report",
-    "create_storage",
-    "cvae_config_for",
     "join_study",
-    "load_reproduce_spec",
     "load_spec",
     "optimize",
-    "parse_reproduce_spec",
     "parse_spec",
-    "plan_reproduction",
     "prepare_dataset",
     "reap_orphans",
-    "reproduce",
-    "results_markdown",
     "run_study",
+    "space_section",
     "suggest",
-    "summarize_runs",
     "summarize_study",
-    "write_results",
 ]
 
 

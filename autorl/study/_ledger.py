@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 
-from autorl.latent._db import create_engine, retrying
+from autorl._db import create_engine, retrying
+
+if TYPE_CHECKING:
+    from autorl.run import RunRecord
 
 __all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report"]
 
@@ -79,6 +82,28 @@ class TrialCompute:
     def coupled_equivalent_seconds(self) -> float:
         per_step = self.artifact_seconds / self.artifact_steps if self.artifact_steps else 0.0
         return self.policy_steps * per_step + self.policy_seconds + self.eval_seconds
+
+    @classmethod
+    def from_record(cls, record: RunRecord, *, study_name: str, trial_number: int, state: str) -> TrialCompute:
+        """The ledger row of one trial's run."""
+        c = record.cvae
+        return cls(
+            study_name=study_name,
+            trial_number=trial_number,
+            state=state,
+            cvae_key=c.key or "coupled",
+            subset_key=c.subset_key,
+            cvae_reused=c.reused,
+            cvae_steps=c.steps_trained,
+            cvae_seconds=c.seconds_trained,
+            cvae_seconds_saved=c.seconds_saved,
+            artifact_steps=c.steps,
+            artifact_seconds=c.seconds,
+            distill_seconds=record.distill_seconds,
+            policy_steps=record.policy_steps,
+            policy_seconds=record.policy_seconds,
+            eval_seconds=record.eval_seconds,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -1,8 +1,7 @@
-"""Optuna components by name (samplers, pruners) and the storage settings measured here.
+"""Optuna components by name: samplers and pruners from a spec's ``{name, kwargs}``.
 
-DESIGN.md §5: SQLite holds a few local workers with a connect timeout ≥ 5 s (we use 60) and
-WAL; PostgreSQL gets ``pool_pre_ping``; heartbeats plus ``RetryHeartbeatStaleTrialCallback`` re-queue a
-killed worker's trial once someone calls ``fail_stale_trials``.
+The storage is opened by :func:`autorl._db.open_optuna_storage` (the one factory, with the
+settings measured in DESIGN.md §5).
 """
 
 from __future__ import annotations
@@ -12,10 +11,9 @@ from typing import Any
 import optuna
 
 from autorl.errors import SpecError
-from autorl.latent._db import create_engine, engine_kwargs_for
-from autorl.study._spec import OptunaComponentSpec, StorageSpec
+from autorl.study._spec import OptunaComponentSpec
 
-__all__ = ["build_pruner", "build_sampler", "create_storage", "uses_wilcoxon"]
+__all__ = ["build_pruner", "build_sampler", "uses_wilcoxon"]
 
 
 def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: Any) -> Any:
@@ -67,24 +65,3 @@ def uses_wilcoxon(spec: OptunaComponentSpec) -> bool:
         return True
     wrapped = spec.kwargs.get("wrapped_pruner")
     return spec.name == "PatientPruner" and isinstance(wrapped, dict) and wrapped.get("name") == "WilcoxonPruner"
-
-
-def create_storage(url: str, settings: StorageSpec | None = None) -> optuna.storages.RDBStorage:
-    """An ``RDBStorage`` with heartbeats and retry of failed trials, on SQLite or PostgreSQL."""
-    import warnings
-
-    settings = settings or StorageSpec()
-    # the registry's engine factory creates a SQLite file's folder and switches it to WAL
-    create_engine(url).dispose()
-
-    with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna since 2.9; we rely on them knowingly
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return optuna.storages.RDBStorage(
-            url,
-            engine_kwargs=engine_kwargs_for(url),
-            heartbeat_interval=settings.heartbeat_interval,
-            grace_period=settings.grace_period,
-            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
-                max_retry=settings.max_retry
-            ),
-        )

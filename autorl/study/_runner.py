@@ -20,14 +20,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import optuna
-import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl.data import OfflineDataset, collect_to_file, load_dataset
+from autorl._db import open_optuna_storage
+from autorl._optuna_compat import heartbeat_trial_ids, study_storage, trial_id
+from autorl.data import OfflineDataset
 from autorl.errors import AutorlError, SpecError
+from autorl.run import ensure_dataset
 from autorl.study._ledger import Ledger, compute_report
 from autorl.study._objective import Objective, SearchSpace
-from autorl.study._optuna import build_pruner, build_sampler, create_storage
+from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._spec import StudySpec
 
 __all__ = ["StudySummary", "join_study", "prepare_dataset", "reap_orphans", "run_study", "summarize_study"]
@@ -36,35 +38,15 @@ _COUNTED = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
 def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset:
-    """Load D_full from ``dataset.path``, collecting it there first if it is missing.
-
-    Collection is deterministic for its seed, so workers on other machines that collect their
-    own copy get the same fingerprint (and so the same CVAE keys).
-    """
-    path = spec.dataset_path
-    if path.exists():
-        return load_dataset(path)
-    c = spec.dataset.collect
-    if c is None:
-        raise SpecError(f"dataset.path: {path} does not exist and the spec has no dataset.collect section")
-    return collect_to_file(
-        path,
-        task=spec.task,
-        behaviour=c.behaviour,
-        n_episodes=c.episodes,
-        seed=c.seed,
-        workers=c.workers,
-        timesteps=c.timesteps,
-        progress=progress,
-        extra={"study": spec.name},
-    )
+    """Load D_full from ``dataset.path``, collecting it there first if it is missing."""
+    return ensure_dataset(spec.dataset_ref, progress=progress, extra={"study": spec.name})
 
 
 def _counted(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=_COUNTED))
 
 
-def reap_orphans(study: optuna.Study, storage: optuna.storages.RDBStorage, grace_period: float) -> list[int]:
+def reap_orphans(study: optuna.Study, grace_period: float) -> list[int]:
     """FAIL RUNNING trials that never wrote a heartbeat and started over ``grace_period`` s ago."""
     import warnings
 
@@ -74,22 +56,21 @@ def reap_orphans(study: optuna.Study, storage: optuna.storages.RDBStorage, grace
     running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     if not running:
         return []
-    engine = storage.engine
-    with engine.connect() as conn:
-        beating = {r[0] for r in conn.execute(sa.text("SELECT trial_id FROM trial_heartbeats"))}
+    beating = heartbeat_trial_ids(study)
+    storage = study_storage(study)
     now = time.time()
     reaped = []
     for t in running:
         started = t.datetime_start.timestamp() if t.datetime_start else now
-        if t._trial_id not in beating and now - started > grace_period:
-            storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        if trial_id(t) not in beating and now - started > grace_period:
+            storage.set_trial_state_values(trial_id(t), TrialState.FAIL)
             study.enqueue_trial(t.params, user_attrs={"retried_from": t.number})
             reaped.append(t.number)
     return reaped
 
 
 def _make_study(spec: StudySpec, study_name: str, storage_url: str, *, worker: int, create: bool) -> optuna.Study:
-    storage = create_storage(storage_url, spec.storage)
+    storage = open_optuna_storage(storage_url, heartbeat=spec.storage.heartbeat)
     sampler = build_sampler(spec.sampler, seed=spec.seed + worker)
     pruner = build_pruner(spec.pruner)
     if create:
@@ -190,7 +171,7 @@ def run_study(
     study = _make_study(spec, name, url, worker=0, create=True)
     Ledger(url).dispose()  # our tables exist before any worker starts
     study.set_user_attr("spec", spec.model_dump(mode="json"))
-    reap_orphans(study, study._storage, spec.storage.grace_period)  # type: ignore[arg-type]
+    reap_orphans(study, spec.storage.grace_period)
     if workers == 1:
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
         try:
@@ -215,7 +196,7 @@ def run_study(
         failed = [p.exitcode for p in procs if p.exitcode != 0]
         if failed:
             print(f"warning: {len(failed)} worker(s) exited with codes {failed}", file=sys.stderr)
-    reap_orphans(study, study._storage, spec.storage.grace_period)  # type: ignore[arg-type]
+    reap_orphans(study, spec.storage.grace_period)
     totals = compute_report(url, name).totals
     study.set_user_attr("compute", totals)
     return study
@@ -226,7 +207,7 @@ def join_study(spec: StudySpec, *, storage: str, study_name: str | None = None, 
     name = study_name or spec.name
     prepare_dataset(spec, progress=False)
     try:
-        optuna.load_study(study_name=name, storage=create_storage(storage, spec.storage))
+        optuna.load_study(study_name=name, storage=open_optuna_storage(storage, heartbeat=spec.storage.heartbeat))
     except KeyError:
         raise AutorlError(f"no study {name!r} in {storage}; start it with `autorl optimize` first") from None
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))

@@ -8,12 +8,37 @@ names equal config field names, so ``PolicyConfig(**study.best_params)`` works.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 import optuna
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
-__all__ = ["CategoricalParam", "FloatParam", "IntParam", "Param", "ParamValue", "is_searched", "suggest", "values_of"]
+from autorl.errors import ConfigError
+from autorl.run._sections import CONFIG_FIELD, config_error
+
+__all__ = [
+    "CategoricalParam",
+    "FloatParam",
+    "IntParam",
+    "Param",
+    "ParamValue",
+    "is_searched",
+    "space_section",
+    "suggest",
+    "values_of",
+]
 
 Scalar = float | int | str | bool | None
 
@@ -120,3 +145,49 @@ def suggest(trial: optuna.Trial, name: str, value: object) -> Any:
     if isinstance(value, CategoricalParam):
         return trial.suggest_categorical(name, value.choices)
     return value
+
+
+def space_section(*owners: tuple[type[Any], Sequence[str] | None]) -> AfterValidator:
+    """``Annotated`` metadata checking a ``dict[str, ParamValue]`` section against configs.
+
+    Args:
+        owners: ``(config class, field names or None for all)`` pairs; a key belongs to the
+            first owner that has it.
+
+    The literals are checked together (so cross-field rules apply), then every value each
+    searched key can take, on top of the literals.
+    """
+    known: dict[str, type[Any]] = {}
+    for cls, names in owners:
+        for n in names if names is not None else [f.name for f in dataclasses.fields(cls)]:
+            known.setdefault(n, cls)
+
+    def check(section: dict[str, Any]) -> dict[str, Any]:
+        for name in section:
+            if name not in known:
+                raise PydanticCustomError(
+                    CONFIG_FIELD,
+                    "{message}",
+                    {"field": str(name), "message": f"unknown parameter; known: {', '.join(sorted(known))}"},
+                )
+        literals = {n: v for n, v in section.items() if not is_searched(v)}
+        by_owner: dict[type[Any], dict[str, Any]] = {}
+        for n, v in literals.items():
+            by_owner.setdefault(known[n], {})[n] = tuple(v) if isinstance(v, list) else v
+        for cls, body in by_owner.items():
+            try:
+                cls(**body)
+            except ConfigError as exc:
+                raise config_error(exc) from None
+        for name, value in section.items():
+            if not is_searched(value):
+                continue
+            cls = known[name]
+            for candidate in values_of(value):
+                try:
+                    cls(**{**by_owner.get(cls, {}), name: candidate})
+                except ConfigError as exc:
+                    raise config_error(exc, field=name) from None
+        return section
+
+    return AfterValidator(check)

@@ -7,27 +7,29 @@ before anything touches a database.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from autorl._db import HeartbeatSettings
 from autorl.data import resolve_task
+from autorl.distill import DistillConfig
 from autorl.errors import AutorlError, SpecError
-from autorl.study._space import ParamValue, is_searched, values_of
+from autorl.latent import CVAEConfig
+from autorl.policy import PolicyConfig
+from autorl.run import DatasetRef
+from autorl.run._sections import ConfigSection, DatasetSpec, format_errors, read_yaml
+from autorl.study._space import ParamValue, is_searched, space_section
 
 __all__ = [
     "BUDGET_PRESETS",
+    "LATENT_PARAMS",
     "BudgetSpec",
-    "CollectSpec",
     "DatasetSpec",
-    "DistillSpec",
-    "LatentSpec",
     "OptunaComponentSpec",
     "StorageSpec",
     "StudySpec",
@@ -45,99 +47,21 @@ BUDGET_PRESETS: dict[str, dict[str, Any]] = {
 }
 """Budget defaults per preset; fields given in the spec override them."""
 
+LATENT_PARAMS = ("delta", "window", "patience", "alpha")
+"""The paper's latent settings (δ, W, P, α): suggested first, in this order, when searched."""
+
+LATENT_DEFAULTS: dict[str, Any] = {"delta": 0.06, "window": 10_000, "patience": 2, "alpha": 0.5}
+"""The paper's middle adaptive setting (Appendix A.3) and α = 0.5 (Section 4.3)."""
+
+_CVAE_FIELDS = tuple(n for n in CVAEConfig.__dataclass_fields__ if n != "device")
+
 
 class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class CollectSpec(_Spec):
-    """How to generate the dataset when ``dataset.path`` does not exist yet."""
-
-    behaviour: Literal["scripted", "ddpg-her"] = "scripted"
-    episodes: int = Field(default=300, ge=1)
-    seed: int = 0
-    workers: int | None = Field(default=None, ge=1)
-    timesteps: int | None = Field(default=None, ge=1)
-    """ddpg-her only: cap on agent training timesteps."""
-
-
-class DatasetSpec(_Spec):
-    """The full dataset D_full: a path, collected there first if missing."""
-
-    path: str | None = None
-    """HDF5 file; default ``studies/data/<study name>.h5``."""
-    collect: CollectSpec | None = None
-    """How to collect it if the file is missing (omit to require an existing file)."""
-
-
-class DistillSpec(_Spec):
-    """Algorithm 1 settings other than α (which is a latent setting, possibly searched)."""
-
-    k: int = Field(default=2000, ge=1)
-    w_tq: float = Field(default=1.0, ge=0)
-    w_saco: float = Field(default=1.0, ge=0)
-    tau: float = Field(default=0.05, gt=0)
-    min_length: int = Field(default=2, ge=1)
-    seed: int = 0
-    enabled: bool = True
-    """False trains the CVAE on D_full (no distillation)."""
-
-
-def _check_range(value: Any, *, lo: float | None, hi: float | None, lo_open: bool, hi_open: bool, integer: bool) -> Any:
-    lb = "(" if lo_open else "["
-    rb = ")" if hi_open else "]"
-    if lo is not None and hi is not None:
-        rule = f"must be in {lb}{lo:g}, {hi:g}{rb}"
-    elif lo is not None:
-        rule = f"must be {'>' if lo_open else '≥'} {lo:g}"
-    else:
-        rule = f"must be {'<' if hi_open else '≤'} {hi:g}"
-    for v in values_of(value):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not float(v).is_integer()):
-            raise ValueError(f"{rule} ({'an integer' if integer else 'a number'}), got {v!r}")
-        if lo is not None and (v <= lo if lo_open else v < lo):
-            raise ValueError(f"{rule}, got {v!r}")
-        if hi is not None and (v >= hi if hi_open else v > hi):
-            raise ValueError(f"{rule}, got {v!r}")
-    return value
-
-
-class LatentSpec(_Spec):
-    """The latent stage: δ, W, P, α fixed or searched, plus the CVAE's own settings."""
-
-    delta: ParamValue = 0.06
-    window: ParamValue = 10_000
-    patience: ParamValue = 2
-    alpha: ParamValue = 0.5
-    max_steps: int | None = Field(default=None, ge=1)
-    fixed_steps: int | None = Field(default=None, ge=1)
-    learning_rate: float = Field(default=1e-4, gt=0)
-    beta: float = Field(default=0.5, ge=0)
-    batch_size: int = Field(default=100, ge=1)
-    hidden_units: list[int] = Field(default_factory=lambda: [256, 256], min_length=1)
-    activation: str = "relu"
-    seed: int = 0
-
-    @field_validator("delta")
-    @classmethod
-    def _delta(cls, v: Any) -> Any:
-        return _check_range(v, lo=0, hi=1, lo_open=True, hi_open=True, integer=False)
-
-    @field_validator("window", "patience")
-    @classmethod
-    def _positive_int(cls, v: Any) -> Any:
-        return _check_range(v, lo=1, hi=None, lo_open=False, hi_open=False, integer=True)
-
-    @field_validator("alpha")
-    @classmethod
-    def _alpha(cls, v: Any) -> Any:
-        return _check_range(v, lo=0, hi=1, lo_open=True, hi_open=False, integer=False)
-
-    @model_validator(mode="after")
-    def _modes(self) -> LatentSpec:
-        if self.fixed_steps is not None and self.max_steps is not None:
-            raise ValueError("give max_steps (adaptive) or fixed_steps (fixed), not both")
-        return self
+def _latent_defaults(value: Any) -> Any:
+    return {**LATENT_DEFAULTS, **value} if isinstance(value, Mapping) else value
 
 
 class BudgetSpec(_Spec):
@@ -179,6 +103,13 @@ class StorageSpec(_Spec):
     max_retry: int = Field(default=2, ge=0)
     """Times a failed (e.g. killed) trial is re-queued."""
 
+    @property
+    def heartbeat(self) -> HeartbeatSettings:
+        """The trial heartbeat settings :func:`autorl._db.open_optuna_storage` takes."""
+        return HeartbeatSettings(
+            interval=self.heartbeat_interval, grace_period=self.grace_period, max_retry=self.max_retry
+        )
+
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 
@@ -190,10 +121,19 @@ class StudySpec(_Spec):
     task: str
     seed: int = 0
     dataset: DatasetSpec = Field(default_factory=DatasetSpec)
-    distill: DistillSpec = Field(default_factory=DistillSpec)
-    latent: LatentSpec = Field(default_factory=LatentSpec)
-    policy: dict[str, ParamValue] = Field(default_factory=dict)
-    """PolicyConfig fields: literals or distributions (the policy/critic search space)."""
+    distill: Annotated[DistillConfig | None, ConfigSection(DistillConfig, exclude=("alpha",), nullable=True)] = Field(
+        default_factory=DistillConfig
+    )
+    """Algorithm 1 (:class:`~autorl.distill.DistillConfig` fields but α, which is a latent setting);
+    ``null``: no distillation, the CVAE trains on D_full."""
+    latent: Annotated[
+        dict[str, ParamValue],
+        BeforeValidator(_latent_defaults),
+        space_section((CVAEConfig, _CVAE_FIELDS), (DistillConfig, ("alpha",))),
+    ] = Field(default_factory=lambda: dict(LATENT_DEFAULTS))
+    """:class:`~autorl.latent.CVAEConfig` fields and α: literals or distributions (δ, W, P, α are the paper's)."""
+    policy: Annotated[dict[str, ParamValue], space_section((PolicyConfig, None))] = Field(default_factory=dict)
+    """:class:`~autorl.policy.PolicyConfig` fields: literals or distributions (the policy/critic search space)."""
     budget: BudgetSpec = Field(default_factory=BudgetSpec)
     sampler: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="TPESampler"))
     pruner: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="MedianPruner"))
@@ -215,22 +155,6 @@ class StudySpec(_Spec):
             return resolve_task(v).name
         except AutorlError as exc:
             raise ValueError(str(exc)) from None
-
-    @model_validator(mode="after")
-    def _policy(self) -> StudySpec:
-        from autorl.policy._config import PolicyConfig
-
-        known = {f.name for f in dataclasses.fields(PolicyConfig)}
-        for name, value in self.policy.items():
-            if name not in known:
-                raise ValueError(f"policy.{name}: unknown policy parameter; known: {', '.join(sorted(known))}")
-            for candidate in values_of(value):
-                try:
-                    PolicyConfig(**{name: candidate})
-                except SpecError as exc:
-                    problem = str(exc).split(": ", 1)[-1]
-                    raise ValueError(f"policy.{name}: {problem}") from None
-        return self
 
     @model_validator(mode="after")
     def _components(self) -> StudySpec:
@@ -267,7 +191,16 @@ class StudySpec(_Spec):
         return self.artifacts_dir / "distill-cache"
 
     def searched_latent(self) -> list[str]:
-        return [n for n in ("delta", "window", "patience", "alpha") if is_searched(getattr(self.latent, n))]
+        return [n for n in self.latent_order() if is_searched(self.latent[n])]
+
+    def latent_order(self) -> list[str]:
+        """Latent keys in suggestion order: δ, W, P, α, then the others as the spec lists them."""
+        return [n for n in LATENT_PARAMS if n in self.latent] + [n for n in self.latent if n not in LATENT_PARAMS]
+
+    @property
+    def dataset_ref(self) -> DatasetRef:
+        """D_full as the run layer takes it."""
+        return DatasetRef(path=str(self.dataset_path), task=self.task, collect=self.dataset.collect)
 
     def with_overrides(self, **changes: Any) -> StudySpec:
         """A copy with top-level fields replaced (re-validated)."""
@@ -295,29 +228,8 @@ _MESSAGES: Mapping[str, Callable[[dict[str, Any]], str]] = {
 }
 
 
-def _format(
-    exc: ValidationError,
-    *,
-    hidden: Callable[[str], bool] = _UNION_TAGS.__contains__,
-    messages: Mapping[str, Callable[[dict[str, Any]], str]] = _MESSAGES,
-) -> str:
-    """One line for a pydantic error: ``<key path>: <message>`` per problem, joined by ``; ``.
-
-    Shared by every spec schema of the study stage (study specs, reproduction specs).
-
-    Args:
-        exc: the validation error.
-        hidden: location parts that are not keys (pydantic's union/validator tags) to leave out.
-        messages: error type → message built from the error's ``ctx``; other types keep
-            pydantic's message without its ``Value error, `` prefix.
-    """
-    parts = []
-    for err in exc.errors():
-        loc = ".".join(str(x) for x in err["loc"] if not (isinstance(x, str) and hidden(x)))
-        make = messages.get(err["type"])
-        msg = make(err.get("ctx", {})) if make else str(err["msg"]).removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}" if loc else msg)  # model validators name the key path themselves
-    return "; ".join(dict.fromkeys(parts))
+def _hidden(part: str) -> bool:
+    return part in _UNION_TAGS or part.startswith(("function-", "[key]"))
 
 
 def parse_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None) -> StudySpec:
@@ -333,20 +245,7 @@ def parse_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None
     try:
         return StudySpec.model_validate(data)
     except ValidationError as exc:
-        raise SpecError(f"{source}: {_format(exc)}") from None
-
-
-def read_yaml(path: str | os.PathLike[str], *, what: str = "study spec") -> tuple[Path, Any]:
-    """``yaml.safe_load`` a spec file; a missing file or bad YAML is a one-line :class:`SpecError`."""
-    p = Path(path)
-    if not p.is_file():
-        raise SpecError(f"{p}: no such {what}")
-    try:
-        return p, yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark is not None else ""
-        raise SpecError(f"{p}: not valid YAML{where}") from None
+        raise SpecError(f"{source}: {format_errors(exc, hidden=_hidden, messages=_MESSAGES)}") from None
 
 
 def load_spec(path: str | os.PathLike[str]) -> StudySpec:
@@ -355,5 +254,5 @@ def load_spec(path: str | os.PathLike[str]) -> StudySpec:
     Example:
         >>> spec = load_spec("studies/quickstart.yaml")  # doctest: +SKIP
     """
-    p, data = read_yaml(path)
+    p, data = read_yaml(path, what="study spec")
     return parse_spec(data, source=str(p), base_dir=".")

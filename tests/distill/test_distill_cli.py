@@ -101,17 +101,17 @@ def test_k_sweep_writes_json_and_html(dataset_path: Path, tmp_path: Path) -> Non
 @pytest.mark.parametrize(
     ("extra", "needle"),
     [
-        (["--alpha", "0"], "alpha=0.0"),
-        (["--alpha", "1.5"], "alpha=1.5"),
-        (["--k", "100000"], "k=100000"),
-        (["--k", "0"], "k=0"),
-        (["--tau", "0"], "tau=0.0"),
-        (["--w-tq", "-1"], "w_tq=-1.0"),
-        (["--w-saco", "-1"], "w_saco=-1.0"),
-        (["--min-length", "0"], "min_length=0"),
-        (["--min-length", "999"], "min_length=999"),
-        (["--gamma", "0"], "gamma=0.0"),
-        (["--alpha", "0.01"], "alpha=0.01: keeps"),
+        (["--alpha", "0"], "DistillConfig.alpha: must be in (0, 1], got 0.0"),
+        (["--alpha", "1.5"], "DistillConfig.alpha: must be in (0, 1], got 1.5"),
+        (["--k", "100000"], "DistillConfig.k: must be ≤ "),
+        (["--k", "0"], "DistillConfig.k: must be an integer ≥ 1, got 0"),
+        (["--tau", "0"], "DistillConfig.tau: must be a number > 0, got 0.0"),
+        (["--w-tq", "-1"], "DistillConfig.w_tq: must be a number ≥ 0, got -1.0"),
+        (["--w-saco", "-1"], "DistillConfig.w_saco: must be a number ≥ 0, got -1.0"),
+        (["--min-length", "0"], "DistillConfig.min_length: must be an integer ≥ 1, got 0"),
+        (["--min-length", "999"], "DistillConfig.min_length: must be ≤ "),
+        (["--gamma", "0"], "DistillConfig.gamma: must be in (0, 1], got 0.0"),
+        (["--alpha", "0.01"], "DistillConfig.alpha: must be ≥ "),
     ],
 )
 def test_bad_parameters_exit_2_with_one_line(dataset_path: Path, tmp_path: Path, extra: list[str], needle: str) -> None:
@@ -133,7 +133,11 @@ def test_dataset_errors_exit_2(tmp_path: Path) -> None:
 
 
 def test_k_sweep_bad_ks_exit_2(dataset_path: Path, tmp_path: Path) -> None:
-    for ks, needle in [("5,x", "ks='5,x'"), ("", "ks=[]"), ("4,4", "distinct")]:
+    for ks, needle in [
+        ("5,x", "--ks: must be comma-separated integers"),
+        ("", "KSweepConfig.ks: "),
+        ("4,4", "distinct"),
+    ]:
         res = runner.invoke(app, ["distill", "k-sweep", str(dataset_path), "--ks", ks, "--out", str(tmp_path)])
         assert res.exit_code == 2, res.output
         assert needle in res.stderr

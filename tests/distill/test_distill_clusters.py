@@ -80,7 +80,7 @@ def test_the_first_transition_is_not_clustered() -> None:
 
 def test_k_larger_than_the_pairs_is_rejected() -> None:
     ds = make_synthetic_dataset(n_episodes=2, max_length=5, min_length=5, seed=0)
-    with pytest.raises(DistillError, match=r"^k=9: exceeds the 8 state-action pairs"):
+    with pytest.raises(DistillError, match=r"^DistillConfig.k: must be ≤ 8 \(the state-action pairs"):
         fit_state_action_clusters(
             ds.observations, ds.actions, ds.episode_starts, ds.episode_ends, k=9, seed=0, chunk_size=4
         )

@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from autorl.distill import DistillConfig
-from autorl.errors import DistillError
+from autorl.errors import ConfigError
 
 
 @pytest.mark.parametrize(
@@ -43,8 +43,9 @@ from autorl.errors import DistillError
     ],
 )
 def test_each_field_is_validated_by_name(field: str, value: Any) -> None:
-    with pytest.raises(DistillError, match=rf"^{field}="):
+    with pytest.raises(ConfigError, match=rf"^DistillConfig\.{field}: must be .*, got ") as info:
         DistillConfig(**{field: value})
+    assert (info.value.owner, info.value.field) == ("DistillConfig", field)
 
 
 def test_edges_that_are_valid() -> None:
@@ -72,9 +73,9 @@ def test_frozen_and_keyword_only() -> None:
 def test_round_trip_and_unknown_keys() -> None:
     cfg = DistillConfig(alpha=0.3, k=17, w_tq=0.5, w_saco=2.0, tau=0.1, min_length=4, gamma=0.99, seed=5)
     assert DistillConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(DistillError, match=r"^bogus: unknown"):
+    with pytest.raises(ConfigError, match=r"^DistillConfig\.bogus: unknown field"):
         DistillConfig.from_dict({**cfg.to_dict(), "bogus": 1})
-    with pytest.raises(DistillError, match="schema"):
+    with pytest.raises(ConfigError, match="schema"):
         DistillConfig.from_dict({**cfg.to_dict(), "schema": 99})
 
 

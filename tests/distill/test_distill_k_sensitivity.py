@@ -22,7 +22,7 @@ from autorl.distill import (
     standardize,
     sweep_k,
 )
-from autorl.errors import DistillError
+from autorl.errors import ConfigError, DistillError
 
 
 def test_standardize_with_a_constant_column() -> None:
@@ -73,17 +73,17 @@ def test_pareto_marks_maximise_both() -> None:
 @pytest.mark.parametrize(
     ("fields", "match"),
     [
-        ({"ks": ()}, "^ks="),
+        ({"ks": ()}, "^KSweepConfig.ks: "),
         ({"ks": (500, 500)}, "distinct"),
-        ({"ks": (0, 10)}, "^ks="),
-        ({"n_neighbors": 0}, "^n_neighbors="),
-        ({"grid_size": 0}, "^grid_size="),
-        ({"max_points": 50}, "^max_points="),
-        ({"seed": -1}, "^seed="),
+        ({"ks": (0, 10)}, "^KSweepConfig.ks: "),
+        ({"n_neighbors": 0}, "^KSweepConfig.n_neighbors: "),
+        ({"grid_size": 0}, "^KSweepConfig.grid_size: "),
+        ({"max_points": 50}, "^KSweepConfig.max_points: must be an integer > 50, got 50"),
+        ({"seed": -1}, "^KSweepConfig.seed: "),
     ],
 )
 def test_sweep_config_validation(fields: dict[str, Any], match: str) -> None:
-    with pytest.raises(DistillError, match=match):
+    with pytest.raises(ConfigError, match=match):
         KSweepConfig(**fields)
 
 
@@ -121,5 +121,5 @@ def test_sweep_is_deterministic(ds: OfflineDataset) -> None:
 
 
 def test_sweep_rejects_a_k_beyond_the_pairs(ds: OfflineDataset) -> None:
-    with pytest.raises(DistillError, match=r"^k=100000"):
+    with pytest.raises(DistillError, match=r"^DistillConfig.k: must be ≤ .*got 100000"):
         sweep_k(ds, KSweepConfig(ks=(2, 100_000), n_neighbors=4), progress=False)

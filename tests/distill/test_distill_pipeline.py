@@ -57,14 +57,16 @@ def test_alpha_edges(six: OfflineDataset, alpha: float, selected: list[int]) -> 
 
 
 def test_alpha_that_keeps_nothing_is_an_error_naming_alpha(six: OfflineDataset) -> None:
-    with pytest.raises(DistillError, match=r"^alpha=0\.2: keeps ⌊α·4⌋ = 0 of 4 unique episodes"):
+    with pytest.raises(
+        DistillError, match=r"^DistillConfig.alpha: must be ≥ 0.25 \(it keeps ⌊α·4⌋ = 0 of 4 unique episodes\), got 0.2"
+    ):
         distill_dataset(six, DistillConfig(alpha=0.2, k=1), progress=False)
 
 
 def test_k_beyond_the_pairs_is_an_error_naming_k(six: OfflineDataset) -> None:
     # unique episodes have 3 + 3 + 4 + 3 transitions → 2 + 2 + 3 + 2 = 9 pairs with t ≥ 1
     assert distill_dataset(six, DistillConfig(k=9), progress=False).n_unique == 4
-    with pytest.raises(DistillError, match=r"^k=10: exceeds the 9 state-action pairs"):
+    with pytest.raises(DistillError, match=r"^DistillConfig.k: must be ≤ 9 \(the state-action pairs"):
         distill_dataset(six, DistillConfig(k=10), progress=False)
 
 
@@ -74,7 +76,7 @@ def test_min_length_filters_before_dedupe(six: OfflineDataset) -> None:
     assert r.saco[2] == 0.0
     r = distill_dataset(six, DistillConfig(alpha=1.0, k=1, min_length=4), progress=False)
     assert r.status == ("short", "short", "short", "short", "unique", "short")
-    with pytest.raises(DistillError, match=r"^min_length=5: no episode is that long"):
+    with pytest.raises(DistillError, match=r"^DistillConfig.min_length: must be ≤ 4 "):
         distill_dataset(six, DistillConfig(k=1, min_length=5), progress=False)
 
 

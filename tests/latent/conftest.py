@@ -18,19 +18,10 @@ from autorl.latent import CVAEConfig, CVAERegistry, InMemoryArtifactStore
 def _cache_optuna_alembic_scripts() -> Iterator[None]:
     """Speed only: each new ``RDBStorage`` re-reads Optuna's ~30 alembic revision files
     (≈0.6 s); the contract tests open dozens of fresh databases, so read them once."""
-    from optuna.storages._rdb.storage import _VersionManager
+    from autorl._optuna_compat import cache_alembic_scripts
 
-    original = _VersionManager._create_alembic_script
-    cache: dict[str, Any] = {}
-
-    def cached(self: Any) -> Any:
-        if "script" not in cache:
-            cache["script"] = original(self)
-        return cache["script"]
-
-    _VersionManager._create_alembic_script = cached  # type: ignore[method-assign]
-    yield
-    _VersionManager._create_alembic_script = original  # type: ignore[method-assign]
+    with cache_alembic_scripts():
+        yield
 
 
 @pytest.fixture

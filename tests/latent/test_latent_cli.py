@@ -44,13 +44,13 @@ def test_user_mistakes_are_one_line_exit_2(setup: tuple[list[str], list[str]], t
     both = runner.invoke(app, [*pretrain, "--fixed-steps", "3", "--max-steps", "10"])
     assert both.exit_code == 2
     assert both.stderr.strip().splitlines() == [
-        "error: fixed_steps: mutually exclusive with max_steps (fixed mode trains exactly fixed_steps updates; "
-        "adaptive mode stops on a plateau or at max_steps)"
+        "error: CVAEConfig.fixed_steps: must be None when max_steps is set (fixed mode trains exactly "
+        "fixed_steps updates; adaptive mode stops on a plateau or at max_steps), got 3"
     ]
     for extra, message in [
-        (["--hidden-units", "a,b"], "hidden_units:"),
-        (["--delta", "2"], "delta:"),
-        (["--optimizer", "adagrad"], "optimizer:"),
+        (["--hidden-units", "a,b"], "--hidden-units: must be comma-separated integers"),
+        (["--delta", "2"], "CVAEConfig.delta: must be in [0, 1), got 2.0"),
+        (["--optimizer", "adagrad"], "CVAEConfig.optimizer: must be one of adam, adam_w, sgd, rmsprop, got 'adagrad'"),
     ]:
         res = runner.invoke(app, [*pretrain, *extra])
         assert res.exit_code == 2 and res.stderr.startswith(f"error: {message}"), res.output

@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from autorl.data import OfflineDataset, make_synthetic_dataset
-from autorl.errors import RegistryError, SpecError
+from autorl.errors import ConfigError, RegistryError, SpecError
 from autorl.latent import DEFAULT_MAX_STEPS, CVAEConfig, cvae_key, key_document, validate_key
 
 
@@ -50,8 +50,9 @@ def test_config_is_frozen_and_keyword_only() -> None:
     ],
 )
 def test_invalid_fields_are_named(kwargs: dict[str, object], field: str) -> None:
-    with pytest.raises(SpecError, match=f"^{field}:"):
+    with pytest.raises(ConfigError, match=rf"^CVAEConfig\.{field}: ") as info:
         CVAEConfig(**kwargs)  # type: ignore[arg-type]
+    assert info.value.field == field
 
 
 def test_dict_roundtrip_and_unknown_keys() -> None:
@@ -72,9 +73,9 @@ def test_dict_roundtrip_and_unknown_keys() -> None:
     d = cfg.to_dict()
     assert d["schema"] == 1
     assert CVAEConfig.from_dict(d) == cfg
-    with pytest.raises(SpecError, match=r"^windw: unknown"):
+    with pytest.raises(SpecError, match=r"^CVAEConfig\.windw: unknown"):
         CVAEConfig.from_dict({**d, "windw": 3})
-    with pytest.raises(SpecError, match=r"^schema:"):
+    with pytest.raises(SpecError, match=r"^CVAEConfig\.schema:"):
         CVAEConfig.from_dict({**d, "schema": 99})
 
 

@@ -18,6 +18,7 @@ import sqlalchemy as sa
 import torch
 from conftest import RegistryFactory, StoreHandle
 
+from autorl._optuna_compat import rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
 from autorl.errors import ArtifactError, NonFiniteLossError, RegistryError
 from autorl.latent import REGISTRY_STUDY, CVAEConfig, CVAERegistry, cvae_key
@@ -171,7 +172,7 @@ def test_payload_lives_in_the_registry_study_and_survives_user_study_deletion(
     metas = optuna.artifacts.get_all_artifact_meta(registry_study)
     assert [(m.artifact_id, m.filename) for m in metas] == [(built.artifact_id, f"cvae-{built.key}.pt")]
     assert registry_study.user_attrs[f"cvae:{built.key}"]["artifact_id"] == built.artifact_id
-    storage.engine.dispose()
+    rdb_engine(storage).dispose()
 
 
 def test_gc_keeps_referenced_and_removes_the_rest(
@@ -185,7 +186,7 @@ def test_gc_keeps_referenced_and_removes_the_rest(
     study = optuna.create_study(study_name="s", storage=storage)
     trial = study.ask()
     trial.set_user_attr("cvae_key", by_trial.key)
-    storage.engine.dispose()
+    rdb_engine(storage).dispose()
     assert reg.gc(min_age_seconds=3600).to_dict()["unreferenced"] == []  # too young
     dry = reg.gc(dry_run=True, min_age_seconds=0)
     assert dry.unreferenced == (loose.key,) and loose.artifact_id in store.ids()
@@ -307,7 +308,7 @@ def test_half_written_upload_is_never_loaded(
     assert len(report.orphan_payloads) == 1 and store.ids() == [ok.artifact_id]
     # the registry study tombstones the removed upload (as optuna-dashboard does)
     study = reg._registry_study()
-    attrs = study._storage.get_study_system_attrs(study._study_id)
+    attrs = study_storage(study).get_study_system_attrs(study_id(study))
     assert json.loads(attrs[f"artifacts:{report.orphan_payloads[0]}"]) is None
 
 

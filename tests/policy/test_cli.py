@@ -117,7 +117,7 @@ def test_train_decoupled_loads_the_cvae_from_the_registry(
         (["--steps", "2", "--coupled", "--cvae", "ab"], "exactly one of --cvae KEY"),
         (["--steps", "2", "--cvae", "ab"], "--cvae needs --storage"),
         (["--steps", "2", "--coupled", "--param", "gamma=2"], "PolicyConfig.gamma: must be in (0, 1]"),
-        (["--steps", "2", "--coupled", "--param", "nope=1"], "unknown field(s) nope"),
+        (["--steps", "2", "--coupled", "--param", "nope=1"], "PolicyConfig.nope: unknown field; known: "),
         (["--steps", "2", "--coupled", "--param", "gamma"], "expected NAME=VALUE"),
         (["--steps", "0", "--coupled"], "steps must be a positive integer"),
     ],

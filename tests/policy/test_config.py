@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from autorl.errors import SpecError
+from autorl.errors import ConfigError, SpecError
 from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
 
 
@@ -33,31 +33,30 @@ def test_optuna_style_kwargs_build_a_config() -> None:
 @pytest.mark.parametrize(
     ("field", "value", "fragment"),
     [
-        ("actor_learning_rate", 0.0, "must be > 0"),
-        ("critic_learning_rate", float("nan"), "must be finite"),
-        ("batch_size", 0, "must be ≥ 1"),
-        ("batch_size", 32.5, "must be an integer"),
-        ("batch_size", True, "must be an integer"),
-        ("gamma", 1.5, "(0, 1]"),
-        ("tau", 0.0, "(0, 1]"),
-        ("n_critics", 0, "must be ≥ 1"),
-        ("lam", -0.1, "[0, 1]"),
-        ("critic_hidden_layers", 0, "must be ≥ 1"),
-        ("activation", "sigmoid", "must be one of"),
-        ("optimizer", "sgd", "must be one of"),
-        ("adam_beta2", 1.0, "[0, 1)"),
-        ("actor_weight_decay", -1.0, "must be ≥ 0"),
-        ("clip_grad_norm", 0.0, "> 0 or None"),
-        ("critic_layer_norm", "yes", "must be a bool"),
-        ("gamma", "0.9", "must be a number"),
+        ("actor_learning_rate", 0.0, "must be a number > 0, got 0.0"),
+        ("critic_learning_rate", float("nan"), "must be a number > 0, got nan"),
+        ("batch_size", 0, "must be an integer ≥ 1, got 0"),
+        ("batch_size", 32.5, "must be an integer ≥ 1, got 32.5"),
+        ("batch_size", True, "must be an integer ≥ 1, got True"),
+        ("gamma", 1.5, "must be in (0, 1], got 1.5"),
+        ("tau", 0.0, "must be in (0, 1], got 0.0"),
+        ("n_critics", 0, "must be an integer ≥ 1, got 0"),
+        ("lam", -0.1, "must be in [0, 1], got -0.1"),
+        ("critic_hidden_layers", 0, "must be an integer ≥ 1, got 0"),
+        ("activation", "sigmoid", "must be one of relu, tanh, swish, gelu, got 'sigmoid'"),
+        ("optimizer", "sgd", "must be one of adam, adamw, got 'sgd'"),
+        ("adam_beta2", 1.0, "must be in [0, 1), got 1.0"),
+        ("actor_weight_decay", -1.0, "must be a number ≥ 0, got -1.0"),
+        ("clip_grad_norm", 0.0, "must be a number > 0 or None, got 0.0"),
+        ("critic_layer_norm", "yes", "must be true or false, got 'yes'"),
+        ("gamma", "0.9", "must be in (0, 1], got '0.9'"),
     ],
 )
 def test_invalid_field_is_named(field: str, value: object, fragment: str) -> None:
-    with pytest.raises(SpecError) as info:
+    with pytest.raises(ConfigError) as info:
         PolicyConfig(**{field: value})
-    msg = str(info.value)
-    assert msg.startswith(f"PolicyConfig.{field}: ")
-    assert fragment in msg
+    assert str(info.value) == f"PolicyConfig.{field}: {fragment}"
+    assert (info.value.owner, info.value.field) == ("PolicyConfig", field)
 
 
 def test_dict_round_trip_and_unknown_keys() -> None:
@@ -65,7 +64,7 @@ def test_dict_round_trip_and_unknown_keys() -> None:
     d = cfg.to_dict()
     assert d["schema"] == 1
     assert PolicyConfig.from_dict(d) == cfg
-    with pytest.raises(SpecError, match=r"unknown field.*actor_lr"):
+    with pytest.raises(SpecError, match=r"^PolicyConfig.actor_lr: unknown field"):
         PolicyConfig.from_dict({"actor_lr": 1e-3})
     coupled = CoupledCVAEConfig(warmup_fraction=0.25, hidden_units=(64,), beta=1.0)
     assert CoupledCVAEConfig.from_dict(coupled.to_dict()) == coupled

@@ -68,17 +68,19 @@ def test_python_api_custom_search_space(spec_data: Any) -> None:
 
 def test_non_finite_loss_prunes(tiny_spec: StudySpec, monkeypatch: pytest.MonkeyPatch) -> None:
     from autorl.errors import NonFiniteLossError
-    from autorl.study import _objective
+    from autorl.run import _run
 
     def boom(*_a: object, **_k: object) -> object:
         raise NonFiniteLossError("critic loss is nan at step 3")
 
-    monkeypatch.setattr(_objective, "train_policy", boom)
+    monkeypatch.setattr(_run, "train_policy", boom)
     study = optuna.create_study(direction="maximize", storage=tiny_spec.storage_url, study_name="nan")
     study.optimize(Objective(tiny_spec), n_trials=1)
     t = study.trials[0]
     assert t.state == TrialState.PRUNED
     assert "non-finite" in t.user_attrs["pruned_reason"]
+    rows = compute_report(tiny_spec.storage_url, "nan").trials
+    assert [(r.trial_number, r.state, r.policy_steps) for r in rows] == [(0, "pruned", 0)]  # the CVAE is accounted
 
 
 def test_cli_compute_json(tiny_spec: StudySpec, tmp_path: Path) -> None:
@@ -126,16 +128,18 @@ def test_cli_compute_unknown_study(tiny_spec: StudySpec) -> None:
 def test_reap_orphans_fails_and_requeues_a_trial_without_heartbeat(tiny_spec: StudySpec) -> None:
     import time
 
-    from autorl.study import create_storage, reap_orphans
+    from autorl._db import open_optuna_storage
+    from autorl._optuna_compat import study_id
+    from autorl.study import reap_orphans
 
-    storage = create_storage(tiny_spec.storage_url, tiny_spec.storage)
+    storage = open_optuna_storage(tiny_spec.storage_url, heartbeat=tiny_spec.storage.heartbeat)
     study = optuna.create_study(study_name="orphan", storage=storage, direction="maximize")
     # a worker that died between creating its trial and its first heartbeat leaves this behind
-    trial_id = storage.create_new_trial(study._study_id)
+    trial_id = storage.create_new_trial(study_id(study))
     storage.set_trial_param(trial_id, "x", 0.5, optuna.distributions.FloatDistribution(0.0, 1.0))
-    assert reap_orphans(study, storage, grace_period=60.0) == []  # too young to call dead
+    assert reap_orphans(study, grace_period=60.0) == []  # too young to call dead
     time.sleep(1.2)
-    assert reap_orphans(study, storage, grace_period=1.0) == [0]
+    assert reap_orphans(study, grace_period=1.0) == [0]
     trials = study.get_trials()
     assert trials[0].state == TrialState.FAIL
     assert trials[1].state == TrialState.WAITING

@@ -23,32 +23,43 @@ def _with(**sections: Any) -> dict[str, Any]:
 @pytest.mark.parametrize(
     ("data", "expected"),
     [
-        (_with(latent={"delta": 1.5}), "latent.delta: must be in (0, 1), got 1.5"),
-        (_with(latent={"delta": 0}), "latent.delta: must be in (0, 1)"),
-        (_with(latent={"delta": {"type": "float", "low": 0.01, "high": 2.0}}), "latent.delta: must be in (0, 1)"),
-        (_with(latent={"delta": "abc"}), "latent.delta: must be in (0, 1) (a number)"),
-        (_with(latent={"window": 0}), "latent.window: must be ≥ 1"),
-        (_with(latent={"window": 2.5}), "latent.window: must be ≥ 1 (an integer)"),
-        (_with(latent={"patience": {"type": "categorical", "choices": [2, 0]}}), "latent.patience: must be ≥ 1"),
-        (_with(latent={"alpha": 1.2}), "latent.alpha: must be in (0, 1]"),
-        (_with(latent={"max_steps": 10, "fixed_steps": 10}), "not both"),
+        (_with(latent={"delta": 1.5}), "latent.delta: must be in [0, 1), got 1.5"),
+        (_with(latent={"delta": -0.1}), "latent.delta: must be in [0, 1), got -0.1"),
+        (
+            _with(latent={"delta": {"type": "float", "low": 0.01, "high": 2.0}}),
+            "latent.delta: must be in [0, 1), got 2.0",
+        ),
+        (_with(latent={"delta": "abc"}), "latent.delta: must be in [0, 1), got 'abc'"),
+        (_with(latent={"window": 0}), "latent.window: must be an integer ≥ 1, got 0"),
+        (_with(latent={"window": 2.5}), "latent.window: must be an integer ≥ 1, got 2.5"),
+        (
+            _with(latent={"patience": {"type": "categorical", "choices": [2, 0]}}),
+            "latent.patience: must be an integer ≥ 1, got 0",
+        ),
+        (_with(latent={"alpha": 1.2}), "latent.alpha: must be in (0, 1], got 1.2"),
+        (_with(latent={"max_steps": 10, "fixed_steps": 10}), "latent.fixed_steps: must be None when max_steps is set"),
         (_with(latent={"delta": {"type": "float", "low": 0.5, "high": 0.1}}), "latent.delta: low (0.5) must be below"),
         (_with(latent={"delta": {"type": "flot", "low": 0.1, "high": 0.2}}), "latent.delta: a distribution needs type"),
         (_with(latent={"delta": {"type": "float", "low": 0.1}}), "latent.delta: high: Field required"),
         (_with(latnt={}), "latnt: unknown key"),
-        (_with(latent={"detla": 0.1}), "latent.detla: unknown key"),
+        (_with(latent={"detla": 0.1}), "latent.detla: unknown parameter; known: "),
         (_with(task="FetchFoo"), "task: unknown task 'FetchFoo'"),
         (_with(name="bad name!"), "name: must be"),
         (_with(budget={"policy_steps": "many"}), "budget.policy_steps: Input should be a valid integer"),
         (_with(budget={"policy_steps": 0}), "budget.policy_steps: Input should be greater than or equal to 1"),
         (_with(budget={"preset": "huge"}), "budget.preset:"),
-        (_with(distill={"tau": 0}), "distill.tau: Input should be greater than 0"),
-        (_with(distill={"k": 0}), "distill.k:"),
-        (_with(policy={"gamma": 1.5}), "policy.gamma: must be in (0, 1]"),
-        (_with(policy={"foo": 1}), "policy.foo: unknown policy parameter"),
+        (_with(distill={"tau": 0}), "distill.tau: must be a number > 0, got 0"),
+        (_with(distill={"alpha": 0.5}), "distill.alpha: unknown key; known: k, w_tq"),
+        (_with(distill={"k": 0}), "distill.k: must be an integer ≥ 1, got 0"),
+        (_with(policy={"gamma": 1.5}), "policy.gamma: must be in (0, 1], got 1.5"),
+        (_with(policy={"foo": 1}), "policy.foo: unknown parameter; known: "),
+        (
+            _with(dataset={"collect": {"behaviour": "human"}}),
+            "dataset.collect.behaviour: must be one of scripted, ddpg-her",
+        ),
         (
             _with(policy={"actor_learning_rate": {"type": "float", "low": -1, "high": 1e-3}}),
-            "policy.actor_learning_rate",
+            "policy.actor_learning_rate: must be a number > 0, got -1",
         ),
         (_with(sampler={"name": "TPESampler", "kw": {}}), "sampler.kw: unknown key"),
         (_with(storage={"heartbeat_interval": 0}), "storage.heartbeat_interval:"),
@@ -72,7 +83,7 @@ def test_valid_spec_and_search_values() -> None:
         )
     )
     assert spec.task == "FetchReachDense"
-    assert isinstance(spec.latent.delta, CategoricalParam)
+    assert isinstance(spec.latent["delta"], CategoricalParam)
     assert isinstance(spec.policy["actor_learning_rate"], FloatParam)
     assert spec.searched_latent() == ["delta"]
     assert spec.storage_url == "sqlite:///studies/t.db"
@@ -118,7 +129,7 @@ def test_cli_spec_error_exits_2_and_writes_nothing(tmp_path: Path) -> None:
     spec.write_text(yaml.safe_dump(_with(latent={"delta": 3.0}, storage={"url": f"sqlite:///{db}"})))
     res = CliRunner().invoke(app, ["optimize", str(spec)])
     assert res.exit_code == 2
-    assert res.stderr.strip() == f"error: {spec}: latent.delta: must be in (0, 1), got 3.0"
+    assert res.stderr.strip() == f"error: {spec}: latent.delta: must be in [0, 1), got 3.0"
     assert not db.exists()
     assert not (tmp_path / "studies").exists()
 

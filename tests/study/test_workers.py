@@ -16,7 +16,8 @@ import sqlalchemy as sa
 import yaml
 from optuna.trial import TrialState
 
-from autorl.study import compute_report, create_storage, parse_spec, run_study
+from autorl._db import open_optuna_storage
+from autorl.study import compute_report, parse_spec, run_study
 
 pytestmark = pytest.mark.slow
 
@@ -72,7 +73,9 @@ def test_killed_worker_trial_fails_and_is_retried(spec_data: Any, tmp_path: Path
     spec_path.write_text(yaml.safe_dump(data))
     spec = parse_spec(data)
     # create the study once, as `autorl optimize` does, then start two independent workers
-    optuna.create_study(study_name=spec.name, storage=create_storage(url, spec.storage), direction="maximize")
+    optuna.create_study(
+        study_name=spec.name, storage=open_optuna_storage(url, heartbeat=spec.storage.heartbeat), direction="maximize"
+    )
     cmd = [sys.executable, "-m", "autorl.cli", "worker", str(spec_path), "--storage", url]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     victim = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -16,20 +16,21 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from autorl import reproduce as rp
 from autorl.cli import app
 from autorl.errors import SpecError
-from autorl.study import (
+from autorl.report import results_markdown, write_results_tables
+from autorl.reproduce import (
     CONFIGURATION_NAMES,
     ReproduceResult,
     RunResult,
     load_reproduce_spec,
     parse_reproduce_spec,
     plan_reproduction,
-    results_markdown,
     summarize_runs,
-    write_results,
+    write_results_json,
 )
-from autorl.study import _reproduce as rp
+from autorl.reproduce import _reproduce as driver
 
 STUDIES = Path(__file__).resolve().parents[2] / "studies"
 TASK_SPECS = {
@@ -45,7 +46,7 @@ def _spec(**overrides: Any) -> dict[str, Any]:
     body: dict[str, Any] = {
         "name": "t",
         "task": "FetchReachDense",
-        "scales": {"smoke": {"total_steps": 600, "window_scale": 0.004, "dataset": {"episodes": 20}}},
+        "scales": {"smoke": {"total_steps": 600, "window_scale": 0.004, "dataset": {"collect": {"episodes": 20}}}},
     }
     body.update(overrides)
     return {"reproduce": body}
@@ -138,7 +139,7 @@ def test_shipped_specs_plan_the_five_configurations(task: str) -> None:
     paper = plan_reproduction(spec, "paper")
     assert paper.total_steps == 1_000_000 and paper.window_scale == 1.0
     assert [c.window for c in paper.configurations[2:]] == [5_000, 10_000, 15_000]
-    assert spec.scale("paper").dataset.behaviour == "ddpg-her"
+    assert spec.scale("paper").dataset.collect.behaviour == "ddpg-her"
     cpu = plan_reproduction(spec, "cpu")
     assert [c.window for c in cpu.configurations[2:]] == [500, 1_000, 1_500]
     assert cpu.evaluation["n_seeds"] == 10 and cpu.evaluation["n_episodes"] == 10
@@ -162,29 +163,42 @@ def test_cvae_configs_match_the_paper() -> None:
     ("body", "message"),
     [
         (
-            _spec(scales={"smoke": {"total_steps": 1, "window_scale": 0.1, "dataset": {"episodes": 2}}}),
+            _spec(scales={"smoke": {"total_steps": 1, "window_scale": 0.1, "dataset": {"collect": {"episodes": 2}}}}),
             "scales.smoke.total_steps: must be ≥ 2",
         ),
         (
-            _spec(scales={"smoke": {"total_steps": 600, "window_scale": 0.004, "dataset": {"episodes": 2}, "x": 1}}),
+            _spec(
+                scales={
+                    "smoke": {
+                        "total_steps": 600,
+                        "window_scale": 0.004,
+                        "dataset": {"collect": {"episodes": 2}},
+                        "x": 1,
+                    }
+                }
+            ),
             "scales.smoke.x: unknown key",
         ),
         (
-            _spec(scales={"smoke": {"total_steps": 600, "window_scale": 0.1, "dataset": {"episodes": 2}}}),
+            _spec(scales={"smoke": {"total_steps": 600, "window_scale": 0.1, "dataset": {"collect": {"episodes": 2}}}}),
             "scales.smoke.window_scale: adaptive-3-5k uses W = 500",
         ),
         (
-            _spec(scales={"smoke": {"total_steps": 600, "window_scale": 0.004, "dataset": {"episodes": 0}}}),
-            "scales.smoke.dataset.episodes: must be ≥ 1",
+            _spec(
+                scales={"smoke": {"total_steps": 600, "window_scale": 0.004, "dataset": {"collect": {"episodes": 0}}}}
+            ),
+            "scales.smoke.dataset.collect.episodes: must be an integer ≥ 1, got 0",
         ),
         (
-            _spec(scales={"tiny": {"total_steps": 600, "window_scale": 0.004, "dataset": {"episodes": 2}}}),
+            _spec(
+                scales={"tiny": {"total_steps": 600, "window_scale": 0.004, "dataset": {"collect": {"episodes": 2}}}}
+            ),
             "scales.tiny:",
         ),
         (_spec(alpha=0.0), "alpha: must be > 0"),
         (_spec(task="FetchNope"), "task:"),
         (_spec(policy={"gamma": 2.0}), "policy.gamma: must be in (0, 1]"),
-        (_spec(policy={"nope": 1}), "policy:"),
+        (_spec(policy={"nope": 1}), "policy.nope: unknown key; known: "),
         (_spec(adaptive=[{"delta": 0.03, "window": 5000}, {"delta": 0.03, "window": 5000}]), "adaptive:"),
         ({"name": "no top-level key"}, "single top-level key 'reproduce'"),
     ],
@@ -273,7 +287,7 @@ def test_table_without_baseline_has_no_changes() -> None:
 
 def test_results_files(tmp_path: Path) -> None:
     result = _fake_result(tmp_path, n_seeds=2)
-    paths = write_results(result)
+    paths = {"json": write_results_json(result), **write_results_tables(result)}
     doc = json.loads(paths["json"].read_text())
     assert doc["task"] == "FetchReachDense" and doc["scale"] == "smoke" and doc["train_seeds"] == 2
     assert doc["complete"] is True
@@ -342,7 +356,9 @@ def test_run_key_tracks_what_determines_a_run() -> None:
     assert kb == rp.run_key(plan, "baseline", 0, dataset_fingerprint="a", subset_key="z")
     longer = plan_reproduction(
         parse_reproduce_spec(
-            _spec(scales={"smoke": {"total_steps": 800, "window_scale": 0.004, "dataset": {"episodes": 20}}})
+            _spec(
+                scales={"smoke": {"total_steps": 800, "window_scale": 0.004, "dataset": {"collect": {"episodes": 20}}}}
+            )
         ),
         "smoke",
     )
@@ -356,13 +372,13 @@ def test_driver_resumes_and_only_runs_missing_jobs(tmp_path: Path, monkeypatch: 
     save_dataset(make_synthetic_dataset(task="FetchReachDense", n_episodes=12, seed=0), data)
     body = _spec(
         distill={"k": 8},
-        k_sweep={"enabled": False},
+        k_sweep=None,
         scales={
             "smoke": {
                 "total_steps": 600,
                 "window_scale": 0.004,
                 "k_scale": 1.0,
-                "dataset": {"episodes": 12, "path": str(data)},
+                "dataset": {"collect": {"episodes": 12}, "path": str(data)},
             }
         },
     )
@@ -375,7 +391,7 @@ def test_driver_resumes_and_only_runs_missing_jobs(tmp_path: Path, monkeypatch: 
         rp.write_run(job.out_dir, run)
         return run
 
-    monkeypatch.setattr(rp, "_execute", fake_execute)
+    monkeypatch.setattr(driver, "_execute", fake_execute)
     first = rp.reproduce(spec, scale="smoke", train_seeds=2, out_root=tmp_path / "out")
     assert len(calls) == 10 and first.new_runs == 10 and first.complete
     assert (tmp_path / "out" / "FetchReachDense-smoke" / "results.json").is_file()
@@ -390,7 +406,7 @@ def test_driver_resumes_and_only_runs_missing_jobs(tmp_path: Path, monkeypatch: 
     def failing(job: Any) -> RunResult:
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(rp, "_execute", failing)
+    monkeypatch.setattr(driver, "_execute", failing)
     (tmp_path / "out" / "FetchReachDense-smoke" / "runs" / "fixed-seed0.json").unlink()
     partial = rp.reproduce(spec, scale="smoke", train_seeds=3, out_root=tmp_path / "out")
     assert partial.failed_runs == ("fixed-seed0: RuntimeError: boom",) and not partial.complete

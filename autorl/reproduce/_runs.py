@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,12 +19,17 @@ from typing import Any
 import numpy as np
 
 from autorl._fs import atomic_write_text, sha256_json
-from autorl.study._reproduce_plan import ReproducePlan
+from autorl.errors import TrainingError
+from autorl.latent import loss_curve_from_history
+from autorl.reproduce._plan import ReproducePlan
+from autorl.run import RunRecord
 
-__all__ = ["RUN_SCHEMA", "RunResult", "pending_runs", "read_run", "run_key", "run_path", "write_run"]
+__all__ = ["CURVE_POINTS", "RUN_SCHEMA", "RunResult", "pending_runs", "read_run", "run_key", "run_path", "write_run"]
 
 RUN_SCHEMA = 1
 """Version of a run file's layout (part of the run key, so a layout change reruns)."""
+CURVE_POINTS = 400
+"""Loss-curve points kept per run file (block means of the artifact's history)."""
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -75,6 +81,48 @@ class RunResult:
     def reward_std(self) -> float:
         """Population std of the per-eval-seed means (Appendix A.3)."""
         return float(np.std(self.per_seed))
+
+    @classmethod
+    def from_record(cls, record: RunRecord, *, name: str, seed_index: int, run_key: str) -> RunResult:
+        """The run file of one executed (configuration, training seed)."""
+        tr, ev = record.train, record.final_eval
+        if tr is None or ev is None:
+            why = record.non_finite or "training ended without an evaluation"
+            raise TrainingError(f"{name} seed {seed_index}: {why}")
+        c = record.cvae
+        meta = c.artifact.metadata if c.artifact is not None else {}
+        return cls(
+            name=name,
+            seed_index=seed_index,
+            seed=record.spec.seed,
+            run_key=run_key,
+            eval_seeds=tuple(ev.seeds),
+            per_seed=tuple(float(x) for x in ev.per_seed),
+            episode_rewards=tuple(tuple(float(x) for x in row) for row in ev.episode_rewards),
+            success_rate=ev.success_rate,
+            cvae_key=c.key,
+            cvae_reused=c.reused,
+            cvae_steps=c.steps,
+            cvae_seconds=c.seconds,
+            cvae_stop_reason=c.stop_reason,
+            final_recon_loss=c.final_recon_loss,
+            plateau_checks=tuple(
+                {k: chk.get(k) for k in ("step", "mu_prev", "mu_curr", "delta", "counter")}
+                for chk in meta.get("plateau_checks", [])
+            ),
+            loss_curve=(
+                {}
+                if c.artifact is None
+                else loss_curve_from_history(meta.get("loss_history", {}), max_points=CURVE_POINTS).to_dict()
+            ),
+            policy_steps=tr.policy_steps,
+            warmup_steps=tr.warmup_steps,
+            policy_seconds=tr.policy_seconds,
+            eval_seconds=tr.eval_seconds,
+            wall_seconds=record.wall_seconds,
+            final_losses=dict(tr.final_losses),
+            finished_at=time.time(),
+        )
 
     def to_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)

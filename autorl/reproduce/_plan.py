@@ -1,21 +1,24 @@
-"""The reproduction plan: what each of the five configurations trains at one scale (pure).
+"""The reproduction plan: the five configurations at one scale as a fixed grid of runs (pure).
 
-:func:`plan_reproduction` resolves a :class:`~autorl.study._reproduce_spec.ReproduceSpec` at a
-scale into a :class:`ReproducePlan`: T, the baseline's warm-up, the scaled W and K, and the
-config objects every run builds (Section 4.3, Appendix A.3). No I/O.
+:func:`plan_reproduction` resolves a :class:`~autorl.reproduce.ReproduceSpec` at a scale into a
+:class:`ReproducePlan`: T, the baseline's warm-up, the scaled W and K (Section 4.3, Appendix
+A.3). :meth:`ReproducePlan.run_spec` turns one (configuration, training seed) of the grid into
+the :class:`~autorl.run.RunSpec` the run layer executes. No I/O.
+
+The plan keeps its settings as plain dicts in the layout results files have always had, so
+``results.json`` and the run keys (what a resume compares) do not change with the code.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from dataclasses import dataclass, fields
+from typing import Any, Literal
 
-from autorl.study._reproduce_spec import BASELINE, FIXED, ReproduceSpec, adaptive_name, scaled_window
-
-if TYPE_CHECKING:
-    from autorl.distill import DistillConfig, KSweepConfig
-    from autorl.latent import CVAEConfig
-    from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
+from autorl.distill import DistillConfig, KSweepConfig
+from autorl.latent import CVAEConfig
+from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
+from autorl.reproduce._spec import BASELINE, FIXED, ReproduceSpec, adaptive_name, scaled_window
+from autorl.run import DatasetRef, RunSpec
 
 __all__ = ["ConfigurationPlan", "Kind", "ReproducePlan", "plan_reproduction"]
 
@@ -24,6 +27,19 @@ Kind = Literal["coupled", "fixed", "adaptive"]
 
 def _scaled_k(k: int, scale: float) -> int:
     return max(2, round(k * scale))
+
+
+def _changed(config: Any, names: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The fields of ``config`` (or only ``names``) that differ from the class defaults."""
+    out: dict[str, Any] = {}
+    for f in fields(config):
+        if names is not None and f.name not in names:
+            continue
+        default = f.default_factory() if callable(f.default_factory) else f.default  # type: ignore[misc]
+        value = getattr(config, f.name)
+        if value != default:
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,23 +108,15 @@ class ReproducePlan:
         raise KeyError(name)
 
     def evaluation_config(self) -> EvaluationConfig:
-        from autorl.policy import EvaluationConfig
-
         return EvaluationConfig(**self.evaluation)
 
     def policy_config(self) -> PolicyConfig:
-        from autorl.policy import PolicyConfig
-
         return PolicyConfig(**self.policy)
 
     def distill_config(self) -> DistillConfig:
-        from autorl.distill import DistillConfig
-
         return DistillConfig(**self.distill)
 
     def k_sweep_config(self) -> KSweepConfig | None:
-        from autorl.distill import DistillConfig, KSweepConfig
-
         if self.k_sweep is None:
             return None
         d = dict(self.k_sweep)
@@ -127,33 +135,44 @@ class ReproducePlan:
 
     def coupled_config(self) -> CoupledCVAEConfig:
         """The baseline's in-loop CVAE (stock d3rlpy PLAS warm-up)."""
-        from autorl.policy import CoupledCVAEConfig
+        return CoupledCVAEConfig(warmup_fraction=self.warmup_fraction, **self._network())
 
-        return CoupledCVAEConfig(
-            warmup_fraction=self.warmup_fraction,
-            hidden_units=tuple(self.cvae["hidden_units"]),
-            learning_rate=self.cvae["learning_rate"],
-            beta=self.cvae["beta"],
-        )
+    def _network(self) -> dict[str, Any]:
+        net = {**self.cvae, "hidden_units": tuple(self.cvae["hidden_units"])}
+        return net
 
     def cvae_config(self, name: str, s: int) -> CVAEConfig:
         """The decoupled CVAE of configuration ``name`` and training seed index ``s``."""
-        from autorl.latent import CVAEConfig
-
         c = self.configuration(name)
         if c.kind == "coupled":
             raise ValueError("the baseline's CVAE trains inside PLAS (coupled_config)")
         common: dict[str, Any] = {
-            "learning_rate": self.cvae["learning_rate"],
-            "beta": self.cvae["beta"],
-            "hidden_units": tuple(self.cvae["hidden_units"]),
-            "batch_size": int(self.policy.get("batch_size", 100)),  # the coupled CVAE's batches are PLAS's
+            **self._network(),
+            "batch_size": self.policy_config().batch_size,  # the coupled CVAE's batches are PLAS's
             "seed": self.train_seed(s),
         }
         if c.kind == "fixed":
             return CVAEConfig(fixed_steps=c.cvae_fixed_steps, **common)
         assert c.delta is not None and c.window is not None and c.patience is not None
         return CVAEConfig(delta=c.delta, window=c.window, patience=c.patience, max_steps=c.cvae_max_steps, **common)
+
+    def run_spec(self, name: str, s: int, *, dataset: DatasetRef) -> RunSpec:
+        """The run of configuration ``name`` and training seed index ``s`` on D_full ``dataset``.
+
+        The baseline trains stock coupled PLAS for T steps (its warm-up inside); every decoupled
+        configuration trains its CVAE on D′ (from the registry) and the policy for T − warm-up.
+        """
+        conf = self.configuration(name)
+        common: dict[str, Any] = {
+            "dataset": dataset,
+            "policy": self.policy_config(),
+            "evaluation": self.evaluation_config(),
+            "eval_every": self.eval_every,
+            "seed": self.train_seed(s),
+        }
+        if conf.kind == "coupled":
+            return RunSpec(distill=None, cvae=self.coupled_config(), steps=self.total_steps, **common)
+        return RunSpec(distill=self.distill_config(), cvae=self.cvae_config(name, s), steps=self.policy_steps, **common)
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "configurations"}
@@ -202,18 +221,20 @@ def plan_reproduction(spec: ReproduceSpec, scale: str) -> ReproducePlan:
         "tau": spec.distill.tau,
         "min_length": spec.distill.min_length,
         "seed": spec.seed,
+        **_changed(spec.distill, ("gamma", "chunk_size", "n_passes")),
     }
     sweep: dict[str, Any] | None = None
-    if spec.k_sweep.enabled:
+    if spec.k_sweep is not None:
         ks = sorted({_scaled_k(x, s.k_scale) for x in spec.k_sweep.ks})
         sweep = {
             "ks": ks,
             "distill": distill,
             "n_neighbors": spec.k_sweep.n_neighbors,
             "grid_size": spec.k_sweep.grid_size,
-            "max_points": max(spec.k_sweep.max_points, spec.k_sweep.n_neighbors + 1),
+            "max_points": spec.k_sweep.max_points,
             "seed": spec.seed,
         }
+    ev = s.eval
     return ReproducePlan(
         name=spec.name,
         task=spec.task,
@@ -228,17 +249,19 @@ def plan_reproduction(spec: ReproduceSpec, scale: str) -> ReproducePlan:
         k=k,
         eval_every=s.eval_every,
         evaluation={
-            "n_seeds": s.eval.seeds,
-            "n_episodes": s.eval.episodes,
-            "seed": s.eval.seed,
-            "vectorization": s.eval.vectorization,
-            "n_envs": s.eval.n_envs,
+            "n_seeds": ev.n_seeds,
+            "n_episodes": ev.n_episodes,
+            "seed": ev.seed,
+            "vectorization": ev.vectorization,
+            "n_envs": ev.n_envs,
+            **_changed(ev, ("n_workers",)),
         },
-        policy=dict(spec.policy),
+        policy=_changed(spec.policy),
         cvae={
             "learning_rate": spec.cvae.learning_rate,
             "beta": spec.cvae.beta,
             "hidden_units": list(spec.cvae.hidden_units),
+            **_changed(spec.cvae, ("activation",)),
         },
         distill=distill,
         k_sweep=sweep,

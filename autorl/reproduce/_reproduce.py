@@ -1,11 +1,13 @@
 """The paper's five-configuration reproduction (Section 4.3, Section 5, Appendices A.3 and B).
 
 This module owns ``autorl reproduce``'s driver: D_full, D′, the K sweep, then every
-(configuration, training seed) run, in this process or in worker processes. The pieces it
-composes are their own modules: the YAML schema (:mod:`._reproduce_spec`), the pure plan
-(:mod:`._reproduce_plan`), run files and resume (:mod:`._reproduce_runs`) and the table maths
-and files (:mod:`._reproduce_table`). It draws nothing (the figures live in
-:mod:`autorl.report._paper`, which reads the :class:`ReproduceResult` this module returns).
+(configuration, training seed) of the grid, each executed by the run layer
+(:func:`autorl.run.run`, the same code path a study trial takes), in this process or in worker
+processes. The pieces it composes are their own modules: the YAML schema (:mod:`._spec`), the
+pure plan that turns the grid into :class:`~autorl.run.RunSpec` s (:mod:`._plan`), run files
+and resume (:mod:`._runs`) and the results (:mod:`._results`). It draws and renders nothing:
+the tables and figures live in :mod:`autorl.report`, which reads the :class:`ReproduceResult`
+this module returns.
 
 **The five configurations** (Section 4.3), on the hybrid data scheme, for a total budget of
 ``T`` gradient steps and a warm-up ``w = warmup_fraction · T`` (Appendix A.3: 50 %):
@@ -44,11 +46,10 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import json
-import math
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -57,63 +58,17 @@ import numpy as np
 
 from autorl._fs import atomic_write_text
 from autorl.errors import AutorlError, SpecError
-from autorl.study._reproduce_plan import ConfigurationPlan, ReproducePlan, plan_reproduction
-from autorl.study._reproduce_runs import RunResult, _finite, pending_runs, read_run, run_key, run_path, write_run
-from autorl.study._reproduce_spec import (
-    BASELINE,
-    CONFIGURATION_NAMES,
-    CONSERVATIVE,
-    SCALES,
-    ReproduceSpec,
-    adaptive_name,
-    load_reproduce_spec,
-    parse_reproduce_spec,
-    scaled_window,
-)
-from autorl.study._reproduce_table import (
-    ConfigurationSummary,
-    ReproduceResult,
-    results_markdown,
-    run_correlations,
-    summarize_runs,
-    write_results,
-)
+from autorl.reproduce._plan import ReproducePlan, plan_reproduction
+from autorl.reproduce._results import ReproduceResult, summarize_runs, write_results_json
+from autorl.reproduce._runs import RunResult, _finite, pending_runs, run_key, write_run
+from autorl.reproduce._spec import ReproduceSpec, load_reproduce_spec
+from autorl.run import DatasetCache, DatasetRef, ensure_dataset, run
 
 if TYPE_CHECKING:
     from autorl.data import OfflineDataset
     from autorl.distill import DistillResult, KSweepResult
 
-# The driver's namespace keeps every name of the reproduction (the pieces live in
-# _reproduce_spec, _reproduce_plan, _reproduce_runs and _reproduce_table).
-__all__ = [
-    "BASELINE",
-    "CONFIGURATION_NAMES",
-    "CONSERVATIVE",
-    "SCALES",
-    "ConfigurationPlan",
-    "ConfigurationSummary",
-    "ReproducePlan",
-    "ReproduceResult",
-    "ReproduceSpec",
-    "RunResult",
-    "adaptive_name",
-    "load_reproduce_spec",
-    "parse_reproduce_spec",
-    "pending_runs",
-    "plan_reproduction",
-    "read_run",
-    "reproduce",
-    "results_markdown",
-    "run_correlations",
-    "run_path",
-    "scaled_window",
-    "summarize_runs",
-    "with_runs",
-    "write_results",
-    "write_run",
-]
-
-_CURVE_POINTS = 400  # loss-curve points kept per run file (block means of the artifact's history)
+__all__ = ["reproduce", "with_runs"]
 
 Log = Callable[[str], None]
 
@@ -126,14 +81,14 @@ class _Job:
     name: str
     seed_index: int
     run_key: str
-    dataset_path: str
+    dataset: DatasetRef
     cache_dir: str
     storage_url: str
     artifacts_dir: str
     out_dir: str
 
 
-_DATASETS: dict[str, Any] = {}
+_DATASETS = DatasetCache()
 _EVALUATORS: dict[str, Any] = {}
 
 
@@ -142,15 +97,6 @@ def _init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
-
-
-def _dataset(path: str) -> OfflineDataset:
-    from autorl.data import load_dataset
-
-    if path not in _DATASETS:
-        _DATASETS[path] = load_dataset(path)
-    ds: OfflineDataset = _DATASETS[path]
-    return ds
 
 
 def _evaluator(plan: ReproducePlan) -> Any:
@@ -169,121 +115,25 @@ def _close_evaluators() -> None:
     _EVALUATORS.clear()
 
 
-def _curve(history: Mapping[str, Any], points: int = _CURVE_POINTS) -> dict[str, Any]:
-    every = int(history.get("every", 1)) or 1
-    recon = [float(v) for v in history.get("recon", [])]
-    if len(recon) > points:
-        group = math.ceil(len(recon) / points)
-        recon = [float(np.mean(recon[i : i + group])) for i in range(0, len(recon), group)]
-        every *= group
-    return {"every": every, "recon": recon}
-
-
 def _execute(job: _Job) -> RunResult:
-    """Run one (configuration, training seed): registry CVAE → PLAS on D_full → evaluation."""
-    import torch
-
-    from autorl.distill import distill_dataset
+    """Run one (configuration, training seed) of the grid through the run layer; write its file."""
     from autorl.latent import CVAERegistry
-    from autorl.policy import train_policy
 
-    torch.set_num_threads(1)
-    started = time.perf_counter()
     plan = job.plan
-    conf = plan.configuration(job.name)
-    seed = plan.train_seed(job.seed_index)
-    ds = _dataset(job.dataset_path)
-    evaluator = _evaluator(plan)
-    common: dict[str, Any] = {
-        "config": plan.policy_config(),
-        "eval_every": plan.eval_every,
-        "evaluation": plan.evaluation_config(),
-        "seed": seed,
-        "evaluator": evaluator,
-        "num_threads": 1,
-    }
-    if conf.kind == "coupled":
-        tr = train_policy(ds, latent=plan.coupled_config(), steps=plan.total_steps, **common)
-        cvae: dict[str, Any] = {
-            "cvae_key": None,
-            "cvae_reused": False,
-            "cvae_steps": tr.warmup_steps,
-            "cvae_seconds": tr.warmup_seconds,
-            "cvae_stop_reason": "coupled",
-            "final_recon_loss": None,
-        }
-    else:
-        subset = distill_dataset(ds, plan.distill_config(), cache_dir=job.cache_dir, progress=False)
-        consumer = f"reproduce/{plan.name}-{plan.scale}/{job.name}/seed{job.seed_index}"
-        with CVAERegistry(job.storage_url, job.artifacts_dir) as registry:
-            reg = registry.get_or_train(
-                plan.cvae_config(job.name, job.seed_index),
-                subset.dataset,
-                consumer=consumer,
-                source_key=subset.cache_key,
-                progress=False,
-            )
-        meta = reg.artifact.metadata
-        cvae = {
-            "cvae_key": reg.key,
-            "cvae_reused": reg.reused,
-            "cvae_steps": reg.steps,
-            "cvae_seconds": reg.seconds,
-            "cvae_stop_reason": reg.stop_reason,
-            "final_recon_loss": reg.final_recon_loss,
-            "plateau_checks": tuple(
-                {k: c.get(k) for k in ("step", "mu_prev", "mu_curr", "delta", "counter")}
-                for c in meta.get("plateau_checks", [])
-            ),
-            "loss_curve": _curve(meta.get("loss_history", {})),
-        }
-        tr = train_policy(ds, latent=reg.artifact, steps=plan.policy_steps, **common)
-    ev = tr.final_eval
-    if ev is None:  # pragma: no cover - train_policy always evaluates at the end here
-        raise AutorlError(f"{job.name} seed {job.seed_index}: training ended without an evaluation")
-    run = RunResult(
-        name=job.name,
-        seed_index=job.seed_index,
-        seed=seed,
-        run_key=job.run_key,
-        eval_seeds=tuple(ev.seeds),
-        per_seed=tuple(float(x) for x in ev.per_seed),
-        episode_rewards=tuple(tuple(float(x) for x in row) for row in ev.episode_rewards),
-        success_rate=ev.success_rate,
-        policy_steps=tr.policy_steps,
-        warmup_steps=tr.warmup_steps,
-        policy_seconds=tr.policy_seconds,
-        eval_seconds=tr.eval_seconds,
-        wall_seconds=time.perf_counter() - started,
-        final_losses=dict(tr.final_losses),
-        finished_at=time.time(),
-        **cvae,
-    )
-    write_run(job.out_dir, run)
-    return run
-
-
-def _prepare_dataset(spec: ReproduceSpec, scale: str, *, workers: int, progress: bool, log: Log) -> Path:
-    """Load D_full's path, collecting the dataset there first when the file is missing."""
-    from autorl.data import collect_to_file
-
-    path = spec.dataset_path(scale)
-    if path.exists():
-        return path
-    d = spec.scale(scale).dataset
-    log(f"collecting {d.episodes} {d.behaviour} episodes of {spec.task} into {path}")
-    collect_to_file(
-        path,
-        task=spec.task,
-        behaviour=d.behaviour,
-        n_episodes=d.episodes,
-        seed=d.seed,
-        workers=d.workers or workers,
-        timesteps=d.timesteps,
-        progress=progress,
-        extra={"reproduce": f"{spec.name}-{scale}"},
-    )
-    return path
+    spec = plan.run_spec(job.name, job.seed_index, dataset=job.dataset)
+    consumer = f"reproduce/{plan.name}-{plan.scale}/{job.name}/seed{job.seed_index}"
+    with CVAERegistry(job.storage_url, job.artifacts_dir) as registry:
+        record = run(
+            spec,
+            registry=registry,
+            evaluator=_evaluator(plan),
+            consumer=consumer,
+            datasets=_DATASETS,
+            cache_dir=job.cache_dir,
+        )
+    result = RunResult.from_record(record, name=job.name, seed_index=job.seed_index, run_key=job.run_key)
+    write_run(job.out_dir, result)
+    return result
 
 
 def _k_sweep(
@@ -350,7 +200,7 @@ def reproduce(
         command: the command line to record in the results.
 
     Returns:
-        The :class:`ReproduceResult` (figures: :func:`autorl.report.write_paper_figures`).
+        The :class:`ReproduceResult`.
 
     Raises:
         SpecError: bad spec, scale, ``train_seeds`` or ``workers``.
@@ -381,8 +231,13 @@ def reproduce(
     if url.startswith("sqlite:///"):
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
 
-    path = _prepare_dataset(spec, scale, workers=workers, progress=progress, log=say)
-    ds = _dataset(str(path))
+    ref = spec.dataset_ref(scale)
+    if not Path(ref.path).exists() and ref.collect is not None:
+        c = ref.collect
+        say(f"collecting {c.episodes} {c.behaviour} episodes of {spec.task} into {ref.path}")
+    ensure_dataset(ref, workers=workers, progress=progress, extra={"reproduce": f"{spec.name}-{scale}"})
+    path = Path(ref.path)
+    ds = _DATASETS.get(ref)
     subset: DistillResult = distill_dataset(ds, plan.distill_config(), cache_dir=spec.cache_dir, progress=progress)
     say(
         f"D_full: {ds.n_episodes} episodes, {ds.n_transitions} transitions; D′ (α = {plan.alpha}, K = {plan.k}): "
@@ -403,7 +258,7 @@ def reproduce(
             name=name,
             seed_index=s,
             run_key=keys[(name, s)],
-            dataset_path=str(path),
+            dataset=ref,
             cache_dir=str(spec.cache_dir),
             storage_url=url,
             artifacts_dir=str(spec.artifacts_dir),
@@ -480,7 +335,7 @@ def reproduce(
         seconds=time.perf_counter() - t0,
         command=command,
     )
-    write_results(result)
+    write_results_json(result)
     return result
 
 

@@ -1,20 +1,19 @@
-"""The results table: per-configuration statistics (pure) and ``results.{json,csv,md}``.
+"""The results: per-configuration statistics (pure) and ``results.json``.
 
 :func:`summarize_runs` turns finished runs into one :class:`ConfigurationSummary` per
 configuration (Section 5: change and std change vs the baseline, speed-ups vs the conservative
-setting, Appendix B; IQM, bootstrap CI and a test beyond the paper); :class:`ReproduceResult`
-holds a reproduction and builds the ``results.json`` document, which :func:`write_results`
-writes with its CSV and Markdown renderings.
+setting, Appendix B; IQM, bootstrap CI and a test beyond the paper; the maths is
+:mod:`autorl.stats`'s); :class:`ReproduceResult` holds a reproduction and builds the
+``results.json`` document, which :func:`write_results_json` writes. Its CSV and Markdown
+renderings are the report stage's (:func:`autorl.report.write_results_tables`).
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -23,10 +22,10 @@ import numpy as np
 
 from autorl._fs import atomic_write_text
 from autorl.errors import AutorlError
-from autorl.stats import bootstrap_ci, iqm, mann_whitney, percent_change, welch_t
-from autorl.study._reproduce_plan import ReproducePlan
-from autorl.study._reproduce_runs import RunResult, _finite
-from autorl.study._reproduce_spec import BASELINE, CONSERVATIVE
+from autorl.reproduce._plan import ReproducePlan
+from autorl.reproduce._runs import RunResult, _finite
+from autorl.reproduce._spec import BASELINE, CONSERVATIVE
+from autorl.stats import bootstrap_ci, iqm, mann_whitney, percent_change, spearman, t_interval, welch_t
 
 if TYPE_CHECKING:
     from autorl.distill import KSweepResult
@@ -37,10 +36,9 @@ __all__ = [
     "WELCH_SCOPE",
     "ConfigurationSummary",
     "ReproduceResult",
-    "results_markdown",
     "run_correlations",
     "summarize_runs",
-    "write_results",
+    "write_results_json",
 ]
 
 RESULTS_SCHEMA = 1
@@ -104,17 +102,6 @@ class ConfigurationSummary:
         d = dict(self.__dict__)
         d["stability_change_pct"] = self.stability_change_pct
         return _finite(d)  # type: ignore[no-any-return]
-
-
-def _t_interval(x: Sequence[float], confidence: float = 0.95) -> tuple[float, float] | None:
-    from scipy import stats
-
-    a = np.asarray(x, dtype=np.float64)
-    if a.size < 2:
-        return None
-    half = float(stats.t.ppf(0.5 + confidence / 2, a.size - 1)) * float(a.std(ddof=1)) / math.sqrt(a.size)
-    m = float(a.mean())
-    return (m - half, m + half)
 
 
 def _test(runs: Sequence[RunResult], base: Sequence[RunResult]) -> dict[str, Any] | None:
@@ -210,7 +197,7 @@ def summarize_runs(
                 final_recon_loss=float(np.mean(recon)) if len(recon) == len(rs) else None,
                 iqm=iqm(pooled),
                 ci95=bootstrap_ci([list(r.per_seed) for r in rs], n_resamples=n_resamples, rng=rng),
-                ci95_train=_t_interval(means),
+                ci95_train=t_interval(means),
                 test=None if name == baseline else _test(rs, base),
                 speedup_vs_conservative=cons_steps / steps if adaptive and cons_steps and steps > 0 else None,
                 speedup_seconds_vs_conservative=cons_secs / secs if adaptive and cons_secs and secs > 0 else None,
@@ -226,8 +213,6 @@ def run_correlations(runs: Sequence[RunResult]) -> dict[str, Any]:
     a better policy (a negative ρ means lower loss went with higher reward);
     ``cvae_steps_vs_reward`` relates the reward to how long the CVAE trained.
     """
-    from scipy import stats
-
     dec = [r for r in runs if r.final_recon_loss is not None and math.isfinite(r.final_recon_loss)]
     out: dict[str, Any] = {"n_runs": len(dec)}
     pairs = {
@@ -239,8 +224,8 @@ def run_correlations(runs: Sequence[RunResult]) -> dict[str, Any]:
         if len(dec) < 3 or len(set(xs)) < 2 or len(set(rewards)) < 2:
             out[name] = None
             continue
-        res = stats.spearmanr(xs, rewards)
-        out[name] = {"rho": float(res.statistic), "p_value": float(res.pvalue)}
+        res = spearman(xs, rewards)
+        out[name] = {"rho": res.rho, "p_value": res.p_value}
     return out
 
 
@@ -364,147 +349,8 @@ class ReproduceResult:
         return _finite(doc)  # type: ignore[no-any-return]
 
 
-_CSV_COLUMNS = (
-    "name",
-    "label",
-    "reward_mean",
-    "reward_std",
-    "reward_std_train",
-    "change_vs_baseline_pct",
-    "std_change_vs_baseline_pct",
-    "stability_change_pct",
-    "success_rate",
-    "cvae_steps",
-    "cvae_seconds",
-    "final_recon_loss",
-    "iqm",
-    "ci95_lo",
-    "ci95_hi",
-    "test",
-    "p_value",
-    "speedup_vs_conservative",
-    "window",
-    "window_paper",
-    "delta",
-    "cvae_reused",
-)
-
-
-def _csv(doc: Mapping[str, Any]) -> str:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(_CSV_COLUMNS), lineterminator="\n")
-    w.writeheader()
-    for c in doc["configurations"]:
-        test = c.get("test") or {}
-        row = {k: c.get(k) for k in _CSV_COLUMNS if k in c}
-        row["ci95_lo"], row["ci95_hi"] = (c["ci95"] or [None, None])[:2]
-        row["test"] = test.get("name")
-        row["p_value"] = test.get("p_value")
-        row["cvae_reused"] = ";".join(str(bool(x)).lower() for x in c["cvae_reused"])
-        w.writerow({k: ("" if v is None else v) for k, v in row.items()})
-    return buf.getvalue()
-
-
-def _f(x: float | None, fmt: str = ".3f", signed: bool = False) -> str:
-    if x is None:
-        return "–"
-    return format(x, ("+" if signed else "") + fmt)
-
-
-def results_markdown(doc: Mapping[str, Any]) -> str:
-    """The Markdown table of a ``results.json`` document (what ``results.md`` holds)."""
-    p = doc["protocol"]
-    ev = p["evaluation"]
-    n = doc["train_seeds"]
-    lines = [
-        f"# {doc['task']} — {doc['scale']} scale ({n} training seed{'s' if n != 1 else ''})",
-        "",
-        f"T = {p['total_steps']} steps: baseline warm-up {p['baseline_warmup_steps']}, policy {p['policy_steps']} "
-        f"steps for every configuration; W × {p['window_scale']:g}; {p['adaptive_cap']}; evaluation "
-        f"{ev['n_seeds']} seeds × {ev['n_episodes']} episodes (seeds from {ev['seed']}).",
-        f"Data: {doc['dataset'].get('episodes')} {doc['dataset'].get('behaviour_policy')} episodes "
-        f"({doc['dataset'].get('transitions')} transitions); D′: {doc['distilled'].get('episodes')} episodes "
-        f"(α = {doc['distilled'].get('alpha')}, K = {doc['distilled'].get('k')}).",
-        "",
-        "| configuration | W used | reward (mean ± std) | Δ vs baseline | Δ std | success | CVAE steps | "
-        "CVAE s | final recon | IQM | 95% CI | test vs baseline (p) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for c in doc["configurations"]:
-        test = c.get("test")
-        t = "–" if not test else f"{'Welch t' if test['name'] == 'welch_t' else 'M-W U'} p={_f(test['p_value'])}"
-        ci = c.get("ci95") or [None, None]
-        reused = " (reused)" if c["cvae_reused"] and all(c["cvae_reused"]) else ""
-        lines.append(
-            f"| {c['name']} | {c['window'] if c['window'] is not None else '–'} "
-            f"| {_f(c['reward_mean'])} ± {_f(c['reward_std'])} "
-            f"| {_f(c['change_vs_baseline_pct'], '.2f', True)}% | {_f(c['std_change_vs_baseline_pct'], '.1f', True)}% "
-            f"| {_f(c['success_rate'], '.2f')} | {c['cvae_steps']:.0f}{reused} | {_f(c['cvae_seconds'], '.1f')} "
-            f"| {_f(c['final_recon_loss'], '.4f')} | {_f(c['iqm'])} | [{_f(ci[0])}, {_f(ci[1])}] | {t} |"
-        )
-    speed = [
-        f"{c['name']} {c['speedup_vs_conservative']:.2f}×"
-        for c in doc["configurations"]
-        if c.get("speedup_vs_conservative") is not None and c["name"] != p["conservative"]
-    ]
-    lines += [
-        "",
-        "Δ std > 0 means a higher std than the baseline (less stable). Baseline CVAE steps are its coupled "
-        "warm-up on D_full (its reconstruction loss is not reported by d3rlpy's PLAS).",
-    ]
-    if speed:
-        lines.append(f"CVAE-step speed-up vs {p['conservative']}: {', '.join(speed)}.")
-    if n == 1:
-        lines.append(f"Tests: {MANN_WHITNEY_SCOPE}.")
-    else:
-        lines.append(f"Tests: Welch's t, {WELCH_SCOPE}.")
-    art, res = doc.get("cvae_artifacts", {}), doc.get("resume", {})
-    lines.append(
-        f"CVAE artifacts: {art.get('trained', 0)} trained, {art.get('reused', 0)} reused from the registry; runs: "
-        f"{res.get('resumed_runs', 0)} resumed from their files, {res.get('new_runs', 0)} run now"
-        + (f", {len(res['failed'])} failed" if res.get("failed") else "")
-        + "."
-    )
-    cor = doc.get("correlations") or {}
-    if cor.get("recon_vs_reward"):
-        rv, sv = cor["recon_vs_reward"], cor.get("cvae_steps_vs_reward") or {}
-        lines.append(
-            f"Spearman over the {cor['n_runs']} decoupled runs: final recon loss vs reward ρ = {rv['rho']:+.2f} "
-            f"(p = {rv['p_value']:.3g}; negative: lower loss, higher reward)"
-            + (f"; CVAE steps vs reward ρ = {sv['rho']:+.2f} (p = {sv['p_value']:.3g})" if sv else "")
-            + "."
-        )
-    seeds = max((len(c["per_train_seed"]) for c in doc["configurations"]), default=0)
-    if seeds:
-        head = " | ".join(f"seed {i}" for i in range(seeds))
-        lines += [
-            "",
-            "Per training seed (mean reward of each seed's policy; CVAE steps and stop reason):",
-            "",
-            f"| configuration | {head} | std over seeds | 95% t-interval over seeds | CVAE steps per seed |",
-            "|---|" + "---|" * seeds + "---|---|---|",
-        ]
-        for c in doc["configurations"]:
-            vals = [_f(v) for v in c["per_train_seed"]] + ["–"] * (seeds - len(c["per_train_seed"]))
-            ci_t = c.get("ci95_train")
-            steps = ", ".join(
-                f"{n} ({why})" for n, why in zip(c["cvae_steps_per_seed"], c["cvae_stop_reasons"], strict=False)
-            )
-            lines.append(
-                f"| {c['name']} | {' | '.join(vals)} | {_f(c.get('reward_std_train'))} "
-                f"| {'–' if not ci_t else f'[{_f(ci_t[0])}, {_f(ci_t[1])}]'} | {steps} |"
-            )
-    if doc.get("command"):
-        lines += ["", f"Command: `{doc['command']}`"]
-    return "\n".join(lines) + "\n"
-
-
-def write_results(result: ReproduceResult) -> dict[str, Path]:
-    """Write ``results.json``, ``results.csv`` and ``results.md`` atomically into ``result.out_dir``."""
-    doc = result.to_dict()
-    out = result.out_dir
-    paths = {"json": out / "results.json", "csv": out / "results.csv", "markdown": out / "results.md"}
-    atomic_write_text(paths["json"], json.dumps(doc, indent=2, ensure_ascii=False) + "\n")
-    atomic_write_text(paths["csv"], _csv(doc))
-    atomic_write_text(paths["markdown"], results_markdown(doc))
-    return paths
+def write_results_json(result: ReproduceResult) -> Path:
+    """Write ``results.json`` atomically into ``result.out_dir`` (the tables: :mod:`autorl.report`)."""
+    path = result.out_dir / "results.json"
+    atomic_write_text(path, json.dumps(result.to_dict(), indent=2, ensure_ascii=False) + "\n")
+    return path

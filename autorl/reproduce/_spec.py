@@ -2,8 +2,13 @@
 
 This module owns the schema of ``studies/reproduce-<task>.yaml`` (one task, its budgets per
 scale, the five configurations' settings) and the names of the configurations it defines
-(Section 4.3). Errors name the key path, e.g. ``scales.smoke.total_steps: must be ≥ 2``. What a
-spec *means* at one scale is :func:`~autorl.study._reproduce_plan.plan_reproduction`'s job.
+(Section 4.3). Its sections validate *into* the stages' own configs (``distill`` →
+:class:`~autorl.distill.DistillConfig`, ``cvae`` → :class:`~autorl.latent.CVAENetworkConfig`,
+``policy`` → :class:`~autorl.policy.PolicyConfig`, ``eval`` →
+:class:`~autorl.policy.EvaluationConfig`, ``dataset.collect`` → :class:`~autorl.run.CollectConfig`,
+each adaptive setting → the δ and W of a :class:`~autorl.latent.CVAEConfig`). Errors name the key
+path, e.g. ``scales.smoke.total_steps: must be ≥ 2``. What a spec *means* at one scale is
+:func:`~autorl.reproduce.plan_reproduction`'s job.
 """
 
 from __future__ import annotations
@@ -11,14 +16,17 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from autorl.data import resolve_task
-from autorl.distill import DEFAULT_KS
+from autorl.distill import DistillConfig, KSweepConfig
 from autorl.errors import AutorlError, SpecError
-from autorl.study._spec import _format, read_yaml
+from autorl.latent import CVAEConfig, CVAENetworkConfig
+from autorl.policy import EvaluationConfig, PolicyConfig
+from autorl.run import DatasetRef
+from autorl.run._sections import ConfigSection, DatasetSpec, format_errors, read_yaml
 
 __all__ = [
     "BASELINE",
@@ -26,12 +34,6 @@ __all__ = [
     "CONSERVATIVE",
     "FIXED",
     "SCALES",
-    "AdaptiveSpec",
-    "CVAESettings",
-    "DataSpec",
-    "DistillSettings",
-    "EvalSpec",
-    "KSweepSettings",
     "ReproduceSpec",
     "ScaleSpec",
     "StorageSettings",
@@ -67,32 +69,13 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class DataSpec(_Model):
-    """How D_full is obtained at one scale: loaded from ``path``, collected there first if missing."""
+Adaptive = Annotated[CVAEConfig, ConfigSection(CVAEConfig, include=("delta", "window"))]
+"""One adaptive setting (δ, W) at the paper's scale (Section 4.3, configuration 3): W is scaled
+by ``window_scale`` below the paper's budget."""
 
-    behaviour: Literal["scripted", "ddpg-her"] = "scripted"
-    """``scripted`` controllers (fast, not the paper's) or DDPG+HER expert/medium (Section 4.2)."""
-    episodes: int = Field(ge=1)
-    """Episodes to collect (Table 1's sizes at ``paper`` scale)."""
-    seed: int = Field(default=0, ge=0)
-    path: str | None = None
-    """HDF5 file; default ``studies/data/reproduce-<name>-<scale>.h5``."""
-    timesteps: int | None = Field(default=None, ge=1)
-    """``ddpg-her`` only: cap on the behaviour agents' training timesteps."""
-    workers: int | None = Field(default=None, ge=1)
-    """Rollout processes (default: the run's ``workers``)."""
-
-
-class EvalSpec(_Model):
-    """Evaluation protocol (Appendix A.3: 10 env seeds × 10 episodes)."""
-
-    seeds: int = Field(default=10, ge=1)
-    episodes: int = Field(default=10, ge=1)
-    seed: int = Field(default=0, ge=0)
-    """First env seed; every configuration and training seed uses the same seeds."""
-    vectorization: Literal["auto", "sync", "async"] = "sync"
-    """Sub-envs in this process (``sync``, the default: the worker processes already fill the cores)."""
-    n_envs: int | None = Field(default=None, ge=1)
+Evaluation = Annotated[EvaluationConfig, ConfigSection(EvaluationConfig, defaults={"vectorization": "sync"})]
+"""The evaluation protocol (Appendix A.3: 10 env seeds × 10 episodes); ``sync`` by default, since
+the reproduction's worker processes already fill the cores."""
 
 
 class ScaleSpec(_Model):
@@ -108,61 +91,10 @@ class ScaleSpec(_Model):
     """Algorithm 1's K and the K sweep's Ks are multiplied by this (rounded, at least 2)."""
     eval_every: int = Field(default=0, ge=0)
     """Periodic evaluations every this many policy steps (0: only the final one)."""
-    eval: EvalSpec = Field(default_factory=EvalSpec)
-    dataset: DataSpec
-
-
-class AdaptiveSpec(_Model):
-    """One adaptive setting (δ, W) at the paper's scale (Section 4.3, configuration 3)."""
-
-    delta: float = Field(gt=0, lt=1)
-    """Plateau threshold δ on the relative improvement Δ (Equation 8)."""
-    window: int = Field(ge=1)
-    """The paper's W in updates (scaled by ``window_scale`` below the paper's budget)."""
-
-
-class DistillSettings(_Model):
-    """Algorithm 1 settings other than α."""
-
-    k: int = Field(default=2000, ge=2)
-    """K at the paper's scale (Appendix C); multiplied by the scale's ``k_scale``."""
-    w_tq: float = Field(default=1.0, ge=0)
-    w_saco: float = Field(default=1.0, ge=0)
-    tau: float = Field(default=0.05, gt=0)
-    min_length: int = Field(default=2, ge=1)
-
-
-class KSweepSettings(_Model):
-    """The K-sensitivity analysis of Appendix C (Figure 5)."""
-
-    enabled: bool = True
-    ks: tuple[int, ...] = DEFAULT_KS
-    """Ks at the paper's scale; multiplied by the scale's ``k_scale``."""
-    n_neighbors: int = Field(default=50, ge=1)
-    grid_size: int = Field(default=50, ge=1)
-    max_points: int = Field(default=20_000, ge=2)
-
-    @field_validator("ks")
-    @classmethod
-    def _ks(cls, v: tuple[int, ...]) -> tuple[int, ...]:
-        if not v or any(k < 2 for k in v):
-            raise ValueError("must be a non-empty list of integers ≥ 2")
-        return v
-
-
-class CVAESettings(_Model):
-    """The CVAE shared by every configuration (d3rlpy's PLAS defaults, Appendix A.3)."""
-
-    learning_rate: float = Field(default=1e-4, gt=0)
-    beta: float = Field(default=0.5, ge=0)
-    hidden_units: tuple[int, ...] = (256, 256)
-
-    @field_validator("hidden_units")
-    @classmethod
-    def _hidden(cls, v: tuple[int, ...]) -> tuple[int, ...]:
-        if not v or any(h < 1 for h in v):
-            raise ValueError("must be a non-empty list of integers ≥ 1")
-        return v
+    eval: Evaluation = Field(default_factory=lambda: EvaluationConfig(vectorization="sync"))
+    """:class:`~autorl.policy.EvaluationConfig` fields."""
+    dataset: DatasetSpec
+    """D_full: ``path`` (default ``studies/data/reproduce-<name>-<scale>.h5``) and ``collect``."""
 
 
 class StorageSettings(_Model):
@@ -175,9 +107,9 @@ class StorageSettings(_Model):
 
 
 _PAPER_ADAPTIVE = (
-    AdaptiveSpec(delta=0.03, window=5_000),
-    AdaptiveSpec(delta=0.06, window=10_000),
-    AdaptiveSpec(delta=0.10, window=15_000),
+    CVAEConfig(delta=0.03, window=5_000),
+    CVAEConfig(delta=0.06, window=10_000),
+    CVAEConfig(delta=0.10, window=15_000),
 )
 
 
@@ -211,13 +143,22 @@ class ReproduceSpec(_Model):
     """The baseline's warm-up share of T (Appendix A.3: 50 %)."""
     patience: int = Field(default=2, ge=1)
     """P of every adaptive setting (Section 4.3: P = 2)."""
-    adaptive: tuple[AdaptiveSpec, ...] = _PAPER_ADAPTIVE
-    """The adaptive settings; the first is the conservative one speed-ups are measured against."""
-    distill: DistillSettings = Field(default_factory=DistillSettings)
-    k_sweep: KSweepSettings = Field(default_factory=KSweepSettings)
-    cvae: CVAESettings = Field(default_factory=CVAESettings)
-    policy: dict[str, Any] = Field(default_factory=dict)
-    """Literal :class:`~autorl.policy.PolicyConfig` fields (default: d3rlpy's, as the paper)."""
+    adaptive: tuple[Adaptive, ...] = _PAPER_ADAPTIVE
+    """The adaptive settings (δ, W); the first is the conservative one speed-ups are measured against."""
+    distill: Annotated[DistillConfig, ConfigSection(DistillConfig, exclude=("alpha", "seed"))] = Field(
+        default_factory=DistillConfig
+    )
+    """Algorithm 1 (:class:`~autorl.distill.DistillConfig` fields but α and the seed, given above);
+    ``k`` at the paper's scale, multiplied by each scale's ``k_scale``."""
+    k_sweep: Annotated[KSweepConfig | None, ConfigSection(KSweepConfig, exclude=("distill", "seed"), nullable=True)] = (
+        Field(default_factory=KSweepConfig)
+    )
+    """The K-sensitivity analysis of Appendix C (Figure 5; :class:`~autorl.distill.KSweepConfig`
+    fields, Ks at the paper's scale); ``null`` skips it."""
+    cvae: Annotated[CVAENetworkConfig, ConfigSection(CVAENetworkConfig)] = Field(default_factory=CVAENetworkConfig)
+    """The CVAE shared by every configuration, coupled or not (d3rlpy's PLAS defaults, Appendix A.3)."""
+    policy: Annotated[PolicyConfig, ConfigSection(PolicyConfig)] = Field(default_factory=PolicyConfig)
+    """:class:`~autorl.policy.PolicyConfig` fields (default: d3rlpy's, as the paper)."""
     storage: StorageSettings = Field(default_factory=StorageSettings)
     output: str = "dashboards/results"
     """Results root; a run writes ``<output>/<task>-<scale>/``."""
@@ -235,7 +176,7 @@ class ReproduceSpec(_Model):
 
     @field_validator("adaptive")
     @classmethod
-    def _adaptive(cls, v: tuple[AdaptiveSpec, ...]) -> tuple[AdaptiveSpec, ...]:
+    def _adaptive(cls, v: tuple[CVAEConfig, ...]) -> tuple[CVAEConfig, ...]:
         if not v:
             raise ValueError("must list at least one (delta, window) setting")
         names = [adaptive_name(a.delta, a.window) for a in v]
@@ -252,14 +193,6 @@ class ReproduceSpec(_Model):
 
     @model_validator(mode="after")
     def _consistent(self) -> ReproduceSpec:
-        from autorl.policy import PolicyConfig
-
-        try:
-            PolicyConfig(**self.policy)
-        except TypeError as exc:
-            raise ValueError(f"policy: {exc}") from None
-        except SpecError as exc:
-            raise ValueError(f"policy.{str(exc).removeprefix('PolicyConfig.')}") from None
         for scale, s in self.scales.items():
             warmup = round(self.warmup_fraction * s.total_steps)
             if warmup < 1 or warmup >= s.total_steps:
@@ -284,6 +217,10 @@ class ReproduceSpec(_Model):
     def dataset_path(self, scale: str) -> Path:
         s = self.scale(scale)
         return self.path(s.dataset.path or f"studies/data/reproduce-{self.name}-{scale}.h5")
+
+    def dataset_ref(self, scale: str) -> DatasetRef:
+        """D_full of ``scale`` as the run layer takes it."""
+        return DatasetRef(path=str(self.dataset_path(scale)), task=self.task, collect=self.scale(scale).dataset.collect)
 
     @property
     def storage_url(self) -> str:
@@ -316,7 +253,7 @@ def scaled_window(window: int, scale: float) -> int:
     return max(1, round(window * scale))
 
 
-_PYDANTIC_MESSAGES: dict[str, Callable[[dict[str, Any]], str]] = {
+_MESSAGES: dict[str, Callable[[dict[str, Any]], str]] = {
     "greater_than_equal": lambda c: f"must be ≥ {c['ge']}",
     "greater_than": lambda c: f"must be > {c['gt']}",
     "less_than_equal": lambda c: f"must be ≤ {c['le']}",
@@ -347,7 +284,7 @@ def parse_reproduce_spec(data: Any, *, source: str = "<spec>", base_dir: str | N
     try:
         return ReproduceSpec.model_validate(body)
     except ValidationError as exc:
-        raise SpecError(f"{source}: {_format(exc, hidden=_hidden, messages=_PYDANTIC_MESSAGES)}") from None
+        raise SpecError(f"{source}: {format_errors(exc, hidden=_hidden, messages=_MESSAGES)}") from None
 
 
 def load_reproduce_spec(path: str | os.PathLike[str]) -> ReproduceSpec:

@@ -1,0 +1,297 @@
+"""Executing one :class:`~autorl.run.RunSpec`: the only copy of distil → registry → train.
+
+:func:`run` does Algorithm 2 for one configuration, top to bottom:
+
+1. D_full from the :class:`~autorl.run.DatasetRef` (loaded once per process, see
+   :class:`DatasetCache`);
+2. D′ = the distilled subset (Algorithm 1, cached by key), unless ``spec.distill`` is ``None``;
+3. the CVAE: decoupled — :meth:`CVAERegistry.get_or_train` (trained once per key by whichever
+   worker claims it, reused frozen by everyone else); coupled — nothing here, stock PLAS
+   trains it inside its warm-up;
+4. PLAS on D_full (:func:`~autorl.policy.train_policy`) with an evaluation every
+   ``eval_every`` policy steps, each passed to ``on_eval`` (a study reports and prunes there:
+   returning ``True`` stops the run).
+
+It returns a :class:`RunRecord` with every cost figure the study ledger and the reproduction's
+run files need. A NaN/inf loss does not raise: the record says so (``non_finite``), so the
+caller can still account for the CVAE it used (a study prunes such a trial).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from autorl.data import OfflineDataset, collect_to_file, load_dataset
+from autorl.distill import distill_dataset
+from autorl.errors import DatasetError, NonFiniteLossError
+from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
+from autorl.policy import EvalCallback, EvaluationResult, PolicyEvaluator, TrainResult, train_policy
+from autorl.run._spec import DatasetRef, RunSpec
+
+if TYPE_CHECKING:
+    import os
+
+__all__ = ["CVAEUse", "DatasetCache", "RunRecord", "ensure_dataset", "run"]
+
+Log = Callable[[str], None]
+
+
+def ensure_dataset(
+    ref: DatasetRef,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+    extra: dict[str, Any] | None = None,
+) -> OfflineDataset:
+    """Load D_full from ``ref.path``, collecting it there first when the file is missing.
+
+    Collection is deterministic for its seed, so workers on other machines that collect their
+    own copy get the same fingerprint (and so the same CVAE keys).
+
+    Args:
+        ref: the dataset file and how to collect it.
+        workers: rollout processes when ``ref.collect.workers`` is not set.
+        progress: progress bars while collecting.
+        extra: provenance written into the dataset's metadata (e.g. the study's name).
+
+    Raises:
+        DatasetError: the file is missing and ``ref.collect`` is None, or it is not a dataset.
+    """
+    path = Path(ref.path)
+    if path.exists():
+        return load_dataset(path)
+    c = ref.collect
+    if c is None:
+        raise DatasetError(f"{path}: no such dataset, and no collect settings to create it (add dataset.collect)")
+    return collect_to_file(
+        path,
+        task=ref.task,
+        behaviour=c.behaviour,
+        n_episodes=c.episodes,
+        seed=c.seed,
+        workers=c.workers or workers,
+        timesteps=c.timesteps,
+        progress=progress,
+        extra=extra,
+    )
+
+
+class DatasetCache:
+    """D_full loaded once per process and path (a worker runs many trials on one dataset)."""
+
+    def __init__(self) -> None:
+        self._loaded: dict[str, tuple[OfflineDataset, str]] = {}
+
+    def _entry(self, ref: DatasetRef) -> tuple[OfflineDataset, str]:
+        key = str(Path(ref.path).resolve())
+        if key not in self._loaded:
+            if not Path(ref.path).exists():
+                raise DatasetError(f"{ref.path}: no such dataset; prepare it first (autorl optimize collects it)")
+            ds = load_dataset(ref.path)
+            self._loaded[key] = (ds, ds.fingerprint())
+        return self._loaded[key]
+
+    def get(self, ref: DatasetRef) -> OfflineDataset:
+        """The loaded dataset of ``ref``."""
+        return self._entry(ref)[0]
+
+    def fingerprint(self, ref: DatasetRef) -> str:
+        """Its fingerprint (hashed once)."""
+        return self._entry(ref)[1]
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class CVAEUse:
+    """The latent space a run used and what it cost."""
+
+    key: str | None
+    """Registry key (``None`` for the coupled baseline, whose CVAE lives inside PLAS)."""
+    subset_key: str | None
+    """Distilled-subset key of the data the CVAE trained on (``None``: D_full)."""
+    reused: bool
+    """The registry loaded an artifact trained earlier (by anyone) instead of training it."""
+    steps: int
+    """The CVAE's training updates (the artifact's record, or the coupled warm-up)."""
+    seconds: float
+    """Its training cost in seconds (the artifact's record, also when reused; the warm-up's)."""
+    stop_reason: str
+    """``plateau``, ``max_steps``, ``fixed``, or ``coupled``."""
+    final_recon_loss: float | None
+    """Mean reconstruction loss over the last window (``None`` for the coupled baseline)."""
+    artifact: CVAEArtifact | None = None
+    """The frozen artifact (decoupled), for its loss history and plateau checks."""
+
+    @property
+    def steps_trained(self) -> int:
+        """CVAE updates this run spent (0 when reused)."""
+        return 0 if self.reused else self.steps
+
+    @property
+    def seconds_trained(self) -> float:
+        """CVAE seconds this run spent (0 when reused)."""
+        return 0.0 if self.reused else self.seconds
+
+    @property
+    def seconds_saved(self) -> float:
+        """The artifact's recorded cost when reused, else 0."""
+        return self.seconds if self.reused else 0.0
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class RunRecord:
+    """What one run produced and cost: everything the ledger and the run files need."""
+
+    spec: RunSpec
+    dataset_fingerprint: str
+    cvae: CVAEUse
+    distill_seconds: float
+    """Seconds to distil (or load the cached subset)."""
+    train: TrainResult | None
+    """The PLAS run (``None`` when a loss became NaN/inf, see :attr:`non_finite`)."""
+    non_finite: str | None = None
+    """Why training stopped on a NaN/inf loss (``None``: it did not)."""
+    wall_seconds: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def final_eval(self) -> EvaluationResult | None:
+        return None if self.train is None else self.train.final_eval
+
+    @property
+    def stopped_early(self) -> bool:
+        """``on_eval`` asked to stop (e.g. the trial was pruned) before the last step."""
+        return self.train is not None and self.train.stop_reason == "callback"
+
+    @property
+    def policy_steps(self) -> int:
+        return 0 if self.train is None else self.train.policy_steps
+
+    @property
+    def policy_seconds(self) -> float:
+        return 0.0 if self.train is None else self.train.policy_seconds
+
+    @property
+    def eval_seconds(self) -> float:
+        return 0.0 if self.train is None else self.train.eval_seconds
+
+
+def run(
+    spec: RunSpec,
+    *,
+    registry: CVAERegistry | None,
+    evaluator: PolicyEvaluator | None = None,
+    on_eval: EvalCallback | None = None,
+    consumer: str | None = None,
+    datasets: DatasetCache | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    log: Log | None = None,
+    num_threads: int | None = 1,
+    out_dir: str | os.PathLike[str] | None = None,
+) -> RunRecord:
+    """Run ``spec`` end to end: D′ → CVAE (registry) → PLAS on D_full → evaluations.
+
+    Args:
+        spec: the run.
+        registry: where decoupled CVAEs come from (may be ``None`` for a coupled run).
+        evaluator: an open evaluator to reuse (one per worker; its task must be the dataset's);
+            ``None``: one is made from ``spec.evaluation`` and closed afterwards.
+        on_eval: ``(policy_step, result) -> stop?`` after each evaluation.
+        consumer: who uses the CVAE, recorded once per (key, consumer) by the registry.
+        datasets: a per-process cache of loaded datasets (default: load afresh).
+        cache_dir: the distilled-subset cache (default: none, distil every time).
+        log: receives a line when the CVAE is ready.
+        num_threads: torch threads for training (``None``: leave as is).
+        out_dir: where the policy checkpoint goes (``None``: no files).
+
+    Raises:
+        RegistryError, DatasetError, DistillError, TrainingError: as the stages raise them
+        (a NaN/inf loss is reported in the record instead).
+    """
+    started = time.perf_counter()
+    say: Log = log or (lambda _m: None)
+    datasets = datasets or DatasetCache()
+    dataset, fingerprint = datasets.get(spec.dataset), datasets.fingerprint(spec.dataset)
+
+    t0 = time.perf_counter()
+    subset = (
+        None if spec.distill is None else distill_dataset(dataset, spec.distill, cache_dir=cache_dir, progress=False)
+    )
+    distill_seconds = time.perf_counter() - t0
+
+    latent: CVAEArtifact | Any
+    if isinstance(spec.cvae, CVAEConfig):
+        if registry is None:
+            raise ValueError("a decoupled run needs a CVAE registry")
+        built = registry.get_or_train(
+            spec.cvae,
+            subset.dataset if subset is not None else dataset,
+            consumer=consumer,
+            source_key=subset.cache_key if subset is not None else None,
+            progress=False,
+        )
+        cvae = CVAEUse(
+            key=built.key,
+            subset_key=subset.cache_key if subset is not None else None,
+            reused=bool(built.reused),
+            steps=int(built.steps),
+            seconds=float(built.seconds),
+            stop_reason=str(built.stop_reason),
+            final_recon_loss=float(built.final_recon_loss),
+            artifact=built.artifact,
+        )
+        latent = built.artifact
+        say(
+            f"cvae {built.key[:10]} {'reused' if built.reused else 'trained'} ({cvae.steps} steps, {cvae.seconds:.1f}s)"
+        )
+    else:
+        latent = spec.cvae
+        cvae = CVAEUse(
+            key=None, subset_key=None, reused=False, steps=0, seconds=0.0, stop_reason="coupled", final_recon_loss=None
+        )
+
+    try:
+        result = train_policy(
+            dataset,
+            latent=latent,
+            steps=spec.steps,
+            config=spec.policy,
+            eval_every=spec.eval_every,
+            evaluation=spec.evaluation,
+            evaluator=evaluator,
+            callback=on_eval,
+            seed=spec.seed,
+            num_threads=num_threads,
+            out_dir=out_dir,
+        )
+    except NonFiniteLossError as exc:
+        return RunRecord(
+            spec=spec,
+            dataset_fingerprint=fingerprint,
+            cvae=cvae,
+            distill_seconds=distill_seconds,
+            train=None,
+            non_finite=str(exc),
+            wall_seconds=time.perf_counter() - started,
+        )
+    if cvae.key is None:  # coupled: the warm-up inside PLAS was the CVAE's training
+        cvae = CVAEUse(
+            key=None,
+            subset_key=None,
+            reused=False,
+            steps=result.warmup_steps,
+            seconds=result.warmup_seconds,
+            stop_reason="coupled",
+            final_recon_loss=None,
+        )
+    return RunRecord(
+        spec=spec,
+        dataset_fingerprint=fingerprint,
+        cvae=cvae,
+        distill_seconds=distill_seconds,
+        train=result,
+        wall_seconds=time.perf_counter() - started,
+    )

@@ -1,0 +1,135 @@
+"""What one run is: a frozen :class:`RunSpec` built from the stage configs, and its dataset.
+
+A run is Algorithm 2 end to end for one configuration: D_full (a :class:`DatasetRef`, collected
+first when the file is missing), the distilled subset D′ (a :class:`~autorl.distill.DistillConfig`,
+or ``None`` to train the CVAE on D_full), the latent space (a :class:`~autorl.latent.CVAEConfig`
+from the registry, or the coupled baseline's :class:`~autorl.policy.CoupledCVAEConfig`), the
+actor/critic (:class:`~autorl.policy.PolicyConfig`) and the evaluation protocol. Every field is
+one of the stages' own frozen configs; nothing here re-describes them. A study turns a trial's
+suggestions into a ``RunSpec``; the reproduction is a fixed grid of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any, Literal
+
+from autorl._validate import choice, number, optional_number
+from autorl.distill import DistillConfig
+from autorl.errors import ConfigError
+from autorl.latent import CVAEConfig
+from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
+
+__all__ = ["CollectConfig", "DatasetRef", "RunSpec"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class CollectConfig:
+    """How to generate D_full when its file does not exist yet (``autorl collect``'s settings)."""
+
+    behaviour: Literal["scripted", "ddpg-her"] = "scripted"
+    """``scripted`` controllers (fast, not the paper's) or DDPG+HER expert/medium-expert (Section 4.2)."""
+    episodes: int = 300
+    """Episodes to collect, half expert and half medium-expert."""
+    seed: int = 0
+    """Episode ``j`` is a pure function of ``(seed, j)``: every machine collects the same file."""
+    workers: int | None = None
+    """Rollout processes (``None``: the caller's default)."""
+    timesteps: int | None = None
+    """``ddpg-her`` only: cap on the behaviour agents' training timesteps."""
+
+    def __post_init__(self) -> None:
+        c = "CollectConfig"
+        choice(c, "behaviour", self.behaviour, ("scripted", "ddpg-her"))
+        number(c, "episodes", self.episodes, integer=True, ge=1)
+        number(c, "seed", self.seed, integer=True, ge=0)
+        optional_number(c, "workers", self.workers, integer=True, ge=1)
+        optional_number(c, "timesteps", self.timesteps, integer=True, ge=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetRef:
+    """D_full: an HDF5 file, collected there first (with ``collect``) when it is missing."""
+
+    path: str
+    """The dataset file."""
+    task: str
+    """Short task name (what ``collect`` collects, and what the evaluation runs)."""
+    collect: CollectConfig | None = None
+    """How to create the file if it is missing (``None``: it must exist)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.path, str) or not self.path:
+            raise ConfigError("DatasetRef", "path", "must be a non-empty path", self.path)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunSpec:
+    """One run of Algorithm 2: D′ → CVAE → PLAS on D_full → evaluations (plain, picklable data).
+
+    Example:
+        >>> from autorl.latent import CVAEConfig
+        >>> spec = RunSpec(dataset=DatasetRef(path="reach.h5", task="FetchReachDense"),
+        ...                distill=DistillConfig(alpha=0.5, k=200), cvae=CVAEConfig(fixed_steps=500),
+        ...                policy=PolicyConfig(), evaluation=EvaluationConfig(n_seeds=2, n_episodes=5),
+        ...                steps=600, eval_every=200, seed=0)
+        >>> spec.mode
+        'decoupled'
+    """
+
+    dataset: DatasetRef
+    distill: DistillConfig | None
+    """D′ for the CVAE (Algorithm 1); ``None``: the CVAE trains on D_full (always so when coupled)."""
+    cvae: CVAEConfig | CoupledCVAEConfig
+    """The registry's pre-training (decoupled) or stock PLAS's in-loop warm-up (coupled baseline)."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    steps: int
+    """Gradient steps of the PLAS run (coupled: the warm-up included, as d3rlpy counts them)."""
+    eval_every: int = 0
+    """Evaluate every this many policy steps (0: only at the end)."""
+    seed: int = 0
+    """Seed of network initialisation and batch sampling (the CVAE's is ``cvae.seed``)."""
+
+    def __post_init__(self) -> None:
+        c = "RunSpec"
+        if not isinstance(self.dataset, DatasetRef):
+            raise ConfigError(c, "dataset", "must be a DatasetRef", self.dataset)
+        if self.distill is not None and not isinstance(self.distill, DistillConfig):
+            raise ConfigError(c, "distill", "must be a DistillConfig or None", self.distill)
+        if not isinstance(self.cvae, (CVAEConfig, CoupledCVAEConfig)):
+            raise ConfigError(c, "cvae", "must be a CVAEConfig or a CoupledCVAEConfig", self.cvae)
+        if isinstance(self.cvae, CoupledCVAEConfig) and self.distill is not None:
+            raise ConfigError(c, "distill", "must be None for the coupled baseline (its CVAE trains on D_full)")
+        if not isinstance(self.policy, PolicyConfig):
+            raise ConfigError(c, "policy", "must be a PolicyConfig", self.policy)
+        if not isinstance(self.evaluation, EvaluationConfig):
+            raise ConfigError(c, "evaluation", "must be an EvaluationConfig", self.evaluation)
+        number(c, "steps", self.steps, integer=True, ge=1)
+        number(c, "eval_every", self.eval_every, integer=True, ge=0)
+        number(c, "seed", self.seed, integer=True, ge=0)
+
+    @property
+    def mode(self) -> Literal["decoupled", "coupled"]:
+        return "coupled" if isinstance(self.cvae, CoupledCVAEConfig) else "decoupled"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able description (what a run record and a trial's user attrs store)."""
+        return {
+            "dataset": {
+                "path": self.dataset.path,
+                "task": self.dataset.task,
+                "collect": None if self.dataset.collect is None else self.dataset.collect.to_dict(),
+            },
+            "distill": None if self.distill is None else self.distill.to_dict(),
+            "cvae": self.cvae.to_dict(),
+            "mode": self.mode,
+            "policy": self.policy.to_dict(),
+            "evaluation": self.evaluation.to_dict(),
+            "steps": self.steps,
+            "eval_every": self.eval_every,
+            "seed": self.seed,
+        }
