@@ -31,6 +31,11 @@ optuna-dashboard and survive the deletion of user studies.
 
 Leases use the client's clock (``time.time()``): machines sharing a registry need clocks
 within a small fraction of the lease (60 s by default; ``AUTORL_CVAE_LEASE_SECONDS``).
+
+**Size.** This module is over the 600-line guide on purpose: it is one class whose build, wait,
+publish and clean-up paths share the protocol's invariants (generation, owner token, the
+order "bytes first, then the row"), and each SQL step already lives in :mod:`._claims`;
+splitting the orchestration would put the two halves of one invariant in two files.
 """
 
 from __future__ import annotations

@@ -81,7 +81,11 @@ def ensure_dataset(
 
 
 class DatasetCache:
-    """D_full loaded once per process and path (a worker runs many trials on one dataset)."""
+    """D_full loaded once per process and path (a worker runs many trials on one dataset).
+
+    A missing file is collected first when its :class:`~autorl.run.DatasetRef` says how
+    (:func:`ensure_dataset`).
+    """
 
     def __init__(self) -> None:
         self._loaded: dict[str, tuple[OfflineDataset, str]] = {}
@@ -89,9 +93,7 @@ class DatasetCache:
     def _entry(self, ref: DatasetRef) -> tuple[OfflineDataset, str]:
         key = str(Path(ref.path).resolve())
         if key not in self._loaded:
-            if not Path(ref.path).exists():
-                raise DatasetError(f"{ref.path}: no such dataset; prepare it first (autorl optimize collects it)")
-            ds = load_dataset(ref.path)
+            ds = ensure_dataset(ref, progress=False)
             self._loaded[key] = (ds, ds.fingerprint())
         return self._loaded[key]
 

@@ -22,7 +22,7 @@ from autorl.data._ddpg_her import (
     select_medium_checkpoint,
     train_ddpg_her,
 )
-from autorl.errors import DatasetError, TrainingError
+from autorl.errors import ConfigError, DatasetError, TrainingError
 
 # ------------------------------------------------------------------------------------------
 # Config
@@ -53,7 +53,7 @@ from autorl.errors import DatasetError, TrainingError
     ],
 )
 def test_config_rejects_bad_fields_naming_them(kwargs: dict[str, Any], field: str) -> None:
-    with pytest.raises(TrainingError, match=rf"DDPGHERConfig\.{field}"):
+    with pytest.raises(ConfigError, match=rf"^DDPGHERConfig\.{field}: must "):
         DDPGHERConfig(**kwargs)
 
 
@@ -81,7 +81,9 @@ def test_resolve_fills_every_cadence_consistently(task: str) -> None:
 
 
 def test_resolve_rejects_learning_starts_shorter_than_an_episode_per_env() -> None:
-    with pytest.raises(TrainingError, match=r"learning_starts must be ≥ n_envs × max_episode_steps = 200"):
+    with pytest.raises(
+        ConfigError, match=r"^DDPGHERConfig.learning_starts: must be ≥ n_envs × max_episode_steps = 200"
+    ):
         DDPGHERConfig(learning_starts=100).resolve("FetchReachDense")
     with pytest.raises(DatasetError, match="unknown task"):
         DDPGHERConfig().resolve("CartPole-v1")
@@ -91,9 +93,9 @@ def test_config_round_trips_through_dict_and_rejects_unknown_keys() -> None:
     cfg = DDPGHERConfig(seed=3, noise_sigma=0.1, medium_basis="timesteps").resolve("FetchPushDense")
     data = json.loads(json.dumps(cfg.to_dict()))
     assert DDPGHERConfig.from_dict(data) == cfg
-    with pytest.raises(TrainingError, match="no field 'lr'"):
+    with pytest.raises(ConfigError, match=r"^DDPGHERConfig.lr: unknown field"):
         DDPGHERConfig.from_dict({**data, "lr": 1e-3})
-    with pytest.raises(TrainingError, match="schema 99"):
+    with pytest.raises(ConfigError, match=r"^DDPGHERConfig.schema: must be 1 .*, got 99"):
         DDPGHERConfig.from_dict({**data, "schema": 99})
 
 

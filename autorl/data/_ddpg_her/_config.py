@@ -9,13 +9,13 @@ config's plain-JSON form stored in the manifest.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from autorl._validate import choice, from_dict, number, optional_number
 from autorl.data._tasks import FetchTask, resolve_task
-from autorl.errors import TrainingError
+from autorl.errors import ConfigError
 
 __all__ = ["CONFIG_SCHEMA", "DDPGHERConfig"]
 
@@ -71,7 +71,7 @@ class DDPGHERConfig:
     """The expert is the first evaluated model whose success rate is strictly above this
     ("success rate > 90%")."""
     require_target: bool = True
-    """At the cap without reaching the target: ``True`` raises :class:`TrainingError` (state kept,
+    """At the cap without reaching the target: ``True`` raises :class:`~autorl.errors.TrainingError` (state kept,
     rerun with a larger cap to continue); ``False`` returns a result flagged
     ``reached_target=False`` whose "expert" is the last checkpoint (the policy trained for the
     whole budget, so the medium-expert is still 60-70% of its training time)."""
@@ -126,72 +126,48 @@ class DDPGHERConfig:
     """``torch.set_num_threads`` while training (restored afterwards)."""
 
     def __post_init__(self) -> None:
-        def positive(name: str, value: int | None) -> None:
-            if value is not None and value < 1:
-                raise TrainingError(f"DDPGHERConfig.{name} must be ≥ 1, got {value}")
-
+        c = "DDPGHERConfig"
         for name in (
             "total_timesteps",
-            "n_envs",
-            "n_sampled_goal",
-            "buffer_size",
-            "batch_size",
             "eval_every",
-            "eval_episodes",
             "checkpoint_every",
             "resume_every",
-            "torch_threads",
         ):
-            positive(name, getattr(self, name))
-        if self.learning_starts < 0:
-            raise TrainingError(f"DDPGHERConfig.learning_starts must be ≥ 0, got {self.learning_starts}")
-        if not 0.0 <= self.target_success < 1.0:
-            raise TrainingError(f"DDPGHERConfig.target_success must be in [0, 1), got {self.target_success}")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise TrainingError(f"DDPGHERConfig.learning_rate must be > 0, got {self.learning_rate}")
-        if not (math.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
-            raise TrainingError(f"DDPGHERConfig.noise_sigma must be ≥ 0, got {self.noise_sigma}")
-        if not (math.isfinite(self.noise_theta) and self.noise_theta > 0):
-            raise TrainingError(f"DDPGHERConfig.noise_theta must be > 0, got {self.noise_theta}")
-        if not 0.0 < self.tau <= 1.0:
-            raise TrainingError(f"DDPGHERConfig.tau must be in (0, 1], got {self.tau}")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise TrainingError(f"DDPGHERConfig.gamma must be in [0, 1], got {self.gamma}")
-        if self.vec_env not in ("dummy", "subproc"):
-            raise TrainingError(f"DDPGHERConfig.vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
-        if self.goal_selection_strategy not in ("future", "final", "episode"):
-            raise TrainingError(
-                "DDPGHERConfig.goal_selection_strategy must be 'future', 'final' or 'episode', "
-                f"got {self.goal_selection_strategy!r}"
-            )
-        if self.medium_basis not in ("wall_seconds", "timesteps"):
-            raise TrainingError(
-                f"DDPGHERConfig.medium_basis must be 'wall_seconds' or 'timesteps', got {self.medium_basis!r}"
-            )
+            optional_number(c, name, getattr(self, name), integer=True, ge=1)
+        for name in ("n_envs", "n_sampled_goal", "buffer_size", "batch_size", "eval_episodes", "torch_threads"):
+            number(c, name, getattr(self, name), integer=True, ge=1)
+        number(c, "learning_starts", self.learning_starts, integer=True, ge=0)
+        number(c, "target_success", self.target_success, ge=0, lt=1)
+        number(c, "learning_rate", self.learning_rate, gt=0)
+        number(c, "noise_sigma", self.noise_sigma, ge=0)
+        number(c, "noise_theta", self.noise_theta, gt=0)
+        number(c, "tau", self.tau, gt=0, le=1)
+        number(c, "gamma", self.gamma, ge=0, le=1)
+        choice(c, "vec_env", self.vec_env, ("dummy", "subproc"))
+        choice(c, "goal_selection_strategy", self.goal_selection_strategy, ("future", "final", "episode"))
+        choice(c, "medium_basis", self.medium_basis, ("wall_seconds", "timesteps"))
         lo, hi = self.medium_window
         if not 0.0 < lo <= hi < 1.0:
-            raise TrainingError(
-                f"DDPGHERConfig.medium_window must satisfy 0 < low ≤ high < 1, got {self.medium_window}"
-            )
+            raise ConfigError(c, "medium_window", "must satisfy 0 < low ≤ high < 1", self.medium_window)
         if not lo <= self.medium_target <= hi:
-            raise TrainingError(
-                f"DDPGHERConfig.medium_target must lie in medium_window {self.medium_window}, got {self.medium_target}"
-            )
+            raise ConfigError(c, "medium_target", f"must lie in medium_window {self.medium_window}", self.medium_target)
         if (
             self.checkpoint_every is not None
             and self.resume_every is not None
             and self.resume_every % self.checkpoint_every
         ):
-            raise TrainingError(
-                f"DDPGHERConfig.resume_every ({self.resume_every}) must be a multiple of "
-                f"checkpoint_every ({self.checkpoint_every})"
+            raise ConfigError(
+                c,
+                "resume_every",
+                f"must be a multiple of checkpoint_every ({self.checkpoint_every})",
+                self.resume_every,
             )
 
     def resolve(self, task: str | FetchTask) -> DDPGHERConfig:
         """A copy with every ``None`` filled in from ``task``'s preset, validated against the task.
 
         Raises:
-            TrainingError: ``learning_starts`` is shorter than one episode per env, or the
+            ConfigError: ``learning_starts`` is shorter than one episode per env, or the
                 filled-in cadences are inconsistent.
             DatasetError: ``task`` is not in the task table.
         """
@@ -212,9 +188,11 @@ class DDPGHERConfig:
         )
         need = self.n_envs * spec.max_episode_steps
         if resolved.learning_starts < need:
-            raise TrainingError(
-                f"DDPGHERConfig.learning_starts must be ≥ n_envs × max_episode_steps = {need} for HER "
-                f"(it samples only finished episodes), got {resolved.learning_starts}"
+            raise ConfigError(
+                "DDPGHERConfig",
+                "learning_starts",
+                f"must be ≥ n_envs × max_episode_steps = {need} for HER (it samples only finished episodes)",
+                resolved.learning_starts,
             )
         return resolved
 
@@ -230,17 +208,10 @@ class DDPGHERConfig:
         """Rebuild from :meth:`to_dict` output; unknown keys or another schema are rejected.
 
         Raises:
-            TrainingError: unknown field or unsupported schema.
+            ConfigError: unknown field or unsupported schema.
         """
         data = dict(data)
-        schema = data.pop("schema", CONFIG_SCHEMA)
-        if schema != CONFIG_SCHEMA:
-            raise TrainingError(f"DDPGHERConfig schema {schema} is not supported (expected {CONFIG_SCHEMA})")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise TrainingError(f"DDPGHERConfig has no field {unknown[0]!r}")
         if "medium_window" in data:
             lo, hi = data["medium_window"]
             data["medium_window"] = (float(lo), float(hi))
-        return cls(**data)
+        return from_dict(cls, data, schema=CONFIG_SCHEMA)
