@@ -50,17 +50,31 @@ def _stage(module: str) -> str | None:
 
 
 def _imports(path: Path) -> set[str]:
+    """Every module ``path`` imports, absolute: relative imports are resolved, and
+    ``from autorl import data`` counts as importing ``autorl.data``."""
     tree = ast.parse(path.read_text())
+    parts = list(path.relative_to(ROOT.parent).with_suffix("").parts)
+    package = parts[:-1]  # the package a relative import starts from (``autorl/x/__init__.py`` → autorl.x)
     out: set[str] = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             out.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - (node.level - 1)]
+                module = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                module = node.module or ""
+            out.add(module)
+            if module == "autorl" or module.startswith("autorl."):
+                out.update(f"{module}.{alias.name}" for alias in node.names)
     return out
 
 
 def test_no_stage_imports_a_later_stage() -> None:
+    # every top-level module and package has its place in ORDER (a new stage's imports are checked too)
+    tops = {p.relative_to(ROOT).parts[0].removesuffix(".py") for p in ROOT.rglob("*.py")} - {"__init__", "__main__"}
+    assert sorted(tops - set(ORDER)) == [], "add the new stage to ORDER"
     back_edges = []
     for path in ROOT.rglob("*.py"):
         rel = path.relative_to(ROOT)

@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+from autorl.policy._batched import GROUP_FIELDS, BatchedPLAS, MemberLosses, Precision, batch_group
 from autorl.policy._config import (
     CONFIG_SCHEMA_VERSION,
     CoupledCVAEConfig,
@@ -39,6 +40,7 @@ from autorl.policy._d3rlpy import (
 from autorl.policy._evaluate import (
     ActFn,
     EvaluationResult,
+    MemberActFn,
     PolicyEvaluator,
     default_n_envs,
     episode_reset_seed,
@@ -61,18 +63,24 @@ __all__ = [
     "ACTION_LOW",
     "CHECKPOINT_NAME",
     "CONFIG_SCHEMA_VERSION",
+    "GROUP_FIELDS",
     "ActFn",
+    "BatchedPLAS",
     "CheckpointInfo",
     "CoupledCVAEConfig",
     "EvalCallback",
     "EvaluationConfig",
     "EvaluationRecord",
     "EvaluationResult",
+    "MemberActFn",
+    "MemberLosses",
     "PLASLearner",
     "PolicyConfig",
     "PolicyEvaluator",
+    "Precision",
     "TrainResult",
     "TrainedPolicy",
+    "batch_group",
     "build_coupled",
     "build_decoupled",
     "default_n_envs",

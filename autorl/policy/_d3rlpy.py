@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -251,6 +252,26 @@ class PLASLearner:
 
     def set_grad_step(self, step: int) -> None:
         self.algo.set_grad_step(step)
+
+    def save_d3(self, path: str | os.PathLike[str]) -> None:
+        """Write d3rlpy's own ``.d3`` file (config + weights), which ``d3rlpy.load_learnable`` reads.
+
+        Stock PLAS builds its VAE optimiser over the VAE's parameters; the decoupled PLAS emptied
+        it (quirk 2), and a stock loader refuses an optimiser state whose group sizes differ. So
+        for the write the group holds the VAE parameters again (learning rate 0, no state: the
+        loaded PLAS cannot move its VAE either); the frozen state is restored afterwards.
+        """
+        m = self._modules
+        groups = m.vae_optim.optim.param_groups
+        saved = [(g["params"], g["lr"]) for g in groups]
+        if self.mode == "decoupled" and groups:
+            groups[0]["params"] = [*m.vae_encoder.parameters(), *m.vae_decoder.parameters()]
+            groups[0]["lr"] = 0.0
+        try:
+            self.algo.save(str(path))
+        finally:
+            for g, (params, lr) in zip(groups, saved, strict=True):
+                g["params"], g["lr"] = params, lr
 
 
 def _freeze_vae(algo: Any) -> None:

@@ -52,6 +52,7 @@ __all__ = [
     "EVAL_SEED_TAG",
     "ActFn",
     "EvaluationResult",
+    "MemberActFn",
     "PolicyEvaluator",
     "default_n_envs",
     "episode_reset_seed",
@@ -64,6 +65,9 @@ EVAL_SEED_TAG = 0xE7A1
 
 ActFn = Callable[[npt.NDArray[np.float32]], npt.NDArray[Any]]
 """A batched policy: flat states ``(n, state_size)`` → actions ``(n, action_size)``."""
+
+MemberActFn = Callable[[npt.NDArray[np.float32], npt.NDArray[np.int64]], npt.NDArray[Any]]
+"""Several policies at once: ``(states (n, state_size), member of each row (n,)) → actions (n, action_size)``."""
 
 
 def episode_reset_seed(seed: int, episode: int) -> int:
@@ -212,8 +216,9 @@ def _episode_batch_env_class() -> type:
         (:func:`~autorl.data.episode_end`, exactly as in data collection) records it and
         resets for the next queued episode at once; with the queue empty the env idles. The
         vector env never sees an episode end (``terminated``/``truncated`` stay false, so no
-        autoreset); ``info["idle"]`` turns true once every env is idle, and
-        :meth:`episode_results` returns ``{index: (return, length, success)}``.
+        autoreset); ``info["idle"]`` turns true once every env is idle, ``info["episode"]``
+        holds each env's current episode index (−1: idle), and :meth:`episode_results`
+        returns ``{index: (return, length, success)}``.
         """
 
         def __init__(self, task: str, n_envs: int, worker: int, n_workers: int) -> None:
@@ -248,7 +253,7 @@ def _episode_batch_env_class() -> type:
             self._results = {}
             for i in range(len(self._envs)):
                 self._start(i)
-            return self._obs.copy(), {"idle": bool((self._episode < 0).all())}
+            return self._obs.copy(), {"idle": bool((self._episode < 0).all()), "episode": self._episode.copy()}
 
         def step(
             self, action: npt.NDArray[np.float32]
@@ -262,7 +267,8 @@ def _episode_batch_env_class() -> type:
                 if end.done:
                     self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), end.terminal)
                     self._start(int(i))
-            return self._obs.copy(), 0.0, False, False, {"idle": bool((self._episode < 0).all())}
+            info = {"idle": bool((self._episode < 0).all()), "episode": self._episode.copy()}
+            return self._obs.copy(), 0.0, False, False, info
 
         def episode_results(self) -> dict[int, tuple[float, int, bool]]:
             return dict(self._results)
@@ -306,6 +312,7 @@ class PolicyEvaluator:
         config: EvaluationConfig | None = None,
         *,
         context: str | None = None,
+        members: int = 1,
     ) -> None:
         """Args:
         task: short name, Gymnasium id, or :class:`~autorl.data.FetchTask`.
@@ -316,10 +323,12 @@ class PolicyEvaluator:
             ``spawn`` re-import the parent's ``__main__`` in every worker (measured ≈1.9 s of
             CPU per worker when ``__main__`` imports torch and d3rlpy). Pass ``"forkserver"``
             for a parent whose threads could hold locks a forked worker needs.
+        members: policies evaluated together by :meth:`evaluate_members` (sizes the envs for
+            ``members × n_total`` episodes).
         """
         self.task = task if isinstance(task, FetchTask) else resolve_task(task)
         self.config = config or EvaluationConfig()
-        total = self.config.n_total
+        total = self.config.n_total * max(1, int(members))
         mode = self.config.vectorization
         cores = usable_cores()
         if mode == "auto":
@@ -358,18 +367,35 @@ class PolicyEvaluator:
         Actions are clipped to the action space ``[-1, 1]`` before stepping (the same for the
         decoupled and the coupled PLAS, and what the Fetch env itself does).
         """
+        return self.evaluate_members(lambda obs, _members: policy(obs), 1)[0]
+
+    def evaluate_members(self, policy: MemberActFn, n_members: int) -> list[EvaluationResult]:
+        """The protocol for ``n_members`` policies at once, in the one vector env (DESIGN.md §7).
+
+        Member ``m``'s episodes are episode indices ``m·n_total … (m + 1)·n_total − 1``, each
+        with the same reset seed as the single-policy protocol, so member ``m``'s result equals
+        evaluating it alone on the same seeds. ``policy(states, members)`` gets every env's
+        state and the member each row belongs to (−1 for an idle env) and returns one action
+        per row: one batched forward per vector step for all members.
+        """
+        if not isinstance(n_members, int) or n_members < 1:
+            raise ValueError(f"n_members must be an integer ≥ 1, got {n_members!r}")
         start = time.perf_counter()
         cfg = self.config
+        total = cfg.n_total
         venv = self._ensure_env()
         episodes = [
-            (e, episode_reset_seed(cfg.seeds[e // cfg.n_episodes], e % cfg.n_episodes)) for e in range(cfg.n_total)
+            (e, episode_reset_seed(cfg.seeds[(e % total) // cfg.n_episodes], e % cfg.n_episodes))
+            for e in range(n_members * total)
         ]
         obs, info = venv.reset(options={"episodes": episodes})
         idle = np.asarray(info["idle"], dtype=np.bool_)
         rows = (self.n_envs, self.task.action_size)
         block = (self.n_workers, self.envs_per_worker, self.task.action_size)
         while not idle.all():
-            actions = np.asarray(policy(obs.reshape(self.n_envs, -1)), dtype=np.float32)
+            current = np.asarray(info["episode"], dtype=np.int64).reshape(self.n_envs)
+            members = np.where(current >= 0, current // total, -1)
+            actions = np.asarray(policy(obs.reshape(self.n_envs, -1), members), dtype=np.float32)
             if actions.shape != rows:
                 raise ValueError(f"policy returned actions of shape {actions.shape}, expected {rows}")
             obs, _, _, _, info = venv.step(np.clip(actions, -1.0, 1.0).reshape(block))
@@ -377,21 +403,25 @@ class PolicyEvaluator:
         results: dict[int, tuple[float, int, bool]] = {}
         for part in venv.call("episode_results"):
             results.update(part)
-        rewards = np.array([results[e][0] for e in range(cfg.n_total)], dtype=np.float64)
-        lengths = np.array([results[e][1] for e in range(cfg.n_total)], dtype=np.int64)
-        success = np.array([results[e][2] for e in range(cfg.n_total)], dtype=np.bool_)
+        seconds = time.perf_counter() - start
         shape = (cfg.n_seeds, cfg.n_episodes)
-        return EvaluationResult(
-            task=self.task.name,
-            seeds=cfg.seeds,
-            episode_rewards=rewards.reshape(shape),
-            episode_lengths=lengths.reshape(shape),
-            episode_success=success.reshape(shape),
-            seconds=time.perf_counter() - start,
-            n_envs=self.n_envs,
-            n_workers=self.n_workers,
-            vectorization=self.vectorization,
-        )
+        out = []
+        for m in range(n_members):
+            ids = range(m * total, (m + 1) * total)
+            out.append(
+                EvaluationResult(
+                    task=self.task.name,
+                    seeds=cfg.seeds,
+                    episode_rewards=np.array([results[e][0] for e in ids], dtype=np.float64).reshape(shape),
+                    episode_lengths=np.array([results[e][1] for e in ids], dtype=np.int64).reshape(shape),
+                    episode_success=np.array([results[e][2] for e in ids], dtype=np.bool_).reshape(shape),
+                    seconds=seconds / n_members,
+                    n_envs=self.n_envs,
+                    n_workers=self.n_workers,
+                    vectorization=self.vectorization,
+                )
+            )
+        return out
 
     def close(self) -> None:
         if self._venv is not None:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from distill_helpers import six_episodes
 
 from autorl.data import OfflineDataset
+from tests.distill.distill_helpers import six_episodes
 
 
 @pytest.fixture

@@ -1,6 +1,6 @@
 """Hand-built episodes for distillation tests: every reward, state and success is chosen.
 
-Imported by the tests as ``distill_helpers`` (pytest puts this folder on ``sys.path``)."""
+Imported by the tests as ``tests.distill.distill_helpers`` (tests/ is a package)."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def build_dataset(episodes: Sequence[Ep]) -> OfflineDataset:
 
 
 def six_episodes() -> OfflineDataset:
-    """The worked example of the tests (see test_distill_pipeline.py).
+    """The worked example of the tests (see test_distill.py).
 
     ep0 success, TQ −3; ep1 fail, TQ −1; ep2 one step (short); ep3 a copy of ep0's states and
     actions (duplicate) with other rewards; ep4 success, TQ −2; ep5 fail, TQ −4.

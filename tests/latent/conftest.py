@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from autorl.data import OfflineDataset, make_synthetic_dataset
-from autorl.latent import CVAEConfig, CVAERegistry, InMemoryArtifactStore
+from autorl.latent import CVAEConfig, InMemoryArtifactStore
+from tests.latent.latent_helpers import RegistryFactory, StoreHandle
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -24,6 +22,12 @@ def _cache_optuna_alembic_scripts() -> Iterator[None]:
         yield
 
 
+@pytest.fixture(scope="module")
+def ds() -> OfflineDataset:
+    """The training tests' dataset (test_train, test_payload, test_d3rlpy); test_key.py has its own."""
+    return make_synthetic_dataset(n_episodes=12, seed=3)
+
+
 @pytest.fixture
 def tiny_ds() -> OfflineDataset:
     return make_synthetic_dataset(n_episodes=4, seed=5)
@@ -32,32 +36,6 @@ def tiny_ds() -> OfflineDataset:
 @pytest.fixture
 def tiny_cfg() -> CVAEConfig:
     return CVAEConfig(fixed_steps=8, hidden_units=(8,), batch_size=16, seed=1)
-
-
-@dataclass
-class StoreHandle:
-    """An ArtifactStore plus the test-only operations the contract suite needs."""
-
-    kind: str
-    store: Any
-    root: Path | None = None
-
-    def ids(self) -> list[str]:
-        if self.kind == "memory":
-            return list(self.store.ids())
-        assert self.root is not None
-        return sorted(p.name for p in self.root.iterdir())
-
-    def read(self, artifact_id: str) -> bytes:
-        with self.store.open_reader(artifact_id) as f:
-            data: bytes = f.read()
-        return data
-
-    def overwrite(self, artifact_id: str, data: bytes) -> None:
-        self.store.write(artifact_id, io.BytesIO(data))
-
-    def remove(self, artifact_id: str) -> None:
-        self.store.remove(artifact_id)
 
 
 BACKENDS = [
@@ -102,20 +80,6 @@ def backend_url(backend: tuple[str, str], request: pytest.FixtureRequest, tmp_pa
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     """A fresh database of each kind (for tests that do not need a byte store)."""
     return _url(str(request.param), request, tmp_path)
-
-
-@dataclass
-class RegistryFactory:
-    url: str
-    handle: StoreHandle
-    opened: list[CVAERegistry] = field(default_factory=list)
-
-    def __call__(self, store: Any = None, **kwargs: Any) -> CVAERegistry:
-        kwargs.setdefault("poll_seconds", 0.05)
-        kwargs.setdefault("lease_seconds", 5.0)
-        reg = CVAERegistry(self.url, self.handle.store if store is None else store, **kwargs)
-        self.opened.append(reg)
-        return reg
 
 
 @pytest.fixture

@@ -8,10 +8,10 @@ built by d3rlpy's own builders with PLAS's arguments, here randomly initialised.
 from __future__ import annotations
 
 import pytest
-from policy_helpers import make_artifact
 
 from autorl.latent._artifact import CVAEArtifact
 from autorl.policy import PolicyConfig
+from tests.policy.policy_helpers import make_artifact
 
 
 @pytest.fixture

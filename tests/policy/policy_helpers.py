@@ -1,4 +1,4 @@
-"""Helpers shared by the policy tests (imported as ``policy_helpers``; tests/ has no packages)."""
+"""Helpers shared by the policy tests (imported as ``tests.policy.policy_helpers``)."""
 
 from __future__ import annotations
 

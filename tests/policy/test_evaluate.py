@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from policy_helpers import expert_reach
 
 from autorl.data import MIN_SUCCESS_STEPS, make_env, resolve_task, rollout_episode
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator, episode_reset_seed, evaluate_policy
+from tests.policy.policy_helpers import expert_reach
 
 
 def _zeros(x: np.ndarray) -> np.ndarray:

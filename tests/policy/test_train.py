@@ -152,3 +152,11 @@ def test_bad_arguments(reach_dataset: OfflineDataset, artifact: CVAEArtifact) ->
         train_policy(reach_dataset, latent=artifact, steps=0)
     with pytest.raises(TrainingError, match="latent must be"):
         train_policy(reach_dataset, latent="abc", steps=1)  # type: ignore[arg-type]
+
+
+def test_train_policy_end_to_end_keeps_the_vae_frozen(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    result = train_policy(reach_dataset, latent=artifact, steps=10, config=small_config, final_eval=False)
+    assert result.mode == "decoupled" and result.steps == result.policy_steps == 10 and result.warmup_steps == 0
+    assert result.cvae_key == artifact.key

@@ -1,4 +1,7 @@
-"""Study specs: every rejected case names its key path; a rejected spec touches no database."""
+"""Study specs (autorl.study._spec): every rejected case names its key path.
+
+That a rejected spec touches no database is checked through ``autorl optimize`` in tests/cli/test_study.py.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +10,7 @@ from typing import Any
 
 import pytest
 import yaml
-from typer.testing import CliRunner
 
-from autorl.cli import app
 from autorl.errors import SpecError
 from autorl.study import BUDGET_PRESETS, CategoricalParam, FloatParam, load_spec, parse_spec
 
@@ -101,17 +102,6 @@ def test_shipped_specs_parse() -> None:
         parse_spec(data, source=str(p))
 
 
-def test_unknown_sampler_and_pruner_rejected_before_any_database(tmp_path: Path) -> None:
-    for section, expected in (("sampler", "sampler.name: unknown Optuna sampler"), ("pruner", "pruner.name: unknown")):
-        spec = tmp_path / f"{section}.yaml"
-        db = tmp_path / f"{section}.db"
-        spec.write_text(yaml.safe_dump(_with(**{section: {"name": "Nope"}}, storage={"url": f"sqlite:///{db}"})))
-        res = CliRunner().invoke(app, ["optimize", str(spec)])
-        assert res.exit_code == 2, res.output
-        assert expected in res.stderr
-        assert not db.exists()
-
-
 def test_bad_kwargs_rejected_at_parse_time() -> None:
     with pytest.raises(SpecError, match=r"sampler\.kwargs: TPESampler"):
         parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
@@ -121,17 +111,6 @@ def test_bad_kwargs_rejected_at_parse_time() -> None:
         _with(pruner={"name": "PatientPruner", "kwargs": {"patience": 1, "wrapped_pruner": {"name": "MedianPruner"}}})
     )
     assert spec.pruner.name == "PatientPruner"
-
-
-def test_cli_spec_error_exits_2_and_writes_nothing(tmp_path: Path) -> None:
-    db = tmp_path / "x.db"
-    spec = tmp_path / "bad.yaml"
-    spec.write_text(yaml.safe_dump(_with(latent={"delta": 3.0}, storage={"url": f"sqlite:///{db}"})))
-    res = CliRunner().invoke(app, ["optimize", str(spec)])
-    assert res.exit_code == 2
-    assert res.stderr.strip() == f"error: {spec}: latent.delta: must be in [0, 1), got 3.0"
-    assert not db.exists()
-    assert not (tmp_path / "studies").exists()
 
 
 def test_missing_and_invalid_yaml(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""One loss-curve plot: the study report's CVAE curves and the paper's Figure 3."""
+"""One loss-curve plot (autorl.report._loss): the study report's CVAE curves and the paper's Figure 3."""
 
 from __future__ import annotations
 

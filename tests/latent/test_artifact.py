@@ -1,4 +1,4 @@
-"""``LossCurve``: one rule for the steps of a CVAE's loss curve, and the run files' layout."""
+"""``LossCurve`` (autorl.latent._artifact): one rule for the steps of a CVAE's loss curve, and the run files' layout."""
 
 from __future__ import annotations
 

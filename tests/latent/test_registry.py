@@ -2,7 +2,7 @@
 
 Databases: SQLite and PostgreSQL (a fresh database per test; skipped when no server answers,
 unless ``AUTORL_REQUIRE_POSTGRES=1``). Stores: optuna's ``FileSystemArtifactStore`` and our
-``InMemoryArtifactStore``. Multi-process behaviour is in ``test_latent_multiprocess.py``.
+``InMemoryArtifactStore``. Multi-process behaviour is in ``test_multiprocess.py``.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ import optuna
 import pytest
 import sqlalchemy as sa
 import torch
-from conftest import RegistryFactory, StoreHandle
 
 from autorl._optuna_compat import rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
 from autorl.errors import ArtifactError, NonFiniteLossError, RegistryError
 from autorl.latent import REGISTRY_STUDY, CVAEConfig, CVAERegistry, cvae_key
 from autorl.latent._db import artifacts_table
+from tests.latent.latent_helpers import RegistryFactory, StoreHandle
 
 
 def _row(reg: CVAERegistry, key: str) -> dict[str, Any]:

@@ -1,9 +1,12 @@
-"""CONVENTIONS.md habit 4: every PolicyConfig field, set to a non-default value, reaches the built PLAS.
+"""The d3rlpy adapter (autorl.policy._d3rlpy): the config mapping and decoupled PLAS.
 
+CONVENTIONS.md habit 4: every PolicyConfig field, set to a non-default value, reaches the built PLAS.
 The checks read the *built* modules and optimisers (not only d3rlpy's config object), which
 is what catches the bug class of d3rlpy 2.8.1's PLAS building its VAE optimiser from the
 critic's factory. Adding a PolicyConfig field without a check here fails
 ``test_every_field_has_a_check``.
+
+Decoupled PLAS (Algorithm 2, line 15): the artifact's ψ* is loaded, frozen and never updated.
 """
 
 from __future__ import annotations
@@ -16,8 +19,20 @@ import pytest
 import torch
 from torch import nn
 
-from autorl.policy import CoupledCVAEConfig, PolicyConfig, build_coupled, expected_architecture, to_plas_config
-from autorl.policy._d3rlpy import PLASLearner
+from autorl.data import OfflineDataset
+from autorl.errors import TrainingError
+from autorl.latent._artifact import CVAEArtifact
+from autorl.policy import (
+    CoupledCVAEConfig,
+    PolicyConfig,
+    build_coupled,
+    build_decoupled,
+    expected_architecture,
+    to_plas_config,
+    train_policy,
+)
+from autorl.policy._d3rlpy import PLASLearner, TransitionSampler
+from tests.policy.policy_helpers import make_artifact
 
 NON_DEFAULT: dict[str, Any] = {
     "actor_learning_rate": 3e-4,
@@ -166,3 +181,91 @@ def test_mapping_sets_no_scalers_and_the_latent_size_is_twice_the_action() -> No
     assert cfg.warmup_steps == 0 and cfg.imitator_learning_rate == 0.0
     assert cfg.observation_scaler is None and cfg.action_scaler is None and cfg.reward_scaler is None
     assert arch.latent_size == 8
+
+
+# -- decoupled PLAS (Algorithm 2, line 15) --------------------------------------------------
+def _build(artifact: CVAEArtifact, config: PolicyConfig):  # type: ignore[no-untyped-def]
+    return build_decoupled(config, artifact, observation_size=16, action_size=4)
+
+
+def _same(a: dict[str, dict[str, torch.Tensor]], b: dict[str, dict[str, torch.Tensor]]) -> bool:
+    return a.keys() == b.keys() and all(
+        a[m].keys() == b[m].keys() and all(torch.equal(a[m][k], b[m][k]) for k in a[m]) for m in a
+    )
+
+
+def test_training_leaves_the_vae_bit_identical_and_moves_actor_and_critic(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    import numpy as np
+
+    learner = _build(artifact, small_config)
+    vae_before = learner.vae_state()
+    assert _same(vae_before, {"encoder": artifact.encoder_state, "decoder": artifact.decoder_state})
+    ac_before = learner.actor_critic_state()
+    sampler = TransitionSampler(reach_dataset, batch_size=small_config.batch_size, rng=np.random.default_rng(0))
+    for _ in range(20):
+        losses = learner.update(sampler.sample())
+    assert set(losses) == {"loss/critic", "loss/actor"}  # no VAE update: warmup_steps = 0
+    assert _same(learner.vae_state(), vae_before)
+    ac_after = learner.actor_critic_state()
+    for module in ("policy", "q_funcs"):
+        assert any(not torch.equal(ac_before[module][k], ac_after[module][k]) for k in ac_before[module]), module
+
+
+def test_vae_cannot_be_updated_even_if_gradients_come_back(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    import numpy as np
+    from d3rlpy.torch_utility import TorchMiniBatch
+
+    learner = _build(artifact, small_config)
+    assert not learner.vae_parameters_trainable()
+    m = learner.algo.impl.modules
+    assert all(len(g["params"]) == 0 for g in m.vae_optim.optim.param_groups)
+    before = learner.vae_state()
+    # d3rlpy's save_policy() calls modules.unfreeze(); the VAE optimiser must still hold nothing
+    m.unfreeze()
+    batch = TransitionSampler(reach_dataset, batch_size=16, rng=np.random.default_rng(1)).sample()
+    torch_batch = TorchMiniBatch.from_batch(batch, gamma=0.99, compute_returns_to_go=False, device="cpu:0")
+    learner.algo.impl.update_imitator(torch_batch)
+    assert _same(learner.vae_state(), before)
+
+
+def test_decoder_actions_are_clamped_to_the_action_space(artifact: CVAEArtifact, small_config: PolicyConfig) -> None:
+    learner = _build(artifact, small_config)
+    decoder = learner.algo.impl.modules.vae_decoder
+    with torch.no_grad():
+        # scale the output layer up so the raw (unsquashed) decoder output leaves [-1, 1]
+        decoder._fc.weight.mul_(1000.0)
+        x = torch.randn(64, 16)
+        z = torch.randn(64, 8) * 2.0
+        out = decoder(x, z)
+        raw = decoder._fc(decoder._encoder(x, z))
+    assert raw.abs().max() > 1.0
+    assert out.min() >= -1.0 and out.max() <= 1.0
+    assert torch.equal(out, raw.clamp(-1.0, 1.0))
+
+
+def test_architecture_mismatch_lists_every_difference(
+    push_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig
+) -> None:
+    with pytest.raises(TrainingError) as info:
+        train_policy(push_dataset, latent=artifact, steps=1, config=small_config, final_eval=False)
+    msg = str(info.value)
+    assert "observation_size: 31 != 16" in msg
+    assert artifact.key[:12] in msg
+    expected = expected_architecture(observation_size=16, action_size=4, hidden_units=(64, 64), activation="tanh")
+    with pytest.raises(TrainingError) as info:
+        build_decoupled(small_config, artifact, observation_size=16, action_size=4, expected=expected)
+    msg = str(info.value)
+    assert "hidden_units: [64, 64] != [32, 32]" in msg
+    assert "activation: 'tanh' != 'relu'" in msg
+    assert "observation_size" not in msg
+
+
+def test_weights_that_do_not_fit_the_declared_architecture_are_refused(small_config: PolicyConfig) -> None:
+    real = make_artifact(hidden_units=(16, 16))
+    liar = dataclasses.replace(real, architecture=make_artifact().architecture)  # declares (32, 32)
+    with pytest.raises(TrainingError, match="encoder weights do not fit its declared architecture"):
+        _build(liar, small_config)

@@ -1,0 +1,568 @@
+"""K PLAS members trained as one vectorised model on a shared frozen decoder (DESIGN.md §7).
+
+Once the CVAE is frozen and shared, K policy/critic trials differ only in their actor and
+critic weights and hyperparameters, so they can train as one model. :class:`BatchedPLAS`
+keeps every member's actor, critics (``n_critics`` each) and their targets as rows of flat
+parameter buffers with a leading member axis (``(K, P)`` for the actor, ``(K, n_critics, P)``
+for the critics); each layer is a view into its buffer and every linear layer is one batched
+matmul (``baddbmm``) over all members (and critics). The frozen decoder runs once on all
+K × B latent actions. The optimiser is a batched Adam/AdamW over the buffers with per-member
+learning rate, betas, eps, weight decay, gradient clipping and step count, so one update is a
+few large elementwise ops instead of d3rlpy's per-module, per-parameter calls.
+
+**The update is d3rlpy 2.8.1 PLAS's** (``d3rlpy/algos/qlearning/torch/plas_impl.py`` and
+``ddpg_impl.py``), step for step, per member k:
+
+1. critic: ``a' = D(s', 2·tanh(π'_k(s')))``, target ``q' = λ_k·min_i Q'_ki(s', a') +
+   (1 − λ_k)·max_i Q'_ki(s', a')``, ``y = r + γ_k·q'·(1 − terminal)``, loss
+   ``Σ_i mean_b (Q_ki(s, a) − y)²`` (d3rlpy sums the critics' mean squared errors), one Adam step
+   (after clipping the critics' joint gradient norm, as ``OptimizerWrapper`` does);
+2. actor: ``a = D(s, 2·tanh(π_k(s)))``, loss ``−mean_b Q_k0(s, a)`` (the first critic only,
+   ``compute_expected_q(…, "none")[0]``), one Adam step on the actor alone;
+3. targets: ``π' ← (1 − τ_k)·π' + τ_k·π``, then the critics' targets the same way.
+
+D is the artifact's decoder, frozen and clamped to the action space (quirk 1 of
+:mod:`autorl.policy._d3rlpy`); its gradient reaches the actor through its input only.
+
+**Members are independent.** Each draws its minibatch indices from its own
+``numpy.random.Generator`` exactly as :class:`~autorl.policy._d3rlpy.TransitionSampler` does
+(``rng.integers(0, n, size=B)``), its weights start from the d3rlpy PLAS that its seed builds,
+and no op mixes members, so member k's trajectory does not depend on who else is in the batch
+(tested: member i of K = 4 equals a K = 1 run with its hyperparameters and stream; K = 1 equals
+d3rlpy's decoupled PLAS from the same weights on the same minibatches). Members must agree on
+the architecture and batch size (:func:`batch_group`); a study groups trials by it.
+
+**Precision.** ``precision="bf16"`` runs the forward passes under ``torch.autocast`` in
+bfloat16 (AMX/AVX-512 on this CPU, tensor cores on a GPU) with fp32 master weights, optimiser
+state and losses; equivalence is defined in fp32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from autorl.errors import TrainingError
+from autorl.policy._config import PolicyConfig
+
+if TYPE_CHECKING:
+    import torch
+
+    from autorl.data import OfflineDataset
+    from autorl.latent import CVAEArtifact
+    from autorl.policy._d3rlpy import PLASLearner
+
+__all__ = ["GROUP_FIELDS", "BatchedPLAS", "MemberLosses", "Precision", "batch_group"]
+
+Precision = Literal["fp32", "bf16"]
+
+GROUP_FIELDS = (
+    "batch_size",
+    "n_critics",
+    "actor_hidden_size",
+    "actor_hidden_layers",
+    "critic_hidden_size",
+    "critic_hidden_layers",
+    "activation",
+    "critic_layer_norm",
+    "optimizer",
+)
+""":class:`PolicyConfig` fields K members must share (shapes, batch size, optimiser family)."""
+
+
+def batch_group(config: PolicyConfig) -> tuple[Any, ...]:
+    """The key trials are grouped by: members of one batch must have equal keys."""
+    return tuple(getattr(config, f) for f in GROUP_FIELDS)
+
+
+# -- layouts: where each d3rlpy parameter lives in a member's flat buffer -----------------------
+@dataclass(frozen=True)
+class _Linear:
+    key: str
+    """d3rlpy ``state_dict`` prefix of the ``nn.Linear``."""
+    fan_in: int
+    fan_out: int
+    offset: int
+    """Start of the weight (stored transposed, ``(fan_in, fan_out)``) in the flat buffer."""
+    norm_key: str | None = None
+    """``nn.LayerNorm`` after the activation (critics with ``critic_layer_norm``)."""
+
+    @property
+    def weight_size(self) -> int:
+        return self.fan_in * self.fan_out
+
+    @property
+    def bias_offset(self) -> int:
+        return self.offset + self.weight_size
+
+    @property
+    def norm_offset(self) -> int:
+        return self.bias_offset + self.fan_out
+
+    @property
+    def end(self) -> int:
+        return self.norm_offset + (2 * self.fan_out if self.norm_key else 0)
+
+
+def _mlp_layout(in_size: int, hidden: Sequence[int], out_size: int, *, encoder: str, layer_norm: bool) -> list[_Linear]:
+    """d3rlpy's ``VectorEncoder`` layers (Linear → activation → [LayerNorm]) then ``_fc``."""
+    layers: list[_Linear] = []
+    offset, fan_in, index = 0, in_size, 0
+    stride = 3 if layer_norm else 2  # positions in the encoder's nn.Sequential
+    for h in hidden:
+        norm = f"{encoder}._layers.{index + 2}" if layer_norm else None
+        layer = _Linear(f"{encoder}._layers.{index}", fan_in, h, offset, norm)
+        layers.append(layer)
+        offset, fan_in, index = layer.end, h, index + stride
+    layers.append(_Linear("_fc", fan_in, out_size, offset))
+    return layers
+
+
+def _size(layout: Sequence[_Linear]) -> int:
+    return layout[-1].end
+
+
+@dataclass(frozen=True, kw_only=True)
+class MemberLosses:
+    """One update's losses, one entry per slot (NaN for empty slots)."""
+
+    critic: npt.NDArray[np.float64]
+    actor: npt.NDArray[np.float64]
+
+
+class BatchedPLAS:
+    """K decoupled PLAS members on one frozen decoder, trained by one vectorised update.
+
+    Args:
+        dataset: D_full (the policy always trains on it, Section 4.3).
+        artifact: the frozen CVAE every member shares (Algorithm 2, line 15); its decoder is
+            the one of a decoupled d3rlpy PLAS built from it (clamped, frozen).
+        group: a :class:`PolicyConfig` with the shared fields (:data:`GROUP_FIELDS`).
+        slots: K, the number of members trained at once.
+        device: torch device.
+        precision: ``fp32`` or ``bf16`` (autocast forward passes, fp32 master weights).
+
+    Members are placed with :meth:`set_member` and removed with :meth:`clear_member`; an
+    empty slot costs compute but is never stepped.
+    """
+
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        *,
+        artifact: CVAEArtifact,
+        group: PolicyConfig,
+        slots: int,
+        device: str = "cpu",
+        precision: Precision = "fp32",
+    ) -> None:
+        import torch
+
+        if not isinstance(slots, int) or slots < 1:
+            raise TrainingError(f"slots must be an integer ≥ 1, got {slots!r}")
+        if precision not in ("fp32", "bf16"):
+            raise TrainingError(f"precision must be fp32 or bf16, got {precision!r}")
+        from autorl.policy._d3rlpy import build_decoupled
+
+        self.group = group
+        self.slots = slots
+        self.device = torch.device(device)
+        self.precision: Precision = precision
+        self.artifact = artifact
+        self.observation_size, self.action_size = int(dataset.observations.shape[1]), int(dataset.actions.shape[1])
+        holder = build_decoupled(
+            group, artifact, observation_size=self.observation_size, action_size=self.action_size, device=device
+        )
+        self.decoder = holder.algo.impl.modules.vae_decoder  # frozen, clamped (quirk 1)
+        obs = np.ascontiguousarray(dataset.observations, dtype=np.float32)
+        n = obs.shape[0]
+        ends = dataset.episode_ends
+        next_obs = np.empty_like(obs)
+        next_obs[:-1] = obs[1:]
+        next_obs[ends - 1] = dataset.final_observations  # as TransitionSampler: true final states
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a, dtype=np.float32), device=self.device)  # noqa: E731
+        self._obs, self._next_obs = t(obs), t(next_obs)
+        self._actions = t(dataset.actions)
+        self._rewards = t(np.asarray(dataset.rewards).reshape(-1, 1))
+        self._terminals = t(np.asarray(dataset.terminals).reshape(-1, 1))
+        self._n = n
+        self.latent_size = 2 * self.action_size
+        g = group
+        # PLAS's actor outputs the latent (2 × action size), squashed to [-2, 2] by 2·tanh
+        self.actor_layout = _mlp_layout(
+            self.observation_size, g.actor_hidden_units, self.latent_size, encoder="_encoder", layer_norm=False
+        )
+        self.critic_layout = _mlp_layout(
+            self.observation_size + self.action_size,
+            g.critic_hidden_units,
+            1,
+            encoder="_encoder",
+            layer_norm=g.critic_layer_norm,
+        )
+        k, c = slots, g.n_critics
+        zeros = lambda *shape: torch.zeros(shape, device=self.device)  # noqa: E731
+        self.actor = zeros(k, _size(self.actor_layout))
+        self.critic = zeros(k, c, _size(self.critic_layout))
+        self.targ_actor = torch.zeros_like(self.actor)
+        self.targ_critic = torch.zeros_like(self.critic)
+        self._actor_grad = torch.zeros_like(self.actor)
+        self._critic_grad = torch.zeros_like(self.critic)
+        # autograd leaves: one view per layer parameter into the member buffers (no copies)
+        self._actor_leaves = self._layer_views(self.actor, self.actor_layout, leaves=True)
+        self._critic_leaves = self._layer_views(self.critic.view(k * c, -1), self.critic_layout, leaves=True)
+        self._actor_grad_views = self._flat_views(self._actor_grad, self.actor_layout)
+        self._critic_grad_views = self._flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
+        # one torch optimiser per member and network over that member's dense row of the buffer:
+        # torch's own (fused where available) Adam/AdamW, with the member's hyperparameters
+        self._optims: list[tuple[Any, Any] | None] = [None] * k
+        # per-member hyperparameters of the update itself (K,), broadcast over trailing dims
+        self._h: dict[str, torch.Tensor] = {name: zeros(k) for name in ("gamma", "tau", "lam", "actor_clip", "critic_clip")}
+        self._adamw = g.optimizer == "adamw"
+        self.active = np.zeros(k, dtype=bool)
+        self.configs: list[PolicyConfig | None] = [None] * k
+        self.seeds: list[int | None] = [None] * k
+        self._rngs: list[np.random.Generator | None] = [None] * k
+        self.policy_steps = np.zeros(k, dtype=np.int64)
+
+    # -- members -------------------------------------------------------------------------------
+    def set_member(
+        self,
+        slot: int,
+        *,
+        config: PolicyConfig,
+        seed: int,
+        state: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
+        """Place a fresh member in ``slot``: its weights, zero optimiser state, its own sampler.
+
+        Args:
+            slot: 0 … K − 1.
+            config: its hyperparameters (must share :data:`GROUP_FIELDS` with the batch).
+            seed: seeds its batch sampling (``np.random.default_rng(seed)``, as
+                :func:`~autorl.policy.train_policy`) and, without ``state``, its initial weights
+                (those of the d3rlpy PLAS ``seed`` builds).
+            state: initial ``policy``/``q_funcs`` (and optionally ``targ_policy``/``targ_q_funcs``)
+                ``state_dict``s in d3rlpy's key layout, instead of building them from ``seed``.
+        """
+        if batch_group(config) != batch_group(self.group):
+            diff = [f for f in GROUP_FIELDS if getattr(config, f) != getattr(self.group, f)]
+            raise TrainingError(f"member config differs from the batch in {', '.join(diff)} (see GROUP_FIELDS)")
+        if state is None:
+            state = self._initial_state(config, seed)
+        self.load_member_state(slot, state)
+        clip = math.inf if config.clip_grad_norm is None else config.clip_grad_norm
+        for name, value in (("gamma", config.gamma), ("tau", config.tau), ("lam", config.lam)):
+            self._h[name][slot] = float(value)
+        self._h["actor_clip"][slot] = self._h["critic_clip"][slot] = float(clip)
+        self._optims[slot] = (
+            self._optimizer(self.actor[slot], self._actor_grad[slot], config.actor_learning_rate, config, actor=True),
+            self._optimizer(
+                self.critic[slot], self._critic_grad[slot], config.critic_learning_rate, config, actor=False
+            ),
+        )
+        self.active[slot] = True
+        self.configs[slot] = config
+        self.seeds[slot] = seed
+        self._rngs[slot] = np.random.default_rng(seed)
+        self.policy_steps[slot] = 0
+
+    def _optimizer(self, row: torch.Tensor, grad: torch.Tensor, lr: float, config: PolicyConfig, *, actor: bool) -> Any:
+        import torch
+
+        row.grad = grad  # the member's dense row of the gradient buffer
+        cls = torch.optim.AdamW if self._adamw else torch.optim.Adam
+        kwargs: dict[str, Any] = {
+            "lr": lr,
+            "betas": (config.adam_beta1, config.adam_beta2),
+            "eps": config.adam_eps,
+            "weight_decay": config.actor_weight_decay if actor else config.critic_weight_decay,
+        }
+        try:
+            return cls([row], fused=True, **kwargs)
+        except (RuntimeError, TypeError):  # a device without a fused kernel
+            return cls([row], **kwargs)
+
+    def clear_member(self, slot: int) -> None:
+        """Empty ``slot`` (its member is done, pruned or failed)."""
+        self.active[slot] = False
+        self._optims[slot] = None
+        self.configs[slot] = None
+        self._rngs[slot] = None
+
+    def free_slots(self) -> list[int]:
+        return [int(i) for i in np.flatnonzero(~self.active)]
+
+    def _initial_state(self, config: PolicyConfig, seed: int) -> dict[str, dict[str, Any]]:
+        """The actor/critic weights d3rlpy's PLAS initialises from ``seed`` (so a member equals that run)."""
+        m = self._learner(config, seed).algo.impl.modules
+        return {
+            "policy": m.policy.state_dict(),
+            "q_funcs": m.q_funcs.state_dict(),
+            "targ_policy": m.targ_policy.state_dict(),
+            "targ_q_funcs": m.targ_q_funcs.state_dict(),
+        }
+
+    def _learner(self, config: PolicyConfig, seed: int) -> PLASLearner:
+        from autorl.policy._d3rlpy import build_decoupled
+
+        return build_decoupled(
+            config,
+            self.artifact,
+            observation_size=self.observation_size,
+            action_size=self.action_size,
+            seed=seed,
+            device=str(self.device),
+        )
+
+    def export_member(self, slot: int) -> PLASLearner:
+        """``slot``'s member as a stock decoupled d3rlpy PLAS (its weights, its config and step count).
+
+        Nothing downstream knows it was batched: :func:`~autorl.policy.train_policy`'s checkpoint
+        writer, ``algo.save`` (a ``.d3`` file for ``d3rlpy.load_learnable``) and the evaluator take
+        it as they take any :class:`~autorl.policy.PLASLearner`. Optimiser states start afresh.
+        """
+        config, seed = self.configs[slot], self.seeds[slot]
+        if config is None or seed is None:
+            raise TrainingError(f"slot {slot} holds no member")
+        learner = self._learner(config, seed)
+        m = learner.algo.impl.modules
+        state = self.member_state(slot)
+        for name in ("policy", "targ_policy", "q_funcs", "targ_q_funcs"):
+            getattr(m, name).load_state_dict(state[name], strict=True)
+        learner.set_grad_step(int(self.policy_steps[slot]))
+        return learner
+
+    def load_member_state(self, slot: int, state: dict[str, dict[str, Any]]) -> None:
+        """Write d3rlpy-layout ``state_dict``s into ``slot``'s rows of the buffers."""
+        import torch
+
+        policy, q_funcs = state["policy"], state["q_funcs"]
+        targ_policy = state.get("targ_policy", policy)
+        targ_q_funcs = state.get("targ_q_funcs", q_funcs)
+        with torch.no_grad():
+            self._write(self.actor[slot], self.actor_layout, policy, "")
+            self._write(self.targ_actor[slot], self.actor_layout, targ_policy, "")
+            for c in range(self.group.n_critics):
+                self._write(self.critic[slot, c], self.critic_layout, q_funcs, f"{c}.")
+                self._write(self.targ_critic[slot, c], self.critic_layout, targ_q_funcs, f"{c}.")
+
+    @staticmethod
+    def _write(row: torch.Tensor, layout: Sequence[_Linear], sd: dict[str, Any], prefix: str) -> None:
+        import torch
+
+        def get(key: str) -> torch.Tensor:
+            return torch.as_tensor(sd[prefix + key]).to(row.device, torch.float32)
+
+        for layer in layout:
+            row[layer.offset : layer.bias_offset] = get(f"{layer.key}.weight").t().reshape(-1)
+            row[layer.bias_offset : layer.norm_offset] = get(f"{layer.key}.bias")
+            if layer.norm_key:
+                row[layer.norm_offset : layer.norm_offset + layer.fan_out] = get(f"{layer.norm_key}.weight")
+                row[layer.norm_offset + layer.fan_out : layer.end] = get(f"{layer.norm_key}.bias")
+
+    def _flat_views(self, flat: torch.Tensor, layout: Sequence[_Linear]) -> list[torch.Tensor]:
+        views = []
+        m = flat.shape[0]
+        for layer in layout:
+            views.append(flat[:, layer.offset : layer.bias_offset].view(m, layer.fan_in, layer.fan_out))
+            views.append(flat[:, layer.bias_offset : layer.norm_offset].view(m, 1, layer.fan_out))
+            if layer.norm_key:
+                n = layer.norm_offset
+                views.append(flat[:, n : n + layer.fan_out].view(m, 1, layer.fan_out))
+                views.append(flat[:, n + layer.fan_out : layer.end].view(m, 1, layer.fan_out))
+        return views
+
+    def _layer_views(self, flat: torch.Tensor, layout: Sequence[_Linear], *, leaves: bool = False) -> list[torch.Tensor]:
+        views = self._flat_views(flat, layout)
+        if leaves:
+            for v in views:
+                v.requires_grad_(True)
+        return views
+
+    def member_state(self, slot: int) -> dict[str, dict[str, torch.Tensor]]:
+        """``slot``'s weights as d3rlpy ``state_dict``s (``policy``, ``q_funcs`` and their targets)."""
+
+        def read(row: torch.Tensor, layout: Sequence[_Linear], prefix: str) -> dict[str, torch.Tensor]:
+            out: dict[str, torch.Tensor] = {}
+            for layer in layout:
+                w = row[layer.offset : layer.bias_offset].reshape(layer.fan_in, layer.fan_out).t()
+                out[f"{prefix}{layer.key}.weight"] = w.detach().clone().contiguous()
+                out[f"{prefix}{layer.key}.bias"] = row[layer.bias_offset : layer.norm_offset].detach().clone()
+                if layer.norm_key:
+                    n = layer.norm_offset
+                    out[f"{prefix}{layer.norm_key}.weight"] = row[n : n + layer.fan_out].detach().clone()
+                    out[f"{prefix}{layer.norm_key}.bias"] = row[n + layer.fan_out : layer.end].detach().clone()
+            return out
+
+        c = self.group.n_critics
+        q: dict[str, torch.Tensor] = {}
+        tq: dict[str, torch.Tensor] = {}
+        for i in range(c):
+            q.update(read(self.critic[slot, i], self.critic_layout, f"{i}."))
+            tq.update(read(self.targ_critic[slot, i], self.critic_layout, f"{i}."))
+        return {
+            "policy": read(self.actor[slot], self.actor_layout, ""),
+            "targ_policy": read(self.targ_actor[slot], self.actor_layout, ""),
+            "q_funcs": q,
+            "targ_q_funcs": tq,
+        }
+
+    # -- forward passes ------------------------------------------------------------------------
+    def _activation(self, x: torch.Tensor) -> torch.Tensor:
+        import torch.nn.functional as F
+
+        a = self.group.activation
+        if a == "relu":
+            return F.relu(x)
+        if a == "tanh":
+            return x.tanh()
+        if a == "swish":
+            return x * x.sigmoid()
+        return F.gelu(x)
+
+    def _mlp(self, params: Sequence[torch.Tensor], layout: Sequence[_Linear], x: torch.Tensor) -> torch.Tensor:
+        """``x`` (M, B, in) through M stacked MLPs given as per-layer views (see :meth:`_flat_views`)."""
+        import torch
+        import torch.nn.functional as F
+
+        last = len(layout) - 1
+        i = 0
+        for j, layer in enumerate(layout):
+            x = torch.baddbmm(params[i + 1], x, params[i])
+            i += 2
+            if j < last:
+                x = self._activation(x)
+                if layer.norm_key:
+                    x = F.layer_norm(x, (layer.fan_out,)) * params[i] + params[i + 1]
+                    i += 2
+        return x
+
+    def _latent(self, actor: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
+        """``2·tanh(π(s))`` for every member: states (K, B, obs) → latents (K, B, latent)."""
+        return 2.0 * self._mlp(actor, self.actor_layout, states).tanh()
+
+    def _decode(self, states: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
+        """The frozen decoder once on all K × B rows, clamped (quirk 1 of the d3rlpy adapter)."""
+        k, b = states.shape[:2]
+        out = self.decoder(states.reshape(k * b, -1), latents.reshape(k * b, -1).to(states.dtype))
+        return out.reshape(k, b, -1).float()
+
+    def _q(self, critic: Sequence[torch.Tensor], c: int, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q values of ``c`` critics of every member: (K, c, B, 1); ``critic`` holds K·c stacked MLPs."""
+        k = states.shape[0]
+        x = torch_cat(states, actions)  # (K, B, obs + act)
+        b = x.shape[1]
+        x = x.unsqueeze(1).expand(k, c, b, x.shape[-1]).reshape(k * c, b, -1)
+        return self._mlp(critic, self.critic_layout, x).reshape(k, c, b, 1)
+
+    @contextlib.contextmanager
+    def _autocast(self) -> Iterator[None]:
+        import torch
+
+        if self.precision == "bf16":
+            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16):
+                yield
+        else:
+            yield
+
+    # -- training --------------------------------------------------------------------------------
+    def sample_indices(self) -> npt.NDArray[np.int64]:
+        """Each active member's minibatch indices from its own generator (empty slots: 0)."""
+        b = self.group.batch_size
+        idx = np.zeros((self.slots, b), dtype=np.int64)
+        for k, rng in enumerate(self._rngs):
+            if rng is not None:
+                idx[k] = rng.integers(0, self._n, size=b)
+        return idx
+
+    def update(self, indices: npt.NDArray[np.int64] | None = None) -> MemberLosses:
+        """One PLAS gradient step for every active member (critic, actor, targets).
+
+        Args:
+            indices: (K, B) transition indices (default: :meth:`sample_indices`).
+        """
+        import torch
+
+        idx = torch.as_tensor(self.sample_indices() if indices is None else indices, device=self.device)
+        s, a = self._obs[idx], self._actions[idx]
+        r, term, s2 = self._rewards[idx], self._terminals[idx], self._next_obs[idx]
+        h = self._h
+        col = lambda v: v.view(-1, 1, 1)  # noqa: E731
+
+        k, c = self.slots, self.group.n_critics
+        targ_actor = self._flat_views(self.targ_actor, self.actor_layout)
+        targ_critic = self._flat_views(self.targ_critic.view(k * c, -1), self.critic_layout)
+
+        # 1. critic (compute_target under no_grad, then the summed MSE of every critic)
+        with torch.no_grad(), self._autocast():
+            a2 = self._decode(s2, self._latent(targ_actor, s2))
+            q2 = self._q(targ_critic, c, s2, a2).float()  # (K, C, B, 1)
+            lam = col(h["lam"])
+            target = lam * q2.min(dim=1).values + (1.0 - lam) * q2.max(dim=1).values
+            y = r + col(h["gamma"]) * target * (1.0 - term)
+        with self._autocast():
+            q = self._q(self._critic_leaves, c, s, a).float()
+        critic_loss = ((q - y.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)  # (K,)
+        grads = torch.autograd.grad(critic_loss.sum(), self._critic_leaves)
+        torch._foreach_copy_(self._critic_grad_views, [g.float() for g in grads])
+        self._step(1, self._critic_grad, h["critic_clip"])
+
+        # 2. actor (through the frozen decoder and the updated first critic)
+        first = self._flat_views(self.critic[:, 0], self.critic_layout)
+        with self._autocast():
+            acts = self._decode(s, self._latent(self._actor_leaves, s))
+            q1 = self._q(first, 1, s, acts).float()  # (K, 1, B, 1)
+        actor_loss = -q1.mean(dim=(1, 2, 3))
+        grads = torch.autograd.grad(actor_loss.sum(), self._actor_leaves)
+        torch._foreach_copy_(self._actor_grad_views, [g.float() for g in grads])
+        self._step(0, self._actor_grad, h["actor_clip"])
+
+        # 3. soft target updates, actor's first (d3rlpy's soft_sync), empty slots untouched
+        with torch.no_grad():
+            tau = h["tau"] * torch.as_tensor(self.active, device=self.device, dtype=torch.float32)
+            self.targ_actor.lerp_(self.actor, tau.view(-1, 1))
+            self.targ_critic.lerp_(self.critic, tau.view(-1, 1, 1))
+        self.policy_steps[self.active] += 1
+        dead = ~self.active
+        cl = critic_loss.detach().double().cpu().numpy()
+        al = actor_loss.detach().double().cpu().numpy()
+        cl[dead] = np.nan
+        al[dead] = np.nan
+        return MemberLosses(critic=cl, actor=al)
+
+    def _step(self, which: int, grad: torch.Tensor, clip: torch.Tensor) -> None:
+        """Clip each member's gradient norm (``OptimizerWrapper.step``), then its optimiser steps."""
+        import torch
+
+        if bool(torch.isfinite(clip).any()):
+            with torch.no_grad():
+                norms = grad.reshape(grad.shape[0], -1).norm(dim=1)
+                coef = torch.where(torch.isfinite(clip), (clip / (norms + 1e-6)).clamp(max=1.0), torch.ones_like(clip))
+                grad.mul_(coef.view((-1,) + (1,) * (grad.dim() - 1)))
+        for k in np.flatnonzero(self.active):
+            optims = self._optims[k]
+            assert optims is not None
+            optims[which].step()
+
+    # -- acting -----------------------------------------------------------------------------------
+    def predict(self, states: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Greedy actions of every member for every row: (n, obs) → (K, n, act), clipped to [−1, 1]."""
+        import torch
+
+        with torch.no_grad(), self._autocast():
+            x = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device)
+            xs = x.unsqueeze(0).expand(self.slots, *x.shape)
+            out = self._decode(xs, self._latent(self._flat_views(self.actor, self.actor_layout), xs))
+        return np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
+
+
+def torch_cat(states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    import torch
+
+    return torch.cat([states, actions.to(states.dtype)], dim=-1)
