@@ -7,7 +7,7 @@ functions and raises :class:`~autorl.errors.ConfigError`, whose message is alway
 ``value`` as attributes, so a YAML spec re-paths it under its own key
 (``distill.k: must be an integer ≥ 1, got 0``) without parsing the message.
 
-Lives at the bottom of the house (imports only :mod:`autorl.errors`).
+Lives at the bottom of the house (imports only :mod:`autorl.errors` and numpy).
 
 Example:
     >>> number("DistillConfig", "alpha", 0.0, gt=0, le=1)
@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
+
+import numpy as np
 
 from autorl.errors import ConfigError
 
@@ -76,10 +78,17 @@ def number(
 ) -> Any:
     """Check a finite number (no bools, no strings) within the given bounds; return it unchanged."""
     phrase = rule(integer=integer, gt=gt, ge=ge, lt=lt, le=le)
-    is_num = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not is_num or not math.isfinite(float(value)):
+    ints = (int, np.integer)
+    is_num = isinstance(value, ints) if integer else isinstance(value, (*ints, float, np.floating))
+    if isinstance(value, (bool, np.bool_)) or not is_num:
         raise ConfigError(owner, field, phrase, value)
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond float range: compare it as an int
+        v = math.inf if value > 0 else -math.inf
+    else:
+        if not math.isfinite(v):
+            raise ConfigError(owner, field, phrase, value)
     if (gt is not None and not v > gt) or (ge is not None and not v >= ge):
         raise ConfigError(owner, field, phrase, value)
     if (lt is not None and not v < lt) or (le is not None and not v <= le):

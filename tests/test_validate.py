@@ -138,13 +138,6 @@ def test_number_two_sided_range(value: float, ok: bool) -> None:
         assert str(info.value) == f"DistillConfig.alpha: must be in (0, 1], got {value!r}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="BUG: number() calls float(value) on ints, so an int too large for a float (e.g. 10**400 "
-    "from a YAML spec) raises OverflowError instead of being accepted (or a ConfigError); every config "
-    "inherits it (DistillConfig(k=10**400) -> OverflowError)",
-)
 def test_number_huge_int_is_not_an_overflow_error() -> None:
     with contextlib.suppress(ConfigError):  # rejecting it as out of range would be acceptable too
         number("O", "f", 10**400, integer=True, ge=1)
@@ -376,13 +369,7 @@ CONFIGS = (
     RunSpec,
     DDPGHERConfig,
 )
-KNOWN_GAPS = {
-    # Not validated / validated with a raw comparison: see test_ddpg_her_config_gaps (xfail).
-    # Remove from here once fixed.
-    (DDPGHERConfig, "seed"),
-    (DDPGHERConfig, "eval_seed"),
-    (DDPGHERConfig, "medium_target"),
-}
+KNOWN_GAPS: set[tuple[type, str]] = set()
 
 
 def _numeric_fields(cls: type) -> list[str]:
@@ -461,11 +448,6 @@ def test_every_config_raises_one_format_for_a_bad_field(entry: tuple[type, str],
         assert _same(error.value, value)  # (-1 may come back as -1.0: ints of float fields are stored as floats)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: DDPGHERConfig never validates seed or eval_seed (seed=-1, 'x' or nan is accepted), and "
-    "medium_target is compared raw, so a string raises TypeError instead of ConfigError",
-)
 @pytest.mark.parametrize(("name", "value"), [("seed", -1), ("seed", "x"), ("eval_seed", NAN), ("medium_target", "x")])
 def test_ddpg_her_config_gaps(name: str, value: Any) -> None:
     with pytest.raises(ConfigError, match=rf"^DDPGHERConfig\.{name}: must be"):

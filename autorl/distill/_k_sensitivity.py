@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 from sklearn.neighbors import NearestNeighbors
 
-from autorl._validate import number, positive_ints
+from autorl._validate import from_dict, number, positive_ints
 from autorl.data import OfflineDataset
 from autorl.distill._config import DistillConfig
 from autorl.distill._distill import distill_dataset
@@ -196,14 +196,13 @@ class KSweepConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> KSweepConfig:
-        return cls(
-            ks=tuple(int(k) for k in data["ks"]),
-            distill=DistillConfig.from_dict(data["distill"]),
-            n_neighbors=int(data["n_neighbors"]),
-            grid_size=int(data["grid_size"]),
-            max_points=int(data["max_points"]),
-            seed=int(data["seed"]),
-        )
+        """Inverse of :meth:`to_dict`; unknown keys and other schemas are rejected naming the key."""
+        body = dict(data)
+        if "ks" in body:
+            body["ks"] = tuple(int(k) for k in body["ks"])
+        if isinstance(body.get("distill"), dict):
+            body["distill"] = DistillConfig.from_dict(body["distill"])
+        return from_dict(cls, body, schema=SWEEP_SCHEMA)
 
 
 @dataclass(frozen=True, kw_only=True)

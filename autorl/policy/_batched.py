@@ -222,7 +222,9 @@ class BatchedPLAS:
         # torch's own (fused where available) Adam/AdamW, with the member's hyperparameters
         self._optims: list[tuple[Any, Any] | None] = [None] * k
         # per-member hyperparameters of the update itself (K,), broadcast over trailing dims
-        self._h: dict[str, torch.Tensor] = {name: zeros(k) for name in ("gamma", "tau", "lam", "actor_clip", "critic_clip")}
+        self._h: dict[str, torch.Tensor] = {
+            name: zeros(k) for name in ("gamma", "tau", "lam", "actor_clip", "critic_clip")
+        }
         self._adamw = g.optimizer == "adamw"
         self.active = np.zeros(k, dtype=bool)
         self.configs: list[PolicyConfig | None] = [None] * k
@@ -378,7 +380,9 @@ class BatchedPLAS:
                 views.append(flat[:, n + layer.fan_out : layer.end].view(m, 1, layer.fan_out))
         return views
 
-    def _layer_views(self, flat: torch.Tensor, layout: Sequence[_Linear], *, leaves: bool = False) -> list[torch.Tensor]:
+    def _layer_views(
+        self, flat: torch.Tensor, layout: Sequence[_Linear], *, leaves: bool = False
+    ) -> list[torch.Tensor]:
         views = self._flat_views(flat, layout)
         if leaves:
             for v in views:

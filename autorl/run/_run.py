@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from autorl.data import OfflineDataset, collect_to_file, load_dataset
 from autorl.distill import distill_dataset
-from autorl.errors import DatasetError, NonFiniteLossError
+from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
 from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
 from autorl.policy import EvalCallback, EvaluationResult, PolicyEvaluator, TrainResult, train_policy
 from autorl.run._spec import DatasetRef, RunSpec
@@ -215,6 +215,8 @@ def run(
     """
     started = time.perf_counter()
     say: Log = log or (lambda _m: None)
+    if isinstance(spec.cvae, CVAEConfig) and registry is None:
+        raise TrainingError("a decoupled run needs a CVAE registry (registry=CVAERegistry(storage, artifacts))")
     datasets = datasets or DatasetCache()
     dataset, fingerprint = datasets.get(spec.dataset), datasets.fingerprint(spec.dataset)
 
@@ -226,8 +228,7 @@ def run(
 
     latent: CVAEArtifact | Any
     if isinstance(spec.cvae, CVAEConfig):
-        if registry is None:
-            raise ValueError("a decoupled run needs a CVAE registry")
+        assert registry is not None
         built = registry.get_or_train(
             spec.cvae,
             subset.dataset if subset is not None else dataset,

@@ -86,6 +86,12 @@ class ConfigSection:
             raise PydanticCustomError(
                 CONFIG_FIELD, "{message}", {"field": "", "message": f"must be a mapping, got {type(value).__name__}"}
             )
+        if "schema" in value and value["schema"] != self.cls(**self.defaults).to_dict().get("schema"):
+            raise PydanticCustomError(
+                CONFIG_FIELD,
+                "{message}",
+                {"field": "schema", "message": f"must be this autorl's layout, got {value['schema']!r}"},
+            )
         unknown = [k for k in value if k not in self.allowed and k != "schema"]
         if unknown:
             raise PydanticCustomError(

@@ -62,8 +62,13 @@ class DatasetRef:
     """How to create the file if it is missing (``None``: it must exist)."""
 
     def __post_init__(self) -> None:
+        c = "DatasetRef"
         if not isinstance(self.path, str) or not self.path:
-            raise ConfigError("DatasetRef", "path", "must be a non-empty path", self.path)
+            raise ConfigError(c, "path", "must be a non-empty path", self.path)
+        if not isinstance(self.task, str) or not self.task:
+            raise ConfigError(c, "task", "must be a task name such as FetchReachDense", self.task)
+        if self.collect is not None and not isinstance(self.collect, CollectConfig):
+            raise ConfigError(c, "collect", "must be a CollectConfig or None", self.collect)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -137,7 +137,7 @@ def test_consumer_is_recorded_by_the_registry(make_spec: MakeSpec, registry: CVA
 
 
 def test_decoupled_run_without_registry_raises(make_spec: MakeSpec) -> None:
-    with pytest.raises(ValueError, match="registry"):
+    with pytest.raises(TrainingError, match="needs a CVAE registry"):
         run(make_spec(), registry=None)
 
 

@@ -79,11 +79,6 @@ def test_dataset_ref_rejects_bad_paths(path: Any) -> None:
     assert str(info.value) == f"DatasetRef.path: must be a non-empty path, got {path!r}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="GAP: DatasetRef validates only path; task (any value, e.g. '' or 5) and collect (e.g. a "
-    "plain dict, which later fails with AttributeError in ensure_dataset/to_dict) are never checked",
-)
 @pytest.mark.parametrize(
     ("fields", "prefix"),
     [

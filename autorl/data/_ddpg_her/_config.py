@@ -146,11 +146,15 @@ class DDPGHERConfig:
         choice(c, "vec_env", self.vec_env, ("dummy", "subproc"))
         choice(c, "goal_selection_strategy", self.goal_selection_strategy, ("future", "final", "episode"))
         choice(c, "medium_basis", self.medium_basis, ("wall_seconds", "timesteps"))
-        lo, hi = self.medium_window
+        number(c, "seed", self.seed, integer=True, ge=0)
+        number(c, "eval_seed", self.eval_seed, integer=True, ge=0)
+        window = self.medium_window
+        if not (isinstance(window, tuple) and len(window) == 2 and all(isinstance(x, (int, float)) for x in window)):
+            raise ConfigError(c, "medium_window", "must be a (low, high) pair of numbers", window)
+        lo, hi = window
         if not 0.0 < lo <= hi < 1.0:
-            raise ConfigError(c, "medium_window", "must satisfy 0 < low ≤ high < 1", self.medium_window)
-        if not lo <= self.medium_target <= hi:
-            raise ConfigError(c, "medium_target", f"must lie in medium_window {self.medium_window}", self.medium_target)
+            raise ConfigError(c, "medium_window", "must satisfy 0 < low ≤ high < 1", window)
+        number(c, "medium_target", self.medium_target, ge=lo, le=hi)
         if (
             self.checkpoint_every is not None
             and self.resume_every is not None
