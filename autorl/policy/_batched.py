@@ -1,14 +1,16 @@
-"""K PLAS members trained as one vectorised model on a shared frozen decoder (DESIGN.md §7).
+"""K PLAS members trained as one vectorised model on frozen decoders (DESIGN.md §7).
 
-Once the CVAE is frozen and shared, K policy/critic trials differ only in their actor and
-critic weights and hyperparameters, so they can train as one model. :class:`BatchedPLAS`
-keeps every member's actor, critics (``n_critics`` each) and their targets as rows of flat
-parameter buffers with a leading member axis (``(K, P)`` for the actor, ``(K, n_critics, P)``
-for the critics); each layer is a view into its buffer and every linear layer is one batched
-matmul (``baddbmm``) over all members (and critics). The frozen decoder runs once on all
-K × B latent actions. The optimiser is a batched Adam/AdamW over the buffers with per-member
-learning rate, betas, eps, weight decay, gradient clipping and step count, so one update is a
-few large elementwise ops instead of d3rlpy's per-module, per-parameter calls.
+Once the CVAE is frozen, K policy/critic trials differ only in their actor and critic weights
+and hyperparameters, so they can train as one model. :class:`BatchedPLAS` keeps every member's
+actor, critics (``n_critics`` each) and their targets as rows of flat parameter buffers with a
+leading member axis (``(K, P)`` for the actor, ``(K, n_critics, P)`` for the critics); each
+layer is a view into its buffer and every linear layer is one batched matmul (``baddbmm``) over
+all members (and critics). The frozen decoders are stacked the same way (members may share
+one artifact or use different ones of the same architecture, e.g. trials that searched δ or
+α), so the decoder runs once, as one batched matmul per layer, on all K × B latent actions.
+Each member has its own torch Adam/AdamW over its dense row of the buffers (its learning
+rate, betas, eps, weight decay and step count; gradient-norm clipping per member as d3rlpy's
+``OptimizerWrapper`` does), fused into one kernel per row where the device has it.
 
 **The update is d3rlpy 2.8.1 PLAS's** (``d3rlpy/algos/qlearning/torch/plas_impl.py`` and
 ``ddpg_impl.py``), step for step, per member k:
@@ -21,7 +23,8 @@ few large elementwise ops instead of d3rlpy's per-module, per-parameter calls.
    ``compute_expected_q(…, "none")[0]``), one Adam step on the actor alone;
 3. targets: ``π' ← (1 − τ_k)·π' + τ_k·π``, then the critics' targets the same way.
 
-D is the artifact's decoder, frozen and clamped to the action space (quirk 1 of
+D is the member's artifact's decoder (d3rlpy's ``VAEDecoder``: ``_encoder`` MLP over
+``concat(s, z)`` then ``_fc``, unsquashed), frozen and clamped to the action space (quirk 1 of
 :mod:`autorl.policy._d3rlpy`); its gradient reaches the actor through its input only.
 
 **Members are independent.** Each draws its minibatch indices from its own
@@ -55,7 +58,7 @@ if TYPE_CHECKING:
     import torch
 
     from autorl.data import OfflineDataset
-    from autorl.latent import CVAEArtifact
+    from autorl.latent import CVAEArchitecture, CVAEArtifact
     from autorl.policy._d3rlpy import PLASLearner
 
 __all__ = ["GROUP_FIELDS", "BatchedPLAS", "MemberLosses", "Precision", "batch_group"]
@@ -74,6 +77,10 @@ GROUP_FIELDS = (
     "optimizer",
 )
 """:class:`PolicyConfig` fields K members must share (shapes, batch size, optimiser family)."""
+
+
+_ACTIVATIONS = ("relu", "tanh", "swish", "gelu", "none")
+"""Activations the stacked MLPs implement (d3rlpy's ``create_activation`` names but ``geglu``)."""
 
 
 def batch_group(config: PolicyConfig) -> tuple[Any, ...]:
@@ -141,8 +148,8 @@ class BatchedPLAS:
 
     Args:
         dataset: D_full (the policy always trains on it, Section 4.3).
-        artifact: the frozen CVAE every member shares (Algorithm 2, line 15); its decoder is
-            the one of a decoupled d3rlpy PLAS built from it (clamped, frozen).
+        architecture: the CVAE architecture every member's artifact has (the decoders are
+            stacked, so their shapes must agree).
         group: a :class:`PolicyConfig` with the shared fields (:data:`GROUP_FIELDS`).
         slots: K, the number of members trained at once.
         device: torch device.
@@ -156,7 +163,7 @@ class BatchedPLAS:
         self,
         dataset: OfflineDataset,
         *,
-        artifact: CVAEArtifact,
+        architecture: CVAEArchitecture,
         group: PolicyConfig,
         slots: int,
         device: str = "cpu",
@@ -168,18 +175,21 @@ class BatchedPLAS:
             raise TrainingError(f"slots must be an integer ≥ 1, got {slots!r}")
         if precision not in ("fp32", "bf16"):
             raise TrainingError(f"precision must be fp32 or bf16, got {precision!r}")
-        from autorl.policy._d3rlpy import build_decoupled
-
         self.group = group
         self.slots = slots
         self.device = torch.device(device)
         self.precision: Precision = precision
-        self.artifact = artifact
         self.observation_size, self.action_size = int(dataset.observations.shape[1]), int(dataset.actions.shape[1])
-        holder = build_decoupled(
-            group, artifact, observation_size=self.observation_size, action_size=self.action_size, device=device
-        )
-        self.decoder = holder.algo.impl.modules.vae_decoder  # frozen, clamped (quirk 1)
+        if (architecture.observation_size, architecture.action_size) != (self.observation_size, self.action_size):
+            raise TrainingError(
+                f"CVAE architecture {architecture.to_dict()} does not fit the dataset "
+                f"(state {self.observation_size}, action {self.action_size})"
+            )
+        if architecture.activation not in _ACTIVATIONS:
+            raise TrainingError(
+                f"batched training supports decoder activations {', '.join(_ACTIVATIONS)}, not {architecture.activation!r}"
+            )
+        self.architecture = architecture
         obs = np.ascontiguousarray(dataset.observations, dtype=np.float32)
         n = obs.shape[0]
         ends = dataset.episode_ends
@@ -192,7 +202,7 @@ class BatchedPLAS:
         self._rewards = t(np.asarray(dataset.rewards).reshape(-1, 1))
         self._terminals = t(np.asarray(dataset.terminals).reshape(-1, 1))
         self._n = n
-        self.latent_size = 2 * self.action_size
+        self.latent_size = architecture.latent_size
         g = group
         # PLAS's actor outputs the latent (2 × action size), squashed to [-2, 2] by 2·tanh
         self.actor_layout = _mlp_layout(
@@ -205,8 +215,16 @@ class BatchedPLAS:
             encoder="_encoder",
             layer_norm=g.critic_layer_norm,
         )
+        self.decoder_layout = _mlp_layout(
+            self.observation_size + self.latent_size,
+            architecture.hidden_units,
+            self.action_size,
+            encoder="_encoder",
+            layer_norm=False,
+        )
         k, c = slots, g.n_critics
         zeros = lambda *shape: torch.zeros(shape, device=self.device)  # noqa: E731
+        self.decoder = zeros(k, _size(self.decoder_layout))  # frozen: no gradient, no optimiser
         self.actor = zeros(k, _size(self.actor_layout))
         self.critic = zeros(k, c, _size(self.critic_layout))
         self.targ_actor = torch.zeros_like(self.actor)
@@ -216,6 +234,7 @@ class BatchedPLAS:
         # autograd leaves: one view per layer parameter into the member buffers (no copies)
         self._actor_leaves = self._layer_views(self.actor, self.actor_layout, leaves=True)
         self._critic_leaves = self._layer_views(self.critic.view(k * c, -1), self.critic_layout, leaves=True)
+        self._decoder_views = self._flat_views(self.decoder, self.decoder_layout)
         self._actor_grad_views = self._flat_views(self._actor_grad, self.actor_layout)
         self._critic_grad_views = self._flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
         # one torch optimiser per member and network over that member's dense row of the buffer:
@@ -228,6 +247,7 @@ class BatchedPLAS:
         self._adamw = g.optimizer == "adamw"
         self.active = np.zeros(k, dtype=bool)
         self.configs: list[PolicyConfig | None] = [None] * k
+        self.artifacts: list[CVAEArtifact | None] = [None] * k
         self.seeds: list[int | None] = [None] * k
         self._rngs: list[np.random.Generator | None] = [None] * k
         self.policy_steps = np.zeros(k, dtype=np.int64)
@@ -238,6 +258,7 @@ class BatchedPLAS:
         slot: int,
         *,
         config: PolicyConfig,
+        artifact: CVAEArtifact,
         seed: int,
         state: dict[str, dict[str, Any]] | None = None,
     ) -> None:
@@ -246,6 +267,7 @@ class BatchedPLAS:
         Args:
             slot: 0 … K − 1.
             config: its hyperparameters (must share :data:`GROUP_FIELDS` with the batch).
+            artifact: its frozen CVAE (of the batch's architecture).
             seed: seeds its batch sampling (``np.random.default_rng(seed)``, as
                 :func:`~autorl.policy.train_policy`) and, without ``state``, its initial weights
                 (those of the d3rlpy PLAS ``seed`` builds).
@@ -255,6 +277,14 @@ class BatchedPLAS:
         if batch_group(config) != batch_group(self.group):
             diff = [f for f in GROUP_FIELDS if getattr(config, f) != getattr(self.group, f)]
             raise TrainingError(f"member config differs from the batch in {', '.join(diff)} (see GROUP_FIELDS)")
+        diff = self.architecture.differences(artifact.architecture)
+        if diff:
+            raise TrainingError(f"CVAE artifact {artifact.key[:12]} does not fit this batch: " + "; ".join(diff))
+        self.artifacts[slot] = artifact
+        import torch
+
+        with torch.no_grad():
+            self._write(self.decoder[slot], self.decoder_layout, artifact.decoder_state, "")
         if state is None:
             state = self._initial_state(config, seed)
         self.load_member_state(slot, state)
@@ -302,7 +332,12 @@ class BatchedPLAS:
 
     def _initial_state(self, config: PolicyConfig, seed: int) -> dict[str, dict[str, Any]]:
         """The actor/critic weights d3rlpy's PLAS initialises from ``seed`` (so a member equals that run)."""
-        m = self._learner(config, seed).algo.impl.modules
+        from autorl.policy._d3rlpy import build_plas
+
+        learner = build_plas(
+            config, mode="decoupled", architecture=self.architecture, seed=seed, device=str(self.device)
+        )
+        m = learner.algo.impl.modules
         return {
             "policy": m.policy.state_dict(),
             "q_funcs": m.q_funcs.state_dict(),
@@ -310,12 +345,12 @@ class BatchedPLAS:
             "targ_q_funcs": m.targ_q_funcs.state_dict(),
         }
 
-    def _learner(self, config: PolicyConfig, seed: int) -> PLASLearner:
+    def _learner(self, config: PolicyConfig, seed: int, artifact: CVAEArtifact) -> PLASLearner:
         from autorl.policy._d3rlpy import build_decoupled
 
         return build_decoupled(
             config,
-            self.artifact,
+            artifact,
             observation_size=self.observation_size,
             action_size=self.action_size,
             seed=seed,
@@ -329,10 +364,10 @@ class BatchedPLAS:
         writer, ``algo.save`` (a ``.d3`` file for ``d3rlpy.load_learnable``) and the evaluator take
         it as they take any :class:`~autorl.policy.PLASLearner`. Optimiser states start afresh.
         """
-        config, seed = self.configs[slot], self.seeds[slot]
-        if config is None or seed is None:
+        config, seed, artifact = self.configs[slot], self.seeds[slot], self.artifacts[slot]
+        if config is None or seed is None or artifact is None:
             raise TrainingError(f"slot {slot} holds no member")
-        learner = self._learner(config, seed)
+        learner = self._learner(config, seed, artifact)
         m = learner.algo.impl.modules
         state = self.member_state(slot)
         for name in ("policy", "targ_policy", "q_funcs", "targ_q_funcs"):
@@ -418,10 +453,12 @@ class BatchedPLAS:
         }
 
     # -- forward passes ------------------------------------------------------------------------
-    def _activation(self, x: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _activation(x: torch.Tensor, a: str) -> torch.Tensor:
         import torch.nn.functional as F
 
-        a = self.group.activation
+        if a == "none":
+            return x
         if a == "relu":
             return F.relu(x)
         if a == "tanh":
@@ -430,7 +467,9 @@ class BatchedPLAS:
             return x * x.sigmoid()
         return F.gelu(x)
 
-    def _mlp(self, params: Sequence[torch.Tensor], layout: Sequence[_Linear], x: torch.Tensor) -> torch.Tensor:
+    def _mlp(
+        self, params: Sequence[torch.Tensor], layout: Sequence[_Linear], x: torch.Tensor, activation: str | None = None
+    ) -> torch.Tensor:
         """``x`` (M, B, in) through M stacked MLPs given as per-layer views (see :meth:`_flat_views`)."""
         import torch
         import torch.nn.functional as F
@@ -441,7 +480,7 @@ class BatchedPLAS:
             x = torch.baddbmm(params[i + 1], x, params[i])
             i += 2
             if j < last:
-                x = self._activation(x)
+                x = self._activation(x, activation or self.group.activation)
                 if layer.norm_key:
                     x = F.layer_norm(x, (layer.fan_out,)) * params[i] + params[i + 1]
                     i += 2
@@ -452,10 +491,10 @@ class BatchedPLAS:
         return 2.0 * self._mlp(actor, self.actor_layout, states).tanh()
 
     def _decode(self, states: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
-        """The frozen decoder once on all K × B rows, clamped (quirk 1 of the d3rlpy adapter)."""
-        k, b = states.shape[:2]
-        out = self.decoder(states.reshape(k * b, -1), latents.reshape(k * b, -1).to(states.dtype))
-        return out.reshape(k, b, -1).float()
+        """Every member's frozen decoder on its B rows, one batched matmul per layer, clamped (quirk 1)."""
+        x = torch_cat(states, latents)
+        out = self._mlp(self._decoder_views, self.decoder_layout, x, self.architecture.activation)
+        return out.float().clamp(-1.0, 1.0)
 
     def _q(self, critic: Sequence[torch.Tensor], c: int, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Q values of ``c`` critics of every member: (K, c, B, 1); ``critic`` holds K·c stacked MLPs."""

@@ -74,8 +74,8 @@ def test_k1_matches_d3rlpy_decoupled_plas(data: tuple[Any, CVAEArtifact], extra:
     cfg = PolicyConfig(**SMALL, **extra)
     obs, act = ds.observations.shape[1], ds.actions.shape[1]
     learner = build_decoupled(cfg, art, observation_size=obs, action_size=act, seed=3)
-    batched = BatchedPLAS(ds, artifact=art, group=cfg, slots=1)
-    batched.set_member(0, config=cfg, seed=3, state=_state(learner))
+    batched = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=1)
+    batched.set_member(0, artifact=art, config=cfg, seed=3, state=_state(learner))
     sampler = TransitionSampler(ds, batch_size=cfg.batch_size, rng=np.random.default_rng(3))
     for _ in range(steps):
         saved = sampler._rng.bit_generator.state
@@ -102,14 +102,14 @@ def test_member_of_four_equals_its_solo_run(data: tuple[Any, CVAEArtifact]) -> N
             (5e-5, 1e-3, 0.98, 0.005, 0.0),
         ]
     ]
-    four = BatchedPLAS(ds, artifact=art, group=configs[0], slots=4)
+    four = BatchedPLAS(ds, architecture=art.architecture, group=configs[0], slots=4)
     for i, c in enumerate(configs):
-        four.set_member(i, config=c, seed=10 + i)
+        four.set_member(i, artifact=art, config=c, seed=10 + i)
     for _ in range(40):
         four.update()
     for i in (1, 3):
-        solo = BatchedPLAS(ds, artifact=art, group=configs[i], slots=1)
-        solo.set_member(0, config=configs[i], seed=10 + i)
+        solo = BatchedPLAS(ds, architecture=art.architecture, group=configs[i], slots=1)
+        solo.set_member(0, artifact=art, config=configs[i], seed=10 + i)
         for _ in range(40):
             solo.update()
         a, b = four.member_state(i), solo.member_state(0)
@@ -121,8 +121,8 @@ def test_member_of_four_equals_its_solo_run(data: tuple[Any, CVAEArtifact]) -> N
 def test_a_member_starts_from_the_weights_its_seed_builds_in_d3rlpy(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
     cfg = PolicyConfig(**SMALL)
-    b = BatchedPLAS(ds, artifact=art, group=cfg, slots=2)
-    b.set_member(1, config=cfg, seed=7)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=2)
+    b.set_member(1, artifact=art, config=cfg, seed=7)
     ref = _state(build_decoupled(cfg, art, observation_size=ds.observations.shape[1], action_size=4, seed=7))
     for name, sd in b.member_state(1).items():
         assert _max_diff(ref[name], sd) == 0.0
@@ -131,19 +131,19 @@ def test_a_member_starts_from_the_weights_its_seed_builds_in_d3rlpy(data: tuple[
 def test_empty_slots_are_not_stepped_and_refilled_slots_start_fresh(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
     cfg = PolicyConfig(**SMALL)
-    b = BatchedPLAS(ds, artifact=art, group=cfg, slots=3)
-    b.set_member(0, config=cfg, seed=0)
-    b.set_member(2, config=cfg, seed=2)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=3)
+    b.set_member(0, artifact=art, config=cfg, seed=0)
+    b.set_member(2, artifact=art, config=cfg, seed=2)
     before = b.member_state(1)
     losses = b.update()
     assert np.isnan(losses.critic[1]) and np.isfinite(losses.critic[[0, 2]]).all()
     assert _max_diff(before["policy"], b.member_state(1)["policy"]) == 0.0
     b.clear_member(0)
     assert b.free_slots() == [0, 1]
-    b.set_member(0, config=cfg, seed=5)
+    b.set_member(0, artifact=art, config=cfg, seed=5)
     assert b.policy_steps.tolist() == [0, 0, 1]
-    fresh = BatchedPLAS(ds, artifact=art, group=cfg, slots=1)
-    fresh.set_member(0, config=cfg, seed=5)
+    fresh = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=1)
+    fresh.set_member(0, artifact=art, config=cfg, seed=5)
     b.update()
     fresh.update()
     assert _max_diff(b.member_state(0)["policy"], fresh.member_state(0)["policy"]) < 1e-6
@@ -151,11 +151,11 @@ def test_empty_slots_are_not_stepped_and_refilled_slots_start_fresh(data: tuple[
 
 def test_members_must_share_the_group(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
-    b = BatchedPLAS(ds, artifact=art, group=PolicyConfig(**SMALL), slots=2)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=2)
     with pytest.raises(TrainingError, match="n_critics"):
-        b.set_member(0, config=PolicyConfig(**SMALL, n_critics=3), seed=0)
+        b.set_member(0, artifact=art, config=PolicyConfig(**SMALL, n_critics=3), seed=0)
     with pytest.raises(TrainingError, match="precision"):
-        BatchedPLAS(ds, artifact=art, group=PolicyConfig(**SMALL), slots=1, precision="fp16")  # type: ignore[arg-type]
+        BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=1, precision="fp16")  # type: ignore[arg-type]
 
 
 def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
@@ -168,9 +168,9 @@ def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
 
     ds, art = data
     cfg = PolicyConfig(**SMALL)
-    b = BatchedPLAS(ds, artifact=art, group=cfg, slots=2)
-    b.set_member(0, config=cfg, seed=0)
-    b.set_member(1, config=dataclasses.replace(cfg, actor_learning_rate=1e-3), seed=1)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=2)
+    b.set_member(0, artifact=art, config=cfg, seed=0)
+    b.set_member(1, artifact=art, config=dataclasses.replace(cfg, actor_learning_rate=1e-3), seed=1)
     for _ in range(20):
         b.update()
     learner = b.export_member(1)
@@ -199,9 +199,9 @@ def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
 def test_batched_evaluation_equals_each_member_alone(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
     cfg = PolicyConfig(**SMALL)
-    b = BatchedPLAS(ds, artifact=art, group=cfg, slots=3)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=3)
     for i in range(3):
-        b.set_member(i, config=cfg, seed=i)
+        b.set_member(i, artifact=art, config=cfg, seed=i)
     for _ in range(10):
         b.update()
     ev_cfg = EvaluationConfig(n_seeds=2, n_episodes=2, vectorization="sync")
@@ -223,9 +223,29 @@ def test_batched_evaluation_equals_each_member_alone(data: tuple[Any, CVAEArtifa
 def test_bf16_runs_and_keeps_fp32_master_weights(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
     cfg = PolicyConfig(**SMALL)
-    b = BatchedPLAS(ds, artifact=art, group=cfg, slots=2, precision="bf16")
-    b.set_member(0, config=cfg, seed=0)
-    b.set_member(1, config=cfg, seed=1)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=2, precision="bf16")
+    b.set_member(0, artifact=art, config=cfg, seed=0)
+    b.set_member(1, artifact=art, config=cfg, seed=1)
     losses = [b.update() for _ in range(20)]
     assert all(np.isfinite(x.critic).all() and np.isfinite(x.actor).all() for x in losses)
     assert b.actor.dtype == torch.float32 and b.critic.dtype == torch.float32
+
+
+def test_members_may_use_different_artifacts_of_one_architecture(data: tuple[Any, CVAEArtifact]) -> None:
+    ds, art = data
+    other = fit_cvae(ds, CVAEConfig(fixed_steps=30, hidden_units=(32,), seed=5), progress=False)
+    cfg = PolicyConfig(**SMALL)
+    two = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=2)
+    two.set_member(0, artifact=art, config=cfg, seed=0)
+    two.set_member(1, artifact=other, config=cfg, seed=1)
+    solo = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=1)
+    solo.set_member(0, artifact=other, config=cfg, seed=1)
+    for _ in range(15):
+        two.update()
+        solo.update()
+    assert _max_diff(two.member_state(1)["policy"], solo.member_state(0)["policy"]) < 1e-6
+    x = ds.observations[:20]
+    np.testing.assert_allclose(two.export_member(1).predict(x), solo.predict(x)[0], atol=1e-6)
+    wrong = fit_cvae(ds, CVAEConfig(fixed_steps=5, hidden_units=(16,)), progress=False)
+    with pytest.raises(TrainingError, match="does not fit this batch"):
+        two.set_member(0, artifact=wrong, config=cfg, seed=0)
