@@ -196,7 +196,10 @@ class BatchedPLAS:
         next_obs = np.empty_like(obs)
         next_obs[:-1] = obs[1:]
         next_obs[ends - 1] = dataset.final_observations  # as TransitionSampler: true final states
-        t = lambda a: torch.as_tensor(np.ascontiguousarray(a, dtype=np.float32), device=self.device)  # noqa: E731
+
+        def t(a: Any) -> torch.Tensor:
+            return torch.as_tensor(np.ascontiguousarray(a, dtype=np.float32), device=self.device)
+
         self._obs, self._next_obs = t(obs), t(next_obs)
         self._actions = t(dataset.actions)
         self._rewards = t(np.asarray(dataset.rewards).reshape(-1, 1))
@@ -223,7 +226,10 @@ class BatchedPLAS:
             layer_norm=False,
         )
         k, c = slots, g.n_critics
-        zeros = lambda *shape: torch.zeros(shape, device=self.device)  # noqa: E731
+
+        def zeros(*shape: int) -> torch.Tensor:
+            return torch.zeros(shape, device=self.device)
+
         self.decoder = zeros(k, _size(self.decoder_layout))  # frozen: no gradient, no optimiser
         self.actor = zeros(k, _size(self.actor_layout))
         self.critic = zeros(k, c, _size(self.critic_layout))
@@ -536,7 +542,9 @@ class BatchedPLAS:
         s, a = self._obs[idx], self._actions[idx]
         r, term, s2 = self._rewards[idx], self._terminals[idx], self._next_obs[idx]
         h = self._h
-        col = lambda v: v.view(-1, 1, 1)  # noqa: E731
+
+        def col(v: torch.Tensor) -> torch.Tensor:
+            return v.view(-1, 1, 1)
 
         k, c = self.slots, self.group.n_critics
         targ_actor = self._flat_views(self.targ_actor, self.actor_layout)
@@ -602,7 +610,8 @@ class BatchedPLAS:
             x = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device)
             xs = x.unsqueeze(0).expand(self.slots, *x.shape)
             out = self._decode(xs, self._latent(self._flat_views(self.actor, self.actor_layout), xs))
-        return np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
+        actions: npt.NDArray[np.float32] = np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
+        return actions
 
 
 def torch_cat(states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

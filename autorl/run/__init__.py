@@ -7,12 +7,26 @@ distil → registry → PLAS → evaluations.
 * :class:`RunSpec`, :class:`DatasetRef`, :class:`CollectConfig` — what a run is (the stages'
   own configs, nothing re-described);
 * :func:`run` → :class:`RunRecord` (with :class:`CVAEUse`) — execute it and account for it;
+* :class:`BatchedRunner` — the second way to execute runs: K decoupled runs trained together
+  (continuous batching on one :class:`~autorl.policy.BatchedPLAS`, DESIGN.md §7);
 * :func:`ensure_dataset`, :class:`DatasetCache` — D_full, collected once, loaded once per process.
 """
 
 from __future__ import annotations
 
-from autorl.run._run import CVAEUse, DatasetCache, RunRecord, ensure_dataset, run
+from autorl.run._batched import BatchedRunner
+from autorl.run._run import CVAEUse, DatasetCache, RunRecord, ensure_dataset, prepare_cvae, run
 from autorl.run._spec import CollectConfig, DatasetRef, RunSpec
 
-__all__ = ["CVAEUse", "CollectConfig", "DatasetCache", "DatasetRef", "RunRecord", "RunSpec", "ensure_dataset", "run"]
+__all__ = [
+    "BatchedRunner",
+    "CVAEUse",
+    "CollectConfig",
+    "DatasetCache",
+    "DatasetRef",
+    "RunRecord",
+    "RunSpec",
+    "ensure_dataset",
+    "prepare_cvae",
+    "run",
+]

@@ -29,13 +29,13 @@ from autorl.data import OfflineDataset, collect_to_file, load_dataset
 from autorl.distill import distill_dataset
 from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
 from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
-from autorl.policy import EvalCallback, EvaluationResult, PolicyEvaluator, TrainResult, train_policy
+from autorl.policy import CoupledCVAEConfig, EvalCallback, EvaluationResult, PolicyEvaluator, TrainResult, train_policy
 from autorl.run._spec import DatasetRef, RunSpec
 
 if TYPE_CHECKING:
     import os
 
-__all__ = ["CVAEUse", "DatasetCache", "RunRecord", "ensure_dataset", "run"]
+__all__ = ["CVAEUse", "DatasetCache", "RunRecord", "ensure_dataset", "prepare_cvae", "run"]
 
 Log = Callable[[str], None]
 
@@ -181,6 +181,63 @@ class RunRecord:
         return 0.0 if self.train is None else self.train.eval_seconds
 
 
+def prepare_cvae(
+    spec: RunSpec,
+    *,
+    dataset: OfflineDataset,
+    registry: CVAERegistry | None,
+    consumer: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    log: Log | None = None,
+) -> tuple[CVAEUse, float]:
+    """Steps 2–3 of :func:`run`: D′ (cached by key) and the CVAE from the registry.
+
+    Returns the :class:`CVAEUse` (for the coupled baseline a placeholder: its CVAE trains
+    inside PLAS) and the seconds distillation took. Shared by :func:`run` and the batched
+    runner, so a batched member gets its CVAE exactly as a single run does.
+    """
+    say: Log = log or (lambda _m: None)
+    if not isinstance(spec.cvae, CVAEConfig):
+        return (
+            CVAEUse(
+                key=None,
+                subset_key=None,
+                reused=False,
+                steps=0,
+                seconds=0.0,
+                stop_reason="coupled",
+                final_recon_loss=None,
+            ),
+            0.0,
+        )
+    if registry is None:
+        raise TrainingError("a decoupled run needs a CVAE registry (registry=CVAERegistry(storage, artifacts))")
+    t0 = time.perf_counter()
+    subset = (
+        None if spec.distill is None else distill_dataset(dataset, spec.distill, cache_dir=cache_dir, progress=False)
+    )
+    distill_seconds = time.perf_counter() - t0
+    built = registry.get_or_train(
+        spec.cvae,
+        subset.dataset if subset is not None else dataset,
+        consumer=consumer,
+        source_key=subset.cache_key if subset is not None else None,
+        progress=False,
+    )
+    cvae = CVAEUse(
+        key=built.key,
+        subset_key=subset.cache_key if subset is not None else None,
+        reused=bool(built.reused),
+        steps=int(built.steps),
+        seconds=float(built.seconds),
+        stop_reason=str(built.stop_reason),
+        final_recon_loss=float(built.final_recon_loss),
+        artifact=built.artifact,
+    )
+    say(f"cvae {built.key[:10]} {'reused' if built.reused else 'trained'} ({cvae.steps} steps, {cvae.seconds:.1f}s)")
+    return cvae, distill_seconds
+
+
 def run(
     spec: RunSpec,
     *,
@@ -220,41 +277,10 @@ def run(
     datasets = datasets or DatasetCache()
     dataset, fingerprint = datasets.get(spec.dataset), datasets.fingerprint(spec.dataset)
 
-    t0 = time.perf_counter()
-    subset = (
-        None if spec.distill is None else distill_dataset(dataset, spec.distill, cache_dir=cache_dir, progress=False)
+    cvae, distill_seconds = prepare_cvae(
+        spec, dataset=dataset, registry=registry, consumer=consumer, cache_dir=cache_dir, log=say
     )
-    distill_seconds = time.perf_counter() - t0
-
-    latent: CVAEArtifact | Any
-    if isinstance(spec.cvae, CVAEConfig):
-        assert registry is not None
-        built = registry.get_or_train(
-            spec.cvae,
-            subset.dataset if subset is not None else dataset,
-            consumer=consumer,
-            source_key=subset.cache_key if subset is not None else None,
-            progress=False,
-        )
-        cvae = CVAEUse(
-            key=built.key,
-            subset_key=subset.cache_key if subset is not None else None,
-            reused=bool(built.reused),
-            steps=int(built.steps),
-            seconds=float(built.seconds),
-            stop_reason=str(built.stop_reason),
-            final_recon_loss=float(built.final_recon_loss),
-            artifact=built.artifact,
-        )
-        latent = built.artifact
-        say(
-            f"cvae {built.key[:10]} {'reused' if built.reused else 'trained'} ({cvae.steps} steps, {cvae.seconds:.1f}s)"
-        )
-    else:
-        latent = spec.cvae
-        cvae = CVAEUse(
-            key=None, subset_key=None, reused=False, steps=0, seconds=0.0, stop_reason="coupled", final_recon_loss=None
-        )
+    latent: CVAEArtifact | CoupledCVAEConfig = cvae.artifact if cvae.artifact is not None else spec.cvae  # type: ignore[assignment]
 
     try:
         result = train_policy(
