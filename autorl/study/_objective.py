@@ -29,7 +29,7 @@ from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
 from autorl.study._spec import StudySpec
 
-__all__ = ["Objective", "SearchSpace"]
+__all__ = ["Objective", "SearchSpace", "TrialReporter"]
 
 SearchSpace = Callable[[optuna.Trial], dict[str, Any]]
 """A user's policy/critic space: returns ``PolicyConfig`` keyword arguments for a trial."""
@@ -69,6 +69,11 @@ class Objective:
         self._evaluator: PolicyEvaluator | None = None
 
     # -- lazily opened resources (one per worker process) ---------------------------------
+    @property
+    def datasets(self) -> DatasetCache:
+        """D_full, loaded once per process."""
+        return self._datasets
+
     @property
     def registry(self) -> CVAERegistry:
         if self._registry is None:
@@ -143,38 +148,32 @@ class Objective:
     def __call__(self, trial: optuna.Trial) -> float:
         latent, config = self.suggest(trial)
         run_spec = self.run_spec(latent, config)
-        wilcoxon = uses_wilcoxon(self.spec.pruner)
-        n_evals = 0
-        pruned_at: int | None = None
-
-        def on_eval(step: int, result: EvaluationResult) -> bool:
-            nonlocal n_evals, pruned_at
-            if wilcoxon:  # per-episode rewards, paired across trials by identical env seeds
-                flat = result.episode_rewards.reshape(-1)
-                for i, value in enumerate(flat):
-                    trial.report(float(value), n_evals * flat.size + i)
-            else:
-                trial.report(result.reward_mean, step)
-            n_evals += 1
-            self._log(
-                f"trial {trial.number}: step {step}/{run_spec.steps} reward {result.reward_mean:.3f} "
-                f"± {result.reward_std:.3f} success {result.success_rate:.2f}"
-            )
-            if trial.should_prune():
-                pruned_at = step
-                return True
-            return False
-
+        reporter = self.reporter(trial, run_spec)
         record = run(
             run_spec,
             registry=self.registry,
             evaluator=self.evaluator,
-            on_eval=on_eval,
-            consumer=f"{trial.study.study_name}#{trial.number}",
+            on_eval=reporter,
+            consumer=self.consumer(trial),
             datasets=self._datasets,
             cache_dir=self.spec.cache_dir,
             log=lambda m: self._log(f"trial {trial.number}: {m}"),
         )
+        return self.account(trial, record, pruned_at=reporter.pruned_at)
+
+    def consumer(self, trial: optuna.Trial) -> str:
+        """Who uses the trial's CVAE, as the registry records it."""
+        return f"{trial.study.study_name}#{trial.number}"
+
+    def reporter(self, trial: optuna.Trial, run_spec: RunSpec) -> TrialReporter:
+        """The trial's ``on_eval``: report each evaluation to Optuna and ask whether to prune."""
+        return TrialReporter(trial, steps=run_spec.steps, wilcoxon=uses_wilcoxon(self.spec.pruner), log=self._log)
+
+    def account(self, trial: optuna.Trial, record: RunRecord, *, pruned_at: int | None) -> float:
+        """User attrs and the ledger row of a finished run; its value, or :class:`optuna.TrialPruned`.
+
+        A NaN/inf loss prunes the trial (RL Zoo's habit) instead of failing it.
+        """
         cvae = record.cvae
         trial.set_user_attr("cvae_key", cvae.key)
         trial.set_user_attr("subset_key", cvae.subset_key)
@@ -207,3 +206,37 @@ class Objective:
         )
         self.ledger.record(row)
         return row
+
+
+class TrialReporter:
+    """``on_eval`` of one trial: ``trial.report`` then ``trial.should_prune`` at every evaluation.
+
+    WilcoxonPruner compares per-episode rewards, paired across trials by identical env seeds,
+    so with it every episode's reward is reported (step = evaluation index × episodes + episode).
+    """
+
+    def __init__(self, trial: optuna.Trial, *, steps: int, wilcoxon: bool, log: Callable[[str], None]) -> None:
+        self.trial = trial
+        self.steps = steps
+        self.wilcoxon = wilcoxon
+        self.log = log
+        self.n_evals = 0
+        self.pruned_at: int | None = None
+
+    def __call__(self, step: int, result: EvaluationResult) -> bool:
+        trial = self.trial
+        if self.wilcoxon:
+            flat = result.episode_rewards.reshape(-1)
+            for i, value in enumerate(flat):
+                trial.report(float(value), self.n_evals * flat.size + i)
+        else:
+            trial.report(result.reward_mean, step)
+        self.n_evals += 1
+        self.log(
+            f"trial {trial.number}: step {step}/{self.steps} reward {result.reward_mean:.3f} "
+            f"± {result.reward_std:.3f} success {result.success_rate:.2f}"
+        )
+        if trial.should_prune():
+            self.pruned_at = step
+            return True
+        return False

@@ -1,0 +1,231 @@
+"""Batched trials: one worker trains up to K trials at once, driven by Optuna's ask-and-tell.
+
+DESIGN.md §7. The single-trial loop (``study.optimize`` with :class:`~autorl.study.Objective`)
+trains one trial at a time; with ``budget.batch: K`` (or ``--batch K``) a worker instead
+
+1. asks up to K trials (``study.ask``), suggests each one's parameters with the same
+   :meth:`Objective.suggest` and builds its :class:`~autorl.run.RunSpec` with
+   :meth:`Objective.run_spec`, gets its CVAE from the registry exactly as a single run does
+   (:func:`~autorl.run.prepare_cvae`, recorded as the trial's use), and places it in a slot of a
+   :class:`~autorl.run.BatchedRunner`;
+2. trains all of them to the next evaluation boundary in one vectorised update per step and
+   evaluates them together; each member's result is reported with the trial's
+   :class:`~autorl.study.TrialReporter` (``trial.report`` + ``trial.should_prune``);
+3. tells Optuna each finished trial (COMPLETE with its value; PRUNED when pruned or on a NaN
+   loss; FAIL on an error), with the same user attrs and ledger row as a single trial
+   (:meth:`Objective.account`), and refills the freed slots with newly asked trials at that
+   boundary (continuous batching), until the budget (COMPLETE + PRUNED trials) is spent.
+
+A trial whose architecture or batch size differs from the running batch waits (still RUNNING,
+heartbeating) until the batch drains, then starts the next batch. Every live trial of the
+worker heartbeats from one thread, so a killed worker's K trials go stale together and are
+failed and retried by ``fail_stale_trials`` (called before every ask) like single trials.
+
+Samplers: ask-and-tell asks K trials before any is told, so TPE is built with
+``constant_liar=True`` (pending trials count as bad results, so the K asks spread out) unless
+the spec sets it; GP/CMA-ES/random/QMC samplers are used as given (random and QMC are
+independent per trial; CMA-ES and GP see the K pending trials as missing and may cluster them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import optuna
+from optuna.trial import TrialState
+
+from autorl._optuna_compat import study_storage, trial_id
+from autorl.policy import PolicyEvaluator, Precision
+from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
+from autorl.study._objective import Objective, TrialReporter
+
+__all__ = ["optimize_batched"]
+
+_COUNTED = (TrialState.COMPLETE, TrialState.PRUNED)
+
+
+@dataclass(eq=False)
+class _Asked:
+    trial: optuna.Trial
+    spec: RunSpec
+    cvae: CVAEUse
+    distill_seconds: float
+    reporter: TrialReporter
+
+
+class _Heartbeats:
+    """One thread recording a heartbeat for every live trial of this worker (Optuna's, batched)."""
+
+    def __init__(self, study: optuna.Study) -> None:
+        self._storage = study_storage(study)
+        interval = getattr(self._storage, "get_heartbeat_interval", lambda: None)()
+        self._interval = float(interval) if interval else None
+        self._ids: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if self._interval is not None:
+            self._thread = threading.Thread(target=self._loop, name="autorl-heartbeats", daemon=True)
+            self._thread.start()
+
+    def add(self, trial: optuna.Trial) -> None:
+        tid = trial_id(trial)
+        with self._lock:
+            self._ids.add(tid)
+        self._beat([tid])
+
+    def remove(self, trial: optuna.Trial) -> None:
+        with self._lock:
+            self._ids.discard(trial_id(trial))
+
+    def _beat(self, ids: list[int]) -> None:
+        if self._interval is None:
+            return
+        for tid in ids:
+            with contextlib.suppress(Exception):  # a missed beat is retried next interval
+                self._storage.record_heartbeat(tid)  # type: ignore[attr-defined]
+
+    def _loop(self) -> None:
+        assert self._interval is not None
+        while not self._stop.wait(self._interval):
+            with self._lock:
+                ids = sorted(self._ids)
+            self._beat(ids)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+
+def _counted(study: optuna.Study) -> int:
+    return len(study.get_trials(deepcopy=False, states=_COUNTED))
+
+
+def optimize_batched(
+    study: optuna.Study,
+    objective: Objective,
+    *,
+    n_trials: int,
+    batch: int,
+    timeout: float | None = None,
+    device: str = "cpu",
+    precision: Precision = "fp32",
+    log: Callable[[str], None] | None = None,
+) -> None:
+    """Run trials K at a time until the study holds ``n_trials`` COMPLETE + PRUNED trials.
+
+    Args:
+        study: the study (its sampler should be built for concurrent asks, see the module doc).
+        objective: supplies the search space, the run of a trial, the registry, the ledger.
+        n_trials: total COMPLETE + PRUNED trials wanted (finished ones count: resumable).
+        batch: K, trials trained at once.
+        timeout: seconds after which no new trial is asked (live ones finish).
+        device: torch device of the batch.
+        precision: ``fp32`` or ``bf16``.
+        log: per-trial progress lines.
+    """
+    say = log or (lambda _m: None)
+    spec = objective.spec
+    datasets = objective.datasets
+    ref = spec.dataset_ref
+    dataset, fingerprint = datasets.get(ref), datasets.fingerprint(ref)
+    evaluator = PolicyEvaluator(spec.task, objective.evaluation, members=batch)
+    runner = BatchedRunner(
+        dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
+    )
+    beats = _Heartbeats(study)
+    live: dict[int, _Asked] = {}
+    waiting: list[_Asked] = []
+    deadline = None if timeout is None else time.monotonic() + timeout
+
+    def budget_left() -> bool:
+        if deadline is not None and time.monotonic() >= deadline:
+            return False
+        return _counted(study) + len(live) + len(waiting) < n_trials
+
+    def ask() -> _Asked | None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            optuna.storages.fail_stale_trials(study)
+            # "Heartbeat of storage is supposed to be used with Study.optimize": _Heartbeats beats for us
+            warnings.filterwarnings("ignore", message="Heartbeat of storage", category=UserWarning)
+            trial = study.ask()
+        beats.add(trial)
+        try:
+            latent, config = objective.suggest(trial)
+            run_spec = objective.run_spec(latent, config)
+            cvae, distill_seconds = prepare_cvae(
+                run_spec,
+                dataset=dataset,
+                registry=objective.registry,
+                consumer=objective.consumer(trial),
+                cache_dir=spec.cache_dir,
+                log=lambda m: say(f"trial {trial.number}: {m}"),
+            )
+        except Exception as exc:  # a bad suggestion or a CVAE that cannot be built fails this trial only
+            _tell(study, beats, trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
+            return None
+        return _Asked(trial, run_spec, cvae, distill_seconds, objective.reporter(trial, run_spec))
+
+    def place(item: _Asked) -> None:
+        slot = runner.add(item.spec, item.cvae, distill_seconds=item.distill_seconds, on_eval=item.reporter)
+        live[slot] = item
+
+    try:
+        while True:
+            if not live and waiting:  # the last batch drained: the waiting trials start the next one
+                while waiting and runner.fits(waiting[0].spec, waiting[0].cvae):
+                    place(waiting.pop(0))
+            while not waiting and runner.free_slots() > 0 and budget_left():
+                item = ask()
+                if item is None:
+                    continue
+                if runner.fits(item.spec, item.cvae):
+                    place(item)
+                else:
+                    waiting.append(item)  # another architecture: it starts once this batch drains
+            if not live:
+                if waiting:
+                    continue
+                break
+            for slot, record in runner.advance():
+                item = live.pop(slot)
+                try:
+                    value = objective.account(item.trial, record, pruned_at=item.reporter.pruned_at)
+                except optuna.TrialPruned as exc:
+                    _tell(study, beats, item.trial, state=TrialState.PRUNED, why=str(exc), log=say)
+                except Exception as exc:
+                    _tell(study, beats, item.trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
+                else:
+                    _tell(study, beats, item.trial, value=value, log=say)
+    finally:
+        for item in [*live.values(), *waiting]:  # interrupted: like study.optimize, fail what was running
+            with contextlib.suppress(Exception):
+                _tell(study, beats, item.trial, state=TrialState.FAIL, why="worker stopped", log=say)
+        beats.close()
+        evaluator.close()
+
+
+def _tell(
+    study: optuna.Study,
+    beats: _Heartbeats,
+    trial: optuna.Trial,
+    *,
+    value: float | None = None,
+    state: TrialState | None = None,
+    why: str = "",
+    log: Callable[[str], None],
+) -> None:
+    beats.remove(trial)
+    if state is None:
+        study.tell(trial, value)
+        log(f"trial {trial.number}: finished with value {value:.4f}")
+    else:
+        study.tell(trial, state=state)
+        log(f"trial {trial.number}: {state.name.lower()}{f' ({why})' if why else ''}")
