@@ -35,16 +35,17 @@ and no op mixes members, so member k's trajectory does not depend on who else is
 d3rlpy's decoupled PLAS from the same weights on the same minibatches). Members must agree on
 the architecture and batch size (:func:`batch_group`); a study groups trials by it.
 
-**Precision.** ``precision="bf16"`` runs the forward passes under ``torch.autocast`` in
-bfloat16 (AMX/AVX-512 on this CPU, tensor cores on a GPU) with fp32 master weights, optimiser
-state and losses; equivalence is defined in fp32.
+**Precision.** ``precision="bf16"`` runs the forward and backward passes in bfloat16
+(AMX/AVX-512 on this CPU, tensor cores on a GPU) on bf16 copies of the weights, refreshed from
+the fp32 masters once per use (one cast per buffer, not per layer as ``torch.autocast`` would);
+gradients land in fp32 buffers, the optimisers, their state and the losses are fp32.
+Equivalence is defined in fp32.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -237,10 +238,26 @@ class BatchedPLAS:
         self.targ_critic = torch.zeros_like(self.critic)
         self._actor_grad = torch.zeros_like(self.actor)
         self._critic_grad = torch.zeros_like(self.critic)
-        # autograd leaves: one view per layer parameter into the member buffers (no copies)
-        self._actor_leaves = self._layer_views(self.actor, self.actor_layout, leaves=True)
-        self._critic_leaves = self._layer_views(self.critic.view(k * c, -1), self.critic_layout, leaves=True)
-        self._decoder_views = self._flat_views(self.decoder, self.decoder_layout)
+        # compute weights, one tensor per layer parameter: in fp32 views into the master buffers
+        # (no copies); in bf16 contiguous bf16 copies, refreshed from the masters once per use
+        # (one multi-tensor cast per network, not one per layer and forward pass as autocast does,
+        # and contiguous so that oneDNN's bf16 batched matmul needs no further copies)
+        self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self._m_decoder = self._flat_views(self.decoder, self.decoder_layout)
+        self._m_actor = self._flat_views(self.actor, self.actor_layout)
+        self._m_critic = self._flat_views(self.critic.view(k * c, -1), self.critic_layout)
+        self._m_first_critic = self._flat_views(self.critic[:, 0], self.critic_layout)
+        self._m_targ_actor = self._flat_views(self.targ_actor, self.actor_layout)
+        self._m_targ_critic = self._flat_views(self.targ_critic.view(k * c, -1), self.critic_layout)
+        self._decoder_views = self._compute_copy(self._m_decoder)
+        self._actor_views = self._compute_copy(self._m_actor)
+        self._critic_views = self._compute_copy(self._m_critic)
+        self._first_critic_views = self._compute_copy(self._m_first_critic)
+        self._targ_actor_views = self._compute_copy(self._m_targ_actor)
+        self._targ_critic_views = self._compute_copy(self._m_targ_critic)
+        # autograd leaves (fp32: views of the masters; bf16: the bf16 copies)
+        self._actor_leaves = self._leaves(self._actor_views)
+        self._critic_leaves = self._leaves(self._critic_views)
         self._actor_grad_views = self._flat_views(self._actor_grad, self.actor_layout)
         self._critic_grad_views = self._flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
         # one torch optimiser per member and network over that member's dense row of the buffer:
@@ -291,6 +308,7 @@ class BatchedPLAS:
 
         with torch.no_grad():
             self._write(self.decoder[slot], self.decoder_layout, artifact.decoder_state, "")
+            self._refresh(self._decoder_views, self._m_decoder)
         if state is None:
             state = self._initial_state(config, seed)
         self.load_member_state(slot, state)
@@ -421,14 +439,16 @@ class BatchedPLAS:
                 views.append(flat[:, n + layer.fan_out : layer.end].view(m, 1, layer.fan_out))
         return views
 
-    def _layer_views(
-        self, flat: torch.Tensor, layout: Sequence[_Linear], *, leaves: bool = False
-    ) -> list[torch.Tensor]:
-        views = self._flat_views(flat, layout)
-        if leaves:
-            for v in views:
-                v.requires_grad_(True)
-        return views
+    def _compute_copy(self, masters: list[torch.Tensor]) -> list[torch.Tensor]:
+        import torch
+
+        if self._dtype == torch.float32:
+            return masters
+        return [torch.empty(m.shape, dtype=self._dtype, device=m.device) for m in masters]
+
+    @staticmethod
+    def _leaves(views: list[torch.Tensor]) -> list[torch.Tensor]:
+        return [v.detach().requires_grad_(True) for v in views]
 
     def member_state(self, slot: int) -> dict[str, dict[str, torch.Tensor]]:
         """``slot``'s weights as d3rlpy ``state_dict``s (``policy``, ``q_funcs`` and their targets)."""
@@ -500,7 +520,7 @@ class BatchedPLAS:
         """Every member's frozen decoder on its B rows, one batched matmul per layer, clamped (quirk 1)."""
         x = torch_cat(states, latents)
         out = self._mlp(self._decoder_views, self.decoder_layout, x, self.architecture.activation)
-        return out.float().clamp(-1.0, 1.0)
+        return out.clamp(-1.0, 1.0)
 
     def _q(self, critic: Sequence[torch.Tensor], c: int, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Q values of ``c`` critics of every member: (K, c, B, 1); ``critic`` holds K·c stacked MLPs."""
@@ -510,15 +530,14 @@ class BatchedPLAS:
         x = x.unsqueeze(1).expand(k, c, b, x.shape[-1]).reshape(k * c, b, -1)
         return self._mlp(critic, self.critic_layout, x).reshape(k, c, b, 1)
 
-    @contextlib.contextmanager
-    def _autocast(self) -> Iterator[None]:
+    @staticmethod
+    def _refresh(compute: list[torch.Tensor], masters: list[torch.Tensor]) -> None:
+        """Cast the fp32 masters into their compute copies (a no-op in fp32: they are the same tensors)."""
         import torch
 
-        if self.precision == "bf16":
-            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16):
-                yield
-        else:
-            yield
+        if compute is not masters and compute[0].data_ptr() != masters[0].data_ptr():
+            with torch.no_grad():
+                torch._foreach_copy_(compute, masters)
 
     # -- training --------------------------------------------------------------------------------
     def sample_indices(self) -> npt.NDArray[np.int64]:
@@ -546,32 +565,34 @@ class BatchedPLAS:
         def col(v: torch.Tensor) -> torch.Tensor:
             return v.view(-1, 1, 1)
 
-        k, c = self.slots, self.group.n_critics
-        targ_actor = self._flat_views(self.targ_actor, self.actor_layout)
-        targ_critic = self._flat_views(self.targ_critic.view(k * c, -1), self.critic_layout)
+        c = self.group.n_critics
+        dt = self._dtype
+        s_c, s2_c, a_c = s.to(dt), s2.to(dt), a.to(dt)
+        self._refresh(self._targ_actor_views, self._m_targ_actor)
+        self._refresh(self._targ_critic_views, self._m_targ_critic)
+        self._refresh(self._actor_leaves, self._m_actor)
+        self._refresh(self._critic_leaves, self._m_critic)
 
-        # 1. critic (compute_target under no_grad, then the summed MSE of every critic)
-        with torch.no_grad(), self._autocast():
-            a2 = self._decode(s2, self._latent(targ_actor, s2))
-            q2 = self._q(targ_critic, c, s2, a2).float()  # (K, C, B, 1)
+        # 1. critic (compute_target under no_grad, then the summed MSE of every critic, in fp32)
+        with torch.no_grad():
+            a2 = self._decode(s2_c, self._latent(self._targ_actor_views, s2_c))
+            q2 = self._q(self._targ_critic_views, c, s2_c, a2).float()  # (K, C, B, 1)
             lam = col(h["lam"])
             target = lam * q2.min(dim=1).values + (1.0 - lam) * q2.max(dim=1).values
             y = r + col(h["gamma"]) * target * (1.0 - term)
-        with self._autocast():
-            q = self._q(self._critic_leaves, c, s, a).float()
+        q = self._q(self._critic_leaves, c, s_c, a_c).float()
         critic_loss = ((q - y.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)  # (K,)
         grads = torch.autograd.grad(critic_loss.sum(), self._critic_leaves)
-        torch._foreach_copy_(self._critic_grad_views, [g.float() for g in grads])
+        torch._foreach_copy_(self._critic_grad_views, list(grads))  # into the fp32 gradient buffer
         self._step(1, self._critic_grad, h["critic_clip"])
 
         # 2. actor (through the frozen decoder and the updated first critic)
-        first = self._flat_views(self.critic[:, 0], self.critic_layout)
-        with self._autocast():
-            acts = self._decode(s, self._latent(self._actor_leaves, s))
-            q1 = self._q(first, 1, s, acts).float()  # (K, 1, B, 1)
+        self._refresh(self._first_critic_views, self._m_first_critic)
+        acts = self._decode(s_c, self._latent(self._actor_leaves, s_c))
+        q1 = self._q(self._first_critic_views, 1, s_c, acts).float()  # (K, 1, B, 1)
         actor_loss = -q1.mean(dim=(1, 2, 3))
         grads = torch.autograd.grad(actor_loss.sum(), self._actor_leaves)
-        torch._foreach_copy_(self._actor_grad_views, [g.float() for g in grads])
+        torch._foreach_copy_(self._actor_grad_views, list(grads))
         self._step(0, self._actor_grad, h["actor_clip"])
 
         # 3. soft target updates, actor's first (d3rlpy's soft_sync), empty slots untouched
@@ -606,10 +627,11 @@ class BatchedPLAS:
         """Greedy actions of every member for every row: (n, obs) → (K, n, act), clipped to [−1, 1]."""
         import torch
 
-        with torch.no_grad(), self._autocast():
-            x = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device)
+        self._refresh(self._actor_views, self._m_actor)
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device).to(self._dtype)
             xs = x.unsqueeze(0).expand(self.slots, *x.shape)
-            out = self._decode(xs, self._latent(self._flat_views(self.actor, self.actor_layout), xs))
+            out = self._decode(xs, self._latent(self._actor_views, xs))
         actions: npt.NDArray[np.float32] = np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
         return actions
 
