@@ -54,6 +54,15 @@ import numpy.typing as npt
 
 from autorl.errors import TrainingError
 from autorl.policy._config import PolicyConfig
+from autorl.policy._stacked import (
+    StackedLinear,
+    flat_views,
+    layout_size,
+    mlp_layout,
+    stacked_mlp,
+    torch_cat,
+    write_state,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -87,53 +96,6 @@ _ACTIVATIONS = ("relu", "tanh", "swish", "gelu", "none")
 def batch_group(config: PolicyConfig) -> tuple[Any, ...]:
     """The key trials are grouped by: members of one batch must have equal keys."""
     return tuple(getattr(config, f) for f in GROUP_FIELDS)
-
-
-# -- layouts: where each d3rlpy parameter lives in a member's flat buffer -----------------------
-@dataclass(frozen=True)
-class _Linear:
-    key: str
-    """d3rlpy ``state_dict`` prefix of the ``nn.Linear``."""
-    fan_in: int
-    fan_out: int
-    offset: int
-    """Start of the weight (stored transposed, ``(fan_in, fan_out)``) in the flat buffer."""
-    norm_key: str | None = None
-    """``nn.LayerNorm`` after the activation (critics with ``critic_layer_norm``)."""
-
-    @property
-    def weight_size(self) -> int:
-        return self.fan_in * self.fan_out
-
-    @property
-    def bias_offset(self) -> int:
-        return self.offset + self.weight_size
-
-    @property
-    def norm_offset(self) -> int:
-        return self.bias_offset + self.fan_out
-
-    @property
-    def end(self) -> int:
-        return self.norm_offset + (2 * self.fan_out if self.norm_key else 0)
-
-
-def _mlp_layout(in_size: int, hidden: Sequence[int], out_size: int, *, encoder: str, layer_norm: bool) -> list[_Linear]:
-    """d3rlpy's ``VectorEncoder`` layers (Linear → activation → [LayerNorm]) then ``_fc``."""
-    layers: list[_Linear] = []
-    offset, fan_in, index = 0, in_size, 0
-    stride = 3 if layer_norm else 2  # positions in the encoder's nn.Sequential
-    for h in hidden:
-        norm = f"{encoder}._layers.{index + 2}" if layer_norm else None
-        layer = _Linear(f"{encoder}._layers.{index}", fan_in, h, offset, norm)
-        layers.append(layer)
-        offset, fan_in, index = layer.end, h, index + stride
-    layers.append(_Linear("_fc", fan_in, out_size, offset))
-    return layers
-
-
-def _size(layout: Sequence[_Linear]) -> int:
-    return layout[-1].end
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -209,17 +171,17 @@ class BatchedPLAS:
         self.latent_size = architecture.latent_size
         g = group
         # PLAS's actor outputs the latent (2 × action size), squashed to [-2, 2] by 2·tanh
-        self.actor_layout = _mlp_layout(
+        self.actor_layout = mlp_layout(
             self.observation_size, g.actor_hidden_units, self.latent_size, encoder="_encoder", layer_norm=False
         )
-        self.critic_layout = _mlp_layout(
+        self.critic_layout = mlp_layout(
             self.observation_size + self.action_size,
             g.critic_hidden_units,
             1,
             encoder="_encoder",
             layer_norm=g.critic_layer_norm,
         )
-        self.decoder_layout = _mlp_layout(
+        self.decoder_layout = mlp_layout(
             self.observation_size + self.latent_size,
             architecture.hidden_units,
             self.action_size,
@@ -231,9 +193,9 @@ class BatchedPLAS:
         def zeros(*shape: int) -> torch.Tensor:
             return torch.zeros(shape, device=self.device)
 
-        self.decoder = zeros(k, _size(self.decoder_layout))  # frozen: no gradient, no optimiser
-        self.actor = zeros(k, _size(self.actor_layout))
-        self.critic = zeros(k, c, _size(self.critic_layout))
+        self.decoder = zeros(k, layout_size(self.decoder_layout))  # frozen: no gradient, no optimiser
+        self.actor = zeros(k, layout_size(self.actor_layout))
+        self.critic = zeros(k, c, layout_size(self.critic_layout))
         self.targ_actor = torch.zeros_like(self.actor)
         self.targ_critic = torch.zeros_like(self.critic)
         self._actor_grad = torch.zeros_like(self.actor)
@@ -243,12 +205,12 @@ class BatchedPLAS:
         # (one multi-tensor cast per network, not one per layer and forward pass as autocast does,
         # and contiguous so that oneDNN's bf16 batched matmul needs no further copies)
         self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
-        self._m_decoder = self._flat_views(self.decoder, self.decoder_layout)
-        self._m_actor = self._flat_views(self.actor, self.actor_layout)
-        self._m_critic = self._flat_views(self.critic.view(k * c, -1), self.critic_layout)
-        self._m_first_critic = self._flat_views(self.critic[:, 0], self.critic_layout)
-        self._m_targ_actor = self._flat_views(self.targ_actor, self.actor_layout)
-        self._m_targ_critic = self._flat_views(self.targ_critic.view(k * c, -1), self.critic_layout)
+        self._m_decoder = flat_views(self.decoder, self.decoder_layout)
+        self._m_actor = flat_views(self.actor, self.actor_layout)
+        self._m_critic = flat_views(self.critic.view(k * c, -1), self.critic_layout)
+        self._m_first_critic = flat_views(self.critic[:, 0], self.critic_layout)
+        self._m_targ_actor = flat_views(self.targ_actor, self.actor_layout)
+        self._m_targ_critic = flat_views(self.targ_critic.view(k * c, -1), self.critic_layout)
         self._decoder_views = self._compute_copy(self._m_decoder)
         self._actor_views = self._compute_copy(self._m_actor)
         self._critic_views = self._compute_copy(self._m_critic)
@@ -258,8 +220,8 @@ class BatchedPLAS:
         # autograd leaves (fp32: views of the masters; bf16: the bf16 copies)
         self._actor_leaves = self._leaves(self._actor_views)
         self._critic_leaves = self._leaves(self._critic_views)
-        self._actor_grad_views = self._flat_views(self._actor_grad, self.actor_layout)
-        self._critic_grad_views = self._flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
+        self._actor_grad_views = flat_views(self._actor_grad, self.actor_layout)
+        self._critic_grad_views = flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
         # one torch optimiser per member and network over that member's dense row of the buffer:
         # torch's own (fused where available) Adam/AdamW, with the member's hyperparameters
         self._optims: list[tuple[Any, Any] | None] = [None] * k
@@ -307,7 +269,7 @@ class BatchedPLAS:
         import torch
 
         with torch.no_grad():
-            self._write(self.decoder[slot], self.decoder_layout, artifact.decoder_state, "")
+            write_state(self.decoder[slot], self.decoder_layout, artifact.decoder_state, "")
             self._refresh(self._decoder_views, self._m_decoder)
         if state is None:
             state = self._initial_state(config, seed)
@@ -407,37 +369,11 @@ class BatchedPLAS:
         targ_policy = state.get("targ_policy", policy)
         targ_q_funcs = state.get("targ_q_funcs", q_funcs)
         with torch.no_grad():
-            self._write(self.actor[slot], self.actor_layout, policy, "")
-            self._write(self.targ_actor[slot], self.actor_layout, targ_policy, "")
+            write_state(self.actor[slot], self.actor_layout, policy, "")
+            write_state(self.targ_actor[slot], self.actor_layout, targ_policy, "")
             for c in range(self.group.n_critics):
-                self._write(self.critic[slot, c], self.critic_layout, q_funcs, f"{c}.")
-                self._write(self.targ_critic[slot, c], self.critic_layout, targ_q_funcs, f"{c}.")
-
-    @staticmethod
-    def _write(row: torch.Tensor, layout: Sequence[_Linear], sd: dict[str, Any], prefix: str) -> None:
-        import torch
-
-        def get(key: str) -> torch.Tensor:
-            return torch.as_tensor(sd[prefix + key]).to(row.device, torch.float32)
-
-        for layer in layout:
-            row[layer.offset : layer.bias_offset] = get(f"{layer.key}.weight").t().reshape(-1)
-            row[layer.bias_offset : layer.norm_offset] = get(f"{layer.key}.bias")
-            if layer.norm_key:
-                row[layer.norm_offset : layer.norm_offset + layer.fan_out] = get(f"{layer.norm_key}.weight")
-                row[layer.norm_offset + layer.fan_out : layer.end] = get(f"{layer.norm_key}.bias")
-
-    def _flat_views(self, flat: torch.Tensor, layout: Sequence[_Linear]) -> list[torch.Tensor]:
-        views = []
-        m = flat.shape[0]
-        for layer in layout:
-            views.append(flat[:, layer.offset : layer.bias_offset].view(m, layer.fan_in, layer.fan_out))
-            views.append(flat[:, layer.bias_offset : layer.norm_offset].view(m, 1, layer.fan_out))
-            if layer.norm_key:
-                n = layer.norm_offset
-                views.append(flat[:, n : n + layer.fan_out].view(m, 1, layer.fan_out))
-                views.append(flat[:, n + layer.fan_out : layer.end].view(m, 1, layer.fan_out))
-        return views
+                write_state(self.critic[slot, c], self.critic_layout, q_funcs, f"{c}.")
+                write_state(self.targ_critic[slot, c], self.critic_layout, targ_q_funcs, f"{c}.")
 
     def _compute_copy(self, masters: list[torch.Tensor]) -> list[torch.Tensor]:
         import torch
@@ -453,7 +389,7 @@ class BatchedPLAS:
     def member_state(self, slot: int) -> dict[str, dict[str, torch.Tensor]]:
         """``slot``'s weights as d3rlpy ``state_dict``s (``policy``, ``q_funcs`` and their targets)."""
 
-        def read(row: torch.Tensor, layout: Sequence[_Linear], prefix: str) -> dict[str, torch.Tensor]:
+        def read(row: torch.Tensor, layout: Sequence[StackedLinear], prefix: str) -> dict[str, torch.Tensor]:
             out: dict[str, torch.Tensor] = {}
             for layer in layout:
                 w = row[layer.offset : layer.bias_offset].reshape(layer.fan_in, layer.fan_out).t()
@@ -479,47 +415,14 @@ class BatchedPLAS:
         }
 
     # -- forward passes ------------------------------------------------------------------------
-    @staticmethod
-    def _activation(x: torch.Tensor, a: str) -> torch.Tensor:
-        import torch.nn.functional as F
-
-        if a == "none":
-            return x
-        if a == "relu":
-            return F.relu(x)
-        if a == "tanh":
-            return x.tanh()
-        if a == "swish":
-            return x * x.sigmoid()
-        return F.gelu(x)
-
-    def _mlp(
-        self, params: Sequence[torch.Tensor], layout: Sequence[_Linear], x: torch.Tensor, activation: str | None = None
-    ) -> torch.Tensor:
-        """``x`` (M, B, in) through M stacked MLPs given as per-layer views (see :meth:`_flat_views`)."""
-        import torch
-        import torch.nn.functional as F
-
-        last = len(layout) - 1
-        i = 0
-        for j, layer in enumerate(layout):
-            x = torch.baddbmm(params[i + 1], x, params[i])
-            i += 2
-            if j < last:
-                x = self._activation(x, activation or self.group.activation)
-                if layer.norm_key:
-                    x = F.layer_norm(x, (layer.fan_out,)) * params[i] + params[i + 1]
-                    i += 2
-        return x
-
     def _latent(self, actor: Sequence[torch.Tensor], states: torch.Tensor) -> torch.Tensor:
         """``2·tanh(π(s))`` for every member: states (K, B, obs) → latents (K, B, latent)."""
-        return 2.0 * self._mlp(actor, self.actor_layout, states).tanh()
+        return 2.0 * stacked_mlp(actor, self.actor_layout, states, self.group.activation).tanh()
 
     def _decode(self, states: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
         """Every member's frozen decoder on its B rows, one batched matmul per layer, clamped (quirk 1)."""
         x = torch_cat(states, latents)
-        out = self._mlp(self._decoder_views, self.decoder_layout, x, self.architecture.activation)
+        out = stacked_mlp(self._decoder_views, self.decoder_layout, x, self.architecture.activation)
         return out.clamp(-1.0, 1.0)
 
     def _q(self, critic: Sequence[torch.Tensor], c: int, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -528,7 +431,7 @@ class BatchedPLAS:
         x = torch_cat(states, actions)  # (K, B, obs + act)
         b = x.shape[1]
         x = x.unsqueeze(1).expand(k, c, b, x.shape[-1]).reshape(k * c, b, -1)
-        return self._mlp(critic, self.critic_layout, x).reshape(k, c, b, 1)
+        return stacked_mlp(critic, self.critic_layout, x, self.group.activation).reshape(k, c, b, 1)
 
     @staticmethod
     def _refresh(compute: list[torch.Tensor], masters: list[torch.Tensor]) -> None:
@@ -634,9 +537,3 @@ class BatchedPLAS:
             out = self._decode(xs, self._latent(self._actor_views, xs))
         actions: npt.NDArray[np.float32] = np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
         return actions
-
-
-def torch_cat(states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    import torch
-
-    return torch.cat([states, actions.to(states.dtype)], dim=-1)

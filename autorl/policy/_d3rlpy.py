@@ -27,6 +27,9 @@ d3rlpy 2.8.1 quirks handled here, each where it bites:
    even if something re-enables their gradients) and its learning rate is 0.
 3. ``latent_size = 2 * action_size`` and the latent clip ``2.0`` (``2 * tanh``) are hard-coded;
    :func:`expected_architecture` derives the latent size the same way.
+4. ``Checkpointer.load`` calls ``torch.load`` without ``weights_only=True``: with
+   ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` in the environment that unpickles arbitrary objects.
+   :meth:`PLASLearner.load_state` reads checkpoints itself, weights only.
 """
 
 from __future__ import annotations
@@ -244,9 +247,36 @@ class PLASLearner:
         self.algo.impl.save_model(buf)
         return buf.getvalue()
 
-    def load_state(self, data: bytes) -> None:
-        """Inverse of :meth:`save_state` (the learner must be built with the same shapes)."""
-        self.algo.impl.load_model(io.BytesIO(data))
+    def load_state(self, data: bytes, *, source: str = "<bytes>") -> None:
+        """Inverse of :meth:`save_state` (the learner must be built with the same shapes).
+
+        Quirk 4: d3rlpy's ``Checkpointer.load`` calls ``torch.load`` without ``weights_only``,
+        which ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` turns into a full unpickle (code execution
+        from a crafted ``model.pt``). So the bytes are read here with ``weights_only=True``
+        (which that variable cannot override) and each module's and optimiser's
+        ``state_dict`` is loaded under its field name, exactly as ``Checkpointer.load`` does.
+
+        Raises:
+            TrainingError: the bytes are not a weights-only torch file, or are not a dict
+                of state dicts (messages start with ``source``).
+            KeyError, RuntimeError, ValueError: a state dict does not fit this learner.
+        """
+        from d3rlpy.torch_utility import map_location
+
+        from autorl.latent._payload import load_weights_only
+
+        impl = self.algo.impl
+        state = load_weights_only(
+            data, source=source, what="checkpoint", error=TrainingError, map_location=map_location(impl.device)
+        )
+        targets = impl.modules.create_checkpointer(impl.device).modules
+        if not isinstance(state, dict):
+            raise TrainingError(f"{source}: not a d3rlpy checkpoint (a {type(state).__name__}, not a dict)")
+        missing = sorted(set(targets) - set(state))
+        if missing:
+            raise KeyError(f"missing state for {', '.join(missing)}")
+        for name, target in targets.items():
+            target.load_state_dict(state[name])
         if self.mode == "decoupled":
             _freeze_vae(self.algo)
 

@@ -19,7 +19,9 @@ read it back.
 (schema version, mode, task, :class:`PolicyConfig`, CVAE architecture, warm-up, CVAE key,
 steps, dataset fingerprint, versions) and ``model.pt`` (d3rlpy's ``save_model`` bytes: every
 module and optimiser ``state_dict``). ``unzip -p checkpoint.zip policy.json`` shows what a
-checkpoint is.
+checkpoint is. ``model.pt`` is read with ``torch.load(..., weights_only=True)`` (never through
+d3rlpy's loader, which a ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` environment makes unpickle
+anything), so a crafted checkpoint is refused before any of it runs.
 """
 
 from __future__ import annotations
@@ -472,9 +474,10 @@ def load_policy(path: str | os.PathLike[str], *, device: str = "cpu:0") -> Train
         device=device,
     )
     try:
-        learner.load_state(model)
+        learner.load_state(model, source=f"{info.path}: model.pt")
     except (RuntimeError, KeyError, ValueError) as exc:
-        raise TrainingError(f"{info.path}: model.pt does not match policy.json ({str(exc).splitlines()[0]})") from None
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise TrainingError(f"{info.path}: model.pt does not match policy.json ({reason})") from None
     learner.set_grad_step(info.grad_step)
     return TrainedPolicy(info=info, learner=learner)
 
