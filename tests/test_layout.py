@@ -10,6 +10,8 @@ import autorl
 
 ORDER = [
     "_fs",
+    "_redact",
+    "_quiet",
     "errors",
     "_validate",
     "_db",
@@ -29,8 +31,10 @@ ORDER = [
 
 BOTTOM = {
     "_fs": set(),
+    "_redact": {"sqlalchemy"},
+    "_quiet": {"farama_notifications", "gym_notices"},
     "errors": set(),
-    "_validate": set(),
+    "_validate": {"numpy"},  # its docstring: "imports only autorl.errors and numpy"
     "_db": {"sqlalchemy", "optuna"},
     "_optuna_compat": {"sqlalchemy", "optuna"},
 }

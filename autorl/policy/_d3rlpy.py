@@ -110,7 +110,7 @@ def to_plas_config(
     """Map a :class:`PolicyConfig` and a CVAE architecture onto ``d3rlpy.algos.PLASConfig``.
 
     The only place where our field names meet d3rlpy's (CONVENTIONS.md, habit 4); the test
-    ``tests/policy/test_d3rlpy_mapping.py`` sets every field to a non-default value and checks
+    ``tests/policy/test_d3rlpy.py`` sets every field to a non-default value and checks
     that the built PLAS carries it.
 
     Args:

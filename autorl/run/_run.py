@@ -250,6 +250,7 @@ def run(
     log: Log | None = None,
     num_threads: int | None = 1,
     out_dir: str | os.PathLike[str] | None = None,
+    on_cvae: Callable[[CVAEUse], None] | None = None,
 ) -> RunRecord:
     """Run ``spec`` end to end: D′ → CVAE (registry) → PLAS on D_full → evaluations.
 
@@ -265,6 +266,8 @@ def run(
         log: receives a line when the CVAE is ready.
         num_threads: torch threads for training (``None``: leave as is).
         out_dir: where the policy checkpoint goes (``None``: no files).
+        on_cvae: called with the :class:`CVAEUse` as soon as the CVAE is ready, before the
+            policy trains (a study records the trial's CVAE key there, so a running trial shows it).
 
     Raises:
         RegistryError, DatasetError, DistillError, TrainingError: as the stages raise them
@@ -281,6 +284,8 @@ def run(
         spec, dataset=dataset, registry=registry, consumer=consumer, cache_dir=cache_dir, log=say
     )
     latent: CVAEArtifact | CoupledCVAEConfig = cvae.artifact if cvae.artifact is not None else spec.cvae  # type: ignore[assignment]
+    if on_cvae is not None:
+        on_cvae(cvae)
 
     try:
         result = train_policy(

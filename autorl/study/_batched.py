@@ -171,6 +171,7 @@ def optimize_batched(
         except Exception as exc:  # a bad suggestion or a CVAE that cannot be built fails this trial only
             _tell(study, beats, trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
             return None
+        objective.record_cvae(trial, cvae)
         return _Asked(trial, run_spec, cvae, distill_seconds, objective.reporter(trial, run_spec))
 
     def place(item: _Asked) -> None:

@@ -23,7 +23,7 @@ import optuna
 
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator
-from autorl.run import DatasetCache, RunRecord, RunSpec, run
+from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
@@ -158,8 +158,17 @@ class Objective:
             datasets=self._datasets,
             cache_dir=self.spec.cache_dir,
             log=lambda m: self._log(f"trial {trial.number}: {m}"),
+            on_cvae=lambda cvae: self.record_cvae(trial, cvae),
         )
         return self.account(trial, record, pruned_at=reporter.pruned_at)
+
+    def record_cvae(self, trial: optuna.Trial, cvae: CVAEUse) -> None:
+        """The trial's CVAE user attrs, set as soon as it has its CVAE (a running trial shows them)."""
+        trial.set_user_attr("cvae_key", cvae.key)
+        trial.set_user_attr("subset_key", cvae.subset_key)
+        trial.set_user_attr("cvae_reused", cvae.reused)
+        trial.set_user_attr("cvae_steps", cvae.steps)
+        trial.set_user_attr("cvae_stop_reason", cvae.stop_reason)
 
     def consumer(self, trial: optuna.Trial) -> str:
         """Who uses the trial's CVAE, as the registry records it."""
@@ -174,12 +183,7 @@ class Objective:
 
         A NaN/inf loss prunes the trial (RL Zoo's habit) instead of failing it.
         """
-        cvae = record.cvae
-        trial.set_user_attr("cvae_key", cvae.key)
-        trial.set_user_attr("subset_key", cvae.subset_key)
-        trial.set_user_attr("cvae_reused", cvae.reused)
-        trial.set_user_attr("cvae_steps", cvae.steps)
-        trial.set_user_attr("cvae_stop_reason", cvae.stop_reason)
+        self.record_cvae(trial, record.cvae)
         if record.non_finite is not None:
             trial.set_user_attr("pruned_reason", f"non-finite loss: {record.non_finite}")
             self._record(trial, record, "pruned")
