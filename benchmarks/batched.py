@@ -235,6 +235,7 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32,bf16", type=lambda s: s.split(","))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quality", action="store_true", help="also compare fp32 and bf16 rewards (slow)")
+    ap.add_argument("--no-speed", action="store_true", help="skip the speed table (with --quality)")
     ap.add_argument("--quality-steps", type=int, default=6000)
     ap.add_argument("--quality-cvae-steps", type=int, default=5000)
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
@@ -243,12 +244,14 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        data, url, artifacts = _setup(root, args.data_episodes, args.cvae_steps)
-        print(
-            f"torch {torch.__version__}, device {args.device}, one thread per process; {args.steps} policy steps per "
-            f"trial, evaluation every {args.eval_every} ({args.seeds} × {args.episodes} episodes)"
-        )
-        doc: dict[str, Any] = {"speed": bench_speed(args, data, url, artifacts)}
+        doc: dict[str, Any] = {}
+        if not args.no_speed:
+            data, url, artifacts = _setup(root, args.data_episodes, args.cvae_steps)
+            print(
+                f"torch {torch.__version__}, device {args.device}, one thread per process; {args.steps} policy steps "
+                f"per trial, evaluation every {args.eval_every} ({args.seeds} × {args.episodes} episodes)"
+            )
+            doc["speed"] = bench_speed(args, data, url, artifacts)
         if args.quality:
             doc["quality"] = bench_quality(args, root)
     if args.json is not None:

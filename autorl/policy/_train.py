@@ -126,6 +126,8 @@ class TrainResult:
     """Key of the frozen CVAE artifact (decoupled)."""
     final_losses: dict[str, float] = field(default_factory=dict)
     """Mean losses over the last window of steps."""
+    learner: PLASLearner | None = field(default=None, repr=False)
+    """The trained PLAS (not serialised): :meth:`PLASLearner.save_d3` writes it in d3rlpy's format."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -348,6 +350,7 @@ def train_policy(
         config=config,
         cvae_key=cvae_key,
         final_losses=last_losses,
+        learner=learner,
     )
     if out_dir is not None:
         atomic_write_text(Path(out_dir) / "train.json", json.dumps(result.to_dict(), indent=2) + "\n")

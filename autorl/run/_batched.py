@@ -239,6 +239,7 @@ class BatchedRunner:
         assert self._plas is not None
         m = self._members.pop(slot)
         policy_steps = int(self._plas.policy_steps[slot])
+        learner = self._plas.export_member(slot) if non_finite is None else None
         self._plas.clear_member(slot)
         if not self._members:
             self._schedule = None
@@ -262,6 +263,7 @@ class BatchedRunner:
                 config=m.spec.policy,
                 cvae_key=m.cvae.key,
                 final_losses=m.pop_losses(),
+                learner=learner,
             )
         return RunRecord(
             spec=m.spec,

@@ -169,6 +169,11 @@ class RunRecord:
         return self.train is not None and self.train.stop_reason == "callback"
 
     @property
+    def policy(self) -> Any:
+        """The trained PLAS learner (``None`` when training stopped on a NaN loss)."""
+        return None if self.train is None else self.train.learner
+
+    @property
     def policy_steps(self) -> int:
         return 0 if self.train is None else self.train.policy_steps
 
