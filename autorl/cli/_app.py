@@ -2,7 +2,9 @@
 
 Commands only parse, call one library function and print. Library errors are typed
 (:class:`autorl.errors.AutorlError`); :func:`cli_errors` turns them into one line on stderr
-and exit code 2, never a traceback for a user mistake.
+and exit code 2, never a traceback for a user mistake. Every error line and every ``--json``
+document passes through :func:`autorl._redact.redact_text` on the way out, so a storage
+password (``postgresql://user:password@…``) is printed as ``***`` whichever message carried it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any, TypeVar
 
 import typer
 
+from autorl._redact import redact_text
 from autorl.errors import AutorlError
 
 __all__ = ["app", "cli_errors", "fail", "print_json"]
@@ -31,8 +34,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
-    """Print ``error: message`` on stderr and return the Exit to raise."""
-    typer.echo(f"error: {message}", err=True)
+    """Print ``error: message`` on stderr (passwords in URLs masked) and return the Exit to raise."""
+    typer.echo(f"error: {redact_text(message)}", err=True)
     return typer.Exit(code)
 
 
@@ -53,6 +56,6 @@ def cli_errors(fn: F) -> F:
 
 
 def print_json(obj: Any) -> None:
-    """Print ``obj`` as JSON on stdout (one document, for ``--json`` flags)."""
-    sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+    """Print ``obj`` as JSON on stdout (one document, for ``--json`` flags; URL passwords masked)."""
+    sys.stdout.write(redact_text(json.dumps(obj, indent=2, default=str)) + "\n")
     sys.stdout.flush()

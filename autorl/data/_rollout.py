@@ -86,6 +86,9 @@ _WORKER_ENVS: dict[str, Any] = {}
 
 
 def _collect_chunk(args: tuple[str, Sequence[BehaviourPolicy], int, int, int]) -> list[EpisodeRecord]:
+    from autorl._quiet import quiet
+
+    quiet()  # a pool worker started from the Python API imports the env packages afresh
     task_name, behaviours, seed, start, stop = args
     # no torch here: scripted controllers are numpy; SB3 behaviours set their own thread count
     task = resolve_task(task_name)

@@ -21,10 +21,17 @@ from typing import Any
 import numpy as np
 
 from autorl._fs import canonical_json
-from autorl.errors import ArtifactError
+from autorl.errors import ArtifactError, AutorlError
 from autorl.latent._artifact import CVAEArchitecture, CVAEArtifact
 
-__all__ = ["PAYLOAD_FORMAT", "PAYLOAD_SCHEMA_VERSION", "decode_artifact", "encode_artifact", "sha256_bytes"]
+__all__ = [
+    "PAYLOAD_FORMAT",
+    "PAYLOAD_SCHEMA_VERSION",
+    "decode_artifact",
+    "encode_artifact",
+    "load_weights_only",
+    "sha256_bytes",
+]
 
 PAYLOAD_FORMAT = "autorl-cvae"
 PAYLOAD_SCHEMA_VERSION = 1
@@ -61,6 +68,63 @@ def encode_artifact(artifact: CVAEArtifact) -> bytes:
     return buf.getvalue()
 
 
+def load_weights_only(
+    data: bytes,
+    *,
+    source: str,
+    what: str,
+    error: type[AutorlError],
+    map_location: Any = "cpu",
+) -> Any:
+    """``torch.load(..., weights_only=True)`` of ``data``, with one-line typed errors.
+
+    ``weights_only=True`` is passed explicitly, so ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1``
+    cannot turn it off: a pickle that would build any object other than tensors and plain
+    containers is refused before anything of it runs. The policy stage loads its checkpoints
+    through this function too.
+
+    Raises:
+        error: ``"{source}: not a weights-only {what} (…)"`` when the file holds other objects,
+            ``"{source}: unreadable {what} (…)"`` when it is no torch file at all.
+    """
+    import pickle
+    import warnings
+
+    import torch
+
+    try:
+        with warnings.catch_warnings():
+            # a crafted file's pickle protocol is not worth a warning on top of the error
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            return torch.load(io.BytesIO(data), map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():
+            raise error(f"{source}: not a weights-only {what} ({_refusal_reason(exc)})") from None
+        raise error(f"{source}: unreadable {what} ({type(exc).__name__}: {_first_line(exc)})") from None
+    except Exception as exc:
+        raise error(f"{source}: unreadable {what} ({type(exc).__name__}: {_first_line(exc)})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [x.strip() for x in str(exc).splitlines() if x.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
+def _refusal_reason(exc: BaseException) -> str:
+    """The part of torch's weights-only refusal that says what was refused (one line).
+
+    Torch's message also suggests loading with ``weights_only=False``; we never repeat that.
+    """
+    for raw in str(exc).splitlines():
+        line = raw.strip()
+        if not line or line.lower().startswith(("weights only load failed", "check the documentation")):
+            continue
+        line = line.split("WeightsUnpickler error:", 1)[-1].strip()
+        if line:
+            return line.rstrip(".")
+    return "objects other than tensors"
+
+
 def decode_artifact(data: bytes, *, expected_key: str | None = None, source: str = "<bytes>") -> CVAEArtifact:
     """Inverse of :func:`encode_artifact` (``weights_only=True``: no code runs on load).
 
@@ -70,10 +134,7 @@ def decode_artifact(data: bytes, *, expected_key: str | None = None, source: str
     """
     import torch
 
-    try:
-        obj: Any = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ArtifactError(f"{source}: unreadable CVAE payload ({type(exc).__name__}: {exc})") from None
+    obj: Any = load_weights_only(data, source=source, what="CVAE payload", error=ArtifactError)
     if not isinstance(obj, dict) or obj.get("format") != PAYLOAD_FORMAT:
         raise ArtifactError(f"{source}: not an autorl CVAE payload")
     if obj.get("schema") != PAYLOAD_SCHEMA_VERSION:

@@ -287,6 +287,9 @@ class _BatchFactory:
         self.args = (task, n_envs, worker, n_workers)
 
     def __call__(self) -> Any:
+        from autorl._quiet import quiet
+
+        quiet()  # an AsyncVectorEnv worker under spawn/forkserver imports gymnasium-robotics afresh
         return _episode_batch_env_class()(*self.args)
 
 

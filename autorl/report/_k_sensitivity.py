@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from autorl.distill import KSweepResult
+from autorl.report._html import escape_text
 
 __all__ = ["KSensitivityInfo", "KSensitivitySeries", "k_sensitivity_info", "plot_k_sensitivity"]
 
@@ -92,12 +93,13 @@ def plot_k_sensitivity(results: KSweepResult | Sequence[KSweepResult]) -> Any:
     palette = qualitative.Plotly
     for i, s in enumerate(info.series):
         color = palette[i % len(palette)]
+        name = escape_text(s.name)
         fig.add_trace(
             go.Scatter(
                 x=list(s.spread),
                 y=list(s.density),
                 mode="markers+text",
-                name=s.name,
+                name=name,
                 legendgroup=s.name,
                 text=[f"K={k}" for k in s.ks],
                 textposition="top center",
@@ -118,16 +120,16 @@ def plot_k_sensitivity(results: KSweepResult | Sequence[KSweepResult]) -> Any:
                 x=[by_k[k][0] for k in s.front_ks],
                 y=[by_k[k][1] for k in s.front_ks],
                 mode="lines",
-                name=f"{s.name} Pareto front",
+                name=f"{name} Pareto front",
                 legendgroup=s.name,
                 line={"color": color, "dash": "dash"},
                 hoverinfo="skip",
             )
         )
     fig.update_layout(
-        title=info.title,
-        xaxis_title=info.x_title,
-        yaxis_title=info.y_title,
+        title=escape_text(info.title),
+        xaxis_title=escape_text(info.x_title),
+        yaxis_title=escape_text(info.y_title),
         template="plotly_white",
         legend_title_text="dataset",
     )

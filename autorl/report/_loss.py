@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from autorl.latent import CVAEArtifact, LossCurve
+from autorl.report._html import escape_text
 
 __all__ = ["PALETTE", "LossCurveLine", "LossCurvesInfo", "loss_curves_info", "palette_color", "plot_loss_curves"]
 
@@ -115,15 +116,17 @@ def plot_loss_curves(info: LossCurvesInfo) -> Any:
     first_seed = {n: min((c.seed_index or 0) for c in info.curves if c.name == n) for n in names}
     for line in info.curves:
         color = palette_color(names.index(line.name) + info.color_offset)
-        who = line.label if line.seed_index is None else f"{line.label} seed {line.seed_index}"
-        stop = f"stop: {line.stop_reason} at {line.stop_step}" if line.stop_reason else f"stop at {line.stop_step}"
+        label, legend = escape_text(line.label), escape_text(line.legend or line.label)
+        reason = escape_text(line.stop_reason) if line.stop_reason else ""
+        who = label if line.seed_index is None else f"{label} seed {line.seed_index}"
+        stop = f"stop: {reason} at {line.stop_step}" if reason else f"stop at {line.stop_step}"
         fig.add_trace(
             go.Scatter(
                 x=list(line.steps),
                 y=list(line.recon),
                 mode="lines",
                 line={"color": color, "width": 1.5},
-                name=line.legend or line.label,
+                name=legend,
                 legendgroup=line.name,
                 showlegend=(line.seed_index or 0) == first_seed[line.name],
                 hovertemplate=f"{who}<br>step %{{x}}<br>recon %{{y:.4f}}<br>{stop}<extra></extra>",
@@ -136,16 +139,16 @@ def plot_loss_curves(info: LossCurvesInfo) -> Any:
                     y=[line.recon[-1]],
                     mode="markers",
                     marker={"color": color, "size": 8, "symbol": "x"},
-                    name=f"{line.legend or line.label} stop",
+                    name=f"{legend} stop",
                     legendgroup=line.name,
                     showlegend=False,
-                    hovertemplate=f"{who}: stopped ({line.stop_reason}) at {line.stop_step}<extra></extra>",
+                    hovertemplate=f"{who}: stopped ({reason}) at {line.stop_step}<extra></extra>",
                 )
             )
     blocks = any(c.curve.every > 1 for c in info.curves)
-    extra = ". ".join(t for t in (info.subtitle, info.note) if t)
+    extra = escape_text(". ".join(t for t in (info.subtitle, info.note) if t))
     fig.update_layout(
-        title={"text": info.title + (f"<br><sup>{extra}</sup>" if extra else "")},
+        title={"text": escape_text(info.title) + (f"<br><sup>{extra}</sup>" if extra else "")},
         xaxis_title="CVAE gradient step",
         yaxis_title="reconstruction loss (MSE" + (", block means)" if blocks else ")"),
         yaxis_type="log" if info.log_y else "linear",

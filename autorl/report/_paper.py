@@ -30,6 +30,7 @@ from typing import Any
 
 from autorl._fs import atomic_write_text
 from autorl.latent import LossCurve
+from autorl.report._html import escape_text
 from autorl.report._k_sensitivity import plot_k_sensitivity
 from autorl.report._loss import LossCurveLine, LossCurvesInfo, palette_color, plot_loss_curves
 from autorl.report._study import figures_to_html
@@ -130,7 +131,7 @@ def plot_rewards(info: RewardInfo) -> Any:
     """Bars of mean reward with ± std error bars; dots per training seed and the 95 % CI when N ≥ 2."""
     import plotly.graph_objects as go
 
-    x = [b.label for b in info.bars]
+    x = [escape_text(b.label) for b in info.bars]
     text = ["baseline" if b.change_pct is None or b.name == "baseline" else f"{b.change_pct:+.2f}%" for b in info.bars]
     fig = go.Figure()
     fig.add_trace(
@@ -142,7 +143,10 @@ def plot_rewards(info: RewardInfo) -> Any:
             text=text,
             textposition="outside",
             name="mean ± std (paper's statistic)",
-            customdata=[[b.std, b.std_change_pct, b.p_value, b.test or "–", b.ci95[0], b.ci95[1]] for b in info.bars],
+            customdata=[
+                [b.std, b.std_change_pct, b.p_value, escape_text(b.test or "–"), b.ci95[0], b.ci95[1]]
+                for b in info.bars
+            ],
             hovertemplate="%{x}<br>reward %{y:.3f} ± %{customdata[0]:.3f}<br>Δ std %{customdata[1]:+.1f}%"
             "<br>95% CI [%{customdata[4]:.3f}, %{customdata[5]:.3f}]<br>%{customdata[3]} p = %{customdata[2]:.3g}"
             "<extra></extra>",
@@ -151,7 +155,7 @@ def plot_rewards(info: RewardInfo) -> Any:
     if info.train_seeds >= 2:
         fig.add_trace(
             go.Scatter(
-                x=[b.label for b in info.bars for _ in b.per_train_seed],
+                x=[escape_text(b.label) for b in info.bars for _ in b.per_train_seed],
                 y=[v for b in info.bars for v in b.per_train_seed],
                 mode="markers",
                 marker={"color": "black", "size": 7, "symbol": "circle-open"},
@@ -177,8 +181,8 @@ def plot_rewards(info: RewardInfo) -> Any:
             )
         )
     fig.update_layout(
-        title={"text": f"{info.title}<br><sup>{info.subtitle}</sup>"},
-        yaxis_title=info.y_title,
+        title={"text": f"{escape_text(info.title)}<br><sup>{escape_text(info.subtitle)}</sup>"},
+        yaxis_title=escape_text(info.y_title),
         xaxis_title="configuration",
         showlegend=True,
         legend={"orientation": "h", "y": -0.25},
@@ -310,13 +314,14 @@ def plot_plateau(info: PlateauInfo) -> Any:
         column_widths=[0.6, 0.4],
         subplot_titles=(
             "CVAE step at each plateau check (◆ Δ < δ)",
-            f"CVAE steps to stop; speed-up vs {info.conservative}",
+            f"CVAE steps to stop; speed-up vs {escape_text(info.conservative)}",
         ),
     )
     names = list(info.names)
     for s in info.series:
         i = names.index(s.name) if s.name in names else 0
         below = [d < s.delta_threshold for d in s.deltas]
+        label, reason = escape_text(s.label), escape_text(s.stop_reason)
         fig.add_trace(
             go.Scatter(
                 x=list(range(1, len(s.check_steps) + 1)),
@@ -324,13 +329,13 @@ def plot_plateau(info: PlateauInfo) -> Any:
                 mode="lines+markers",
                 line={"color": palette_color(i + 2)},
                 marker={"symbol": ["diamond" if b else "circle" for b in below], "size": 8},
-                name=s.label,
+                name=label,
                 legendgroup=s.name,
                 showlegend=s.seed_index == min(t.seed_index for t in info.series if t.name == s.name),
                 customdata=[[d, c] for d, c in zip(s.deltas, s.counters, strict=True)],
-                hovertemplate=f"{s.label} seed {s.seed_index}<br>check %{{x}} at step %{{y}}"
+                hovertemplate=f"{label} seed {s.seed_index}<br>check %{{x}} at step %{{y}}"
                 "<br>Δ = %{customdata[0]:.4f}, counter %{customdata[1]}"
-                f"<br>stop: {s.stop_reason} at {s.stop_step}<extra></extra>",
+                f"<br>stop: {reason} at {s.stop_step}<extra></extra>",
             ),
             row=1,
             col=1,
@@ -341,7 +346,7 @@ def plot_plateau(info: PlateauInfo) -> Any:
     ]
     fig.add_trace(
         go.Bar(
-            x=list(info.labels),
+            x=[escape_text(lab) for lab in info.labels],
             y=list(info.mean_steps),
             marker_color=[palette_color(i + 2) for i in range(len(info.names))],
             text=text,
@@ -354,7 +359,7 @@ def plot_plateau(info: PlateauInfo) -> Any:
     )
     fig.add_trace(
         go.Scatter(
-            x=[lab for lab, steps in zip(info.labels, info.steps_per_seed, strict=True) for _ in steps],
+            x=[escape_text(lab) for lab, steps in zip(info.labels, info.steps_per_seed, strict=True) for _ in steps],
             y=[v for steps in info.steps_per_seed for v in steps],
             mode="markers",
             marker={"color": "black", "symbol": "circle-open", "size": 7},
@@ -367,7 +372,8 @@ def plot_plateau(info: PlateauInfo) -> Any:
     fig.update_yaxes(title_text="CVAE step", row=1, col=1)
     fig.update_yaxes(title_text="CVAE steps to stop", row=1, col=2)
     fig.update_layout(
-        title={"text": f"{info.title}<br><sup>{info.subtitle}</sup>"}, legend={"orientation": "h", "y": -0.3}
+        title={"text": f"{escape_text(info.title)}<br><sup>{escape_text(info.subtitle)}</sup>"},
+        legend={"orientation": "h", "y": -0.3},
     )
     return fig
 
@@ -396,7 +402,7 @@ def plot_results_table(result: ReproduceResult) -> Any:
         "test p",
     ]
     cells = [
-        [result.plan.configuration(c.name).label for c in rows],
+        [escape_text(result.plan.configuration(c.name).label) for c in rows],
         [
             f(result.plan.configuration(c.name).window, "d") if result.plan.configuration(c.name).window else "–"
             for c in rows
@@ -413,10 +419,12 @@ def plot_results_table(result: ReproduceResult) -> Any:
         [f(c.final_recon_loss, ".4f") for c in rows],
         [f(c.iqm) for c in rows],
         [f"[{c.ci95[0]:.3f}, {c.ci95[1]:.3f}]" for c in rows],
-        ["–" if c.test is None else f"{c.test['name']} {f(c.test.get('p_value'), '.3g')}" for c in rows],
+        ["–" if c.test is None else f"{escape_text(c.test['name'])} {f(c.test.get('p_value'), '.3g')}" for c in rows],
     ]
     fig = go.Figure(go.Table(header={"values": header}, cells={"values": cells}))
-    fig.update_layout(title={"text": f"Results<br><sup>{_subtitle(result)}</sup>"}, height=120 + 35 * len(rows))
+    fig.update_layout(
+        title={"text": f"Results<br><sup>{escape_text(_subtitle(result))}</sup>"}, height=120 + 35 * len(rows)
+    )
     return fig
 
 
@@ -424,7 +432,7 @@ def _note_figure(text: str) -> Any:
     import plotly.graph_objects as go
 
     fig = go.Figure()
-    fig.add_annotation(text=text, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
+    fig.add_annotation(text=escape_text(text), showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
     fig.update_xaxes(visible=False)
     fig.update_yaxes(visible=False)
     return fig

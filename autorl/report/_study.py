@@ -21,7 +21,9 @@ import numpy as np
 
 from autorl._db import open_optuna_storage
 from autorl._fs import atomic_write_text
+from autorl._redact import redact_url
 from autorl.latent import CVAEArtifact, CVAERegistry
+from autorl.report._html import escape_text
 from autorl.report._loss import loss_curves_info, plot_loss_curves
 from autorl.study import ComputeReport, compute_report
 
@@ -70,10 +72,16 @@ def plot_compute_saved(info: ComputeSavedInfo) -> Any:
 
 
 def figures_to_html(figures: list[tuple[str, Any]], *, title: str) -> str:
-    """One self-contained page (plotly.js inlined once, so it opens offline)."""
-    parts = [f"<html><head><meta charset='utf-8'><title>{title}</title></head><body><h1>{title}</h1>"]
+    """One self-contained page (plotly.js inlined once, so it opens offline).
+
+    ``title`` and the headings are plain text (HTML-escaped here): a study called
+    ``<script>…`` shows as that text. Plotly writes each figure's data as JSON with ``<``, ``>``
+    and ``/`` escaped, so no figure text can close the page's script tags either.
+    """
+    safe_title = escape_text(title)
+    parts = [f"<html><head><meta charset='utf-8'><title>{safe_title}</title></head><body><h1>{safe_title}</h1>"]
     for i, (heading, fig) in enumerate(figures):
-        parts.append(f"<h2>{heading}</h2>")
+        parts.append(f"<h2>{escape_text(heading)}</h2>")
         parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
     parts.append("</body></html>")
     return "\n".join(parts)
@@ -91,7 +99,7 @@ def write_study_report(
     try:
         study = optuna.load_study(study_name=study_name, storage=open_optuna_storage(storage))
     except KeyError:
-        raise AutorlError(f"no study {study_name!r} in {storage}") from None
+        raise AutorlError(f"no study {study_name!r} in {redact_url(storage)}") from None
     figures: list[tuple[str, Any]] = [
         ("Optimisation history", optuna.visualization.plot_optimization_history(study)),
         ("Intermediate values (pruning)", optuna.visualization.plot_intermediate_values(study)),
@@ -123,7 +131,7 @@ def _note_figure(text: str) -> Any:
     import plotly.graph_objects as go
 
     fig = go.Figure()
-    fig.add_annotation(text=text, showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
+    fig.add_annotation(text=escape_text(text), showarrow=False, x=0.5, y=0.5, xref="paper", yref="paper")
     return fig
 
 

@@ -93,6 +93,9 @@ _EVALUATORS: dict[str, Any] = {}
 
 
 def _init_worker() -> None:
+    from autorl._quiet import quiet
+
+    quiet()  # spawned workers re-import torch/d3rlpy/gymnasium-robotics: keep their notices off
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 

@@ -195,6 +195,90 @@ def test_rerun_refuses_another_task_another_config_or_resume_false(tmp_path: Pat
         train_ddpg_her("FetchReachDense", out_dir=tmp_path, progress=False, resume=False)
 
 
+def _finished_run(out_dir: Path, expert_file: str = "checkpoints/ckpt_0000001000.zip") -> dict[str, Any]:
+    """A manifest of a run that found its expert (files are empty stand-ins: nothing is loaded)."""
+    cfg = DDPGHERConfig().resolve("FetchReachDense")
+    manifest = _ddpg_her._new_manifest(_ddpg_her.resolve_task("FetchReachDense"), cfg)
+    rec = {"timesteps": 1000, "wall_seconds": 10.0, "eval_success": 0.95, "kind": "expert"}
+    medium = {**rec, "file": "checkpoints/ckpt_0000000600.zip", "timesteps": 600, "wall_seconds": 6.5}
+    manifest.update(
+        status="expert",
+        checkpoints=[{**rec, "file": expert_file}],
+        expert={**rec, "file": expert_file},
+        medium={**medium, "fraction": 0.65, "in_window": True},
+    )
+    for rel in ("checkpoints/ckpt_0000001000.zip", "checkpoints/ckpt_0000000600.zip"):
+        _write(out_dir / rel, "stand-in")
+    _write(out_dir / MANIFEST_NAME, manifest)
+    return manifest
+
+
+def test_a_finished_run_is_reused_and_its_paths_stay_in_the_run_directory(tmp_path: Path) -> None:
+    link = tmp_path / "link"
+    (tmp_path / "real").mkdir()
+    link.symlink_to(tmp_path / "real")  # the run directory itself may be a symlink
+    _finished_run(link)
+    res = train_ddpg_her("FetchReachDense", out_dir=link, progress=False)
+    assert res.expert_checkpoint == link / "checkpoints/ckpt_0000001000.zip"
+
+
+@pytest.mark.parametrize(
+    ("section", "field", "value"),
+    [
+        ("expert", "file", "/etc/passwd"),
+        ("medium", "file", "../outside/ckpt.zip"),
+        ("checkpoints", "file", "checkpoints/../../outside/ckpt.zip"),
+        ("resume", "checkpoint", "/tmp/elsewhere.zip"),
+        ("resume", "replay_buffer", "../buffer.pkl"),
+        ("expert", "file", ""),
+        ("resume", "replay_buffer", 3),
+    ],
+)
+def test_manifest_paths_outside_the_run_directory_are_refused(
+    tmp_path: Path, section: str, field: str, value: Any
+) -> None:
+    out = tmp_path / "agents"
+    manifest = _finished_run(out)
+    if section == "checkpoints":
+        manifest["checkpoints"][0][field] = value
+    elif section == "resume":
+        manifest.update(status="training", resume={"checkpoint": "checkpoints/a.zip", "replay_buffer": "resume/b.pkl"})
+        manifest["resume"][field] = value
+    else:
+        manifest[section][field] = value
+    _write(out / MANIFEST_NAME, manifest)
+    with pytest.raises(TrainingError) as info:
+        train_ddpg_her("FetchReachDense", out_dir=out, progress=False)
+    message = str(info.value)
+    assert message.startswith(f"{out / MANIFEST_NAME}: ") and "\n" not in message
+    assert ("is outside the run directory" in message) or ("must be a path relative to the run directory" in message)
+
+
+def test_a_manifest_path_through_a_symlink_out_of_the_run_directory_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "agents"
+    _finished_run(out)
+    (tmp_path / "elsewhere").mkdir()
+    _write(tmp_path / "elsewhere" / "evil.zip", "would be cloudpickle")
+    (out / "checkpoints" / "evil.zip").symlink_to(tmp_path / "elsewhere" / "evil.zip")
+    manifest = _finished_run(out, expert_file="checkpoints/evil.zip")
+    assert manifest["expert"]["file"] == "checkpoints/evil.zip"
+    with pytest.raises(
+        TrainingError, match=r"(checkpoints\[0\]|expert)\.file 'checkpoints/evil\.zip' is outside the run"
+    ):
+        train_ddpg_her("FetchReachDense", out_dir=out, progress=False)
+    # a symlinked subfolder that leads out is refused the same way
+    out2 = tmp_path / "agents2"
+    out2.mkdir()
+    (out2 / "checkpoints").symlink_to(tmp_path / "elsewhere")
+    _write(tmp_path / "elsewhere" / "ckpt_0000000600.zip", "x")
+    cfg = DDPGHERConfig().resolve("FetchReachDense")
+    m = _ddpg_her._new_manifest(_ddpg_her.resolve_task("FetchReachDense"), cfg)
+    m.update(status="training", resume={"checkpoint": "checkpoints/evil.zip", "replay_buffer": "resume/b.pkl"})
+    _write(out2 / MANIFEST_NAME, m)
+    with pytest.raises(TrainingError, match=r"resume\.checkpoint 'checkpoints/evil\.zip' is outside"):
+        train_ddpg_her("FetchReachDense", out_dir=out2, progress=False)
+
+
 def test_behaviour_pickles_without_a_model_and_reports_a_missing_checkpoint(tmp_path: Path) -> None:
     b = SB3Behaviour(name="expert", checkpoint=tmp_path / "nope.zip")
     b2 = pickle.loads(pickle.dumps(b))

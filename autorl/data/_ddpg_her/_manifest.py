@@ -3,6 +3,12 @@
 This module owns what lives in ``out_dir``: the manifest (its schema, creating and reading it,
 checking that a rerun is compatible with it, writing it atomically), the atomic saves of
 models and replay buffers, and :class:`DDPGHERResult`, the summary a finished manifest yields.
+
+Every path a manifest names (checkpoints, the resume point's model and replay buffer, the
+expert and the medium-expert) must stay inside ``out_dir`` once resolved: no absolute paths,
+no ``..``, no symlink that leads out. :func:`_read_manifest` refuses a manifest that names
+any other file, so nothing outside the run directory is ever loaded (SB3 files are
+cloudpickle: loading one runs code) or deleted (a rerun removes stale checkpoints and buffers).
 """
 
 from __future__ import annotations
@@ -90,6 +96,41 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _inside(out_dir: Path, rel: Any, *, what: str) -> Path:
+    """``out_dir / rel``, refused (:class:`TrainingError`) unless it resolves inside ``out_dir``."""
+    manifest = out_dir / MANIFEST_NAME
+    if not isinstance(rel, str) or not rel.strip():
+        raise TrainingError(f"{manifest}: {what} must be a path relative to the run directory, got {rel!r}")
+    candidate = Path(rel)
+    root = out_dir.resolve()
+    if candidate.is_absolute() or ".." in candidate.parts or not (out_dir / candidate).resolve().is_relative_to(root):
+        raise TrainingError(
+            f"{manifest}: {what} {rel!r} is outside the run directory {out_dir}; "
+            "a manifest may only name files inside it"
+        )
+    return out_dir / candidate
+
+
+def _check_manifest_paths(out_dir: Path, data: Mapping[str, Any]) -> None:
+    """Every file a manifest names stays inside ``out_dir`` (see the module docstring)."""
+    manifest = out_dir / MANIFEST_NAME
+    checkpoints = data.get("checkpoints", [])
+    if not isinstance(checkpoints, list):
+        raise TrainingError(f"{manifest}: checkpoints must be a list, got {type(checkpoints).__name__}")
+    named: list[tuple[str, Any]] = []
+    for i, rec in enumerate(checkpoints):
+        named.append((f"checkpoints[{i}].file", rec.get("file") if isinstance(rec, Mapping) else rec))
+    for section, fields in (("resume", ("checkpoint", "replay_buffer")), ("expert", ("file",)), ("medium", ("file",))):
+        rec = data.get(section)
+        if rec is None:
+            continue
+        if not isinstance(rec, Mapping):
+            raise TrainingError(f"{manifest}: {section} must be an object or null, got {type(rec).__name__}")
+        named += [(f"{section}.{name}", rec.get(name)) for name in fields]
+    for what, rel in named:
+        _inside(out_dir, rel, what=what)
+
+
 def _read_manifest(out_dir: Path) -> dict[str, Any] | None:
     path = out_dir / MANIFEST_NAME
     if not path.exists():
@@ -106,6 +147,7 @@ def _read_manifest(out_dir: Path) -> dict[str, Any] | None:
         raise TrainingError(
             f"{path}: manifest schema {data.get('schema')} is not supported (expected {MANIFEST_SCHEMA})"
         )
+    _check_manifest_paths(out_dir, data)
     return data
 
 
@@ -160,19 +202,21 @@ def _new_manifest(task: FetchTask, config: DDPGHERConfig) -> dict[str, Any]:
 
 def _result_from_manifest(task: FetchTask, out_dir: Path, manifest: Mapping[str, Any]) -> DDPGHERResult:
     expert, medium = manifest["expert"], manifest["medium"]
-    for rec in (expert, medium):
-        if not (out_dir / rec["file"]).exists():
-            raise TrainingError(f"{out_dir / rec['file']}: checkpoint listed in {out_dir / MANIFEST_NAME} is missing")
+    expert_path = _inside(out_dir, expert["file"], what="expert.file")
+    medium_path = _inside(out_dir, medium["file"], what="medium.file")
+    for path in (expert_path, medium_path):
+        if not path.exists():
+            raise TrainingError(f"{path}: checkpoint listed in {out_dir / MANIFEST_NAME} is missing")
     last = manifest["checkpoints"][-1]
     return DDPGHERResult(
         task=task.name,
         out_dir=out_dir,
         reached_target=manifest["status"] == "expert",
-        expert_checkpoint=out_dir / expert["file"],
+        expert_checkpoint=expert_path,
         expert_timesteps=int(expert["timesteps"]),
         expert_seconds=float(expert["wall_seconds"]),
         expert_success=float(expert["eval_success"]),
-        medium_checkpoint=out_dir / medium["file"],
+        medium_checkpoint=medium_path,
         medium_timesteps=int(medium["timesteps"]),
         medium_seconds=float(medium["wall_seconds"]),
         medium_success=float(medium["eval_success"]),

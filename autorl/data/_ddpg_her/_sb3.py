@@ -4,6 +4,10 @@ This module owns every SB3 object: the vectorised training envs, a new DDPG + HE
 its Ornstein-Uhlenbeck noise, a model resumed from a checkpoint and its replay buffer, a
 trained policy loaded for acting (cached per process), and :func:`evaluate_success`, the
 success rate that decides the expert. Envs come from :func:`autorl.data._envs.make_env`.
+
+SB3 model zips hold cloudpickled objects and replay buffers are pickles: loading either runs
+code, so an agents folder is trusted input (README, "Behaviours"). The manifest can only
+point at files inside its run directory (:mod:`~autorl.data._ddpg_her._manifest`).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy.typing as npt
 
 from autorl.data._behaviour import ObsDict
 from autorl.data._ddpg_her._config import DDPGHERConfig
-from autorl.data._ddpg_her._manifest import MANIFEST_NAME
+from autorl.data._ddpg_her._manifest import MANIFEST_NAME, _inside
 from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError, TrainingError
 
@@ -27,7 +31,10 @@ __all__ = ["evaluate_success"]
 
 def _make_train_env(env_id: str) -> Any:
     """Factory for ``make_vec_env``: a module-level function so subprocess envs can pickle it."""
+    from autorl._quiet import quiet
     from autorl.data._envs import make_env
+
+    quiet()  # a SubprocVecEnv worker imports gymnasium-robotics afresh
 
     return make_env(env_id)
 
@@ -83,8 +90,8 @@ def _make_noise(task: FetchTask, config: DDPGHERConfig) -> Any:
 def _resume_model(task: FetchTask, config: DDPGHERConfig, out_dir: Path, resume: Mapping[str, Any], env: Any) -> Any:
     from stable_baselines3 import DDPG
 
-    ckpt = out_dir / resume["checkpoint"]
-    buffer = out_dir / resume["replay_buffer"]
+    ckpt = _inside(out_dir, resume["checkpoint"], what="resume.checkpoint")
+    buffer = _inside(out_dir, resume["replay_buffer"], what="resume.replay_buffer")
     for path in (ckpt, buffer):
         if not path.exists():
             raise TrainingError(f"{path}: resume file listed in {out_dir / MANIFEST_NAME} is missing")

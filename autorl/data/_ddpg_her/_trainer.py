@@ -24,6 +24,7 @@ from autorl.data._ddpg_her._manifest import (
     MANIFEST_NAME,
     DDPGHERResult,
     _check_compatible,
+    _inside,
     _new_manifest,
     _now,
     _read_manifest,
@@ -150,7 +151,7 @@ class _Trainer:
         self.write()
         if old and old.get("replay_buffer") != rel:
             with contextlib.suppress(FileNotFoundError):
-                (self.out_dir / old["replay_buffer"]).unlink()
+                _inside(self.out_dir, old["replay_buffer"], what="resume.replay_buffer").unlink()
 
     def drop_resume_point(self) -> None:
         """The expert exists: the replay buffer (hundreds of MB) is no longer needed."""
@@ -159,7 +160,7 @@ class _Trainer:
         self.write()
         if old:
             with contextlib.suppress(FileNotFoundError):
-                (self.out_dir / old["replay_buffer"]).unlink()
+                _inside(self.out_dir, old["replay_buffer"], what="resume.replay_buffer").unlink()
 
     def write(self) -> None:
         session = self.manifest["sessions"][-1]
@@ -228,7 +229,7 @@ def _finish(
     medium = choice.checkpoint
     if medium.eval_success is None:
         success = evaluate_success(
-            _load_policy_model(out_dir / medium.file),
+            _load_policy_model(_inside(out_dir, medium.file, what="medium-expert checkpoint")),
             task,
             n_episodes=config.eval_episodes,
             seed=config.eval_seed,
@@ -344,7 +345,7 @@ def train_ddpg_her(
             for c in manifest["checkpoints"]:
                 if c["timesteps"] > res["timesteps"]:
                     with contextlib.suppress(FileNotFoundError):
-                        (out / c["file"]).unlink()
+                        _inside(out, c["file"], what="checkpoints[].file").unlink()
             manifest["checkpoints"] = keep
             manifest["evaluations"] = [e for e in manifest["evaluations"] if e["timesteps"] <= res["timesteps"]]
             base_seconds = float(res["wall_seconds"])
