@@ -7,6 +7,12 @@ Each is wrapped here once, by a small typed function whose docstring names the p
 and the Optuna version it was checked against, and ``tests/test_optuna_compat.py`` has one
 test per name, so an Optuna upgrade that moves one breaks exactly one test, not a study.
 
+One exception lives in :mod:`autorl._db`, which sits below this module: its
+``RetryingRDBStorage`` overrides the private ``RDBStorage`` methods that ``_CachedStorage`` calls on
+its backend (``_create_new_trial``, ``_get_trials``, ``_set_trial_param``, ``_get_best_trial_id``,
+``_get_stale_trial_ids``), so that they retry database blips; it imports no private module, and
+``tests/test_optuna_compat.py`` checks that ``_CachedStorage`` still reaches each of them.
+
 Optuna and its private modules are imported inside the functions (and :data:`ArtifactStore` /
 :data:`ARTIFACTS_ATTR_PREFIX` on first use), so a moved name breaks only what uses it.
 
@@ -158,3 +164,64 @@ def cache_alembic_scripts() -> Iterator[None]:
         yield
     finally:
         _VersionManager._create_alembic_script = original  # type: ignore[method-assign]
+
+
+def write_finished_trial_attr(
+    study: optuna.Study,
+    trial: optuna.trial.FrozenTrial | optuna.trial.Trial | int,
+    key: str,
+    value: Any,
+    *,
+    system: bool = False,
+) -> None:
+    """Set a user attr (``system=True``: a system attr) of a trial even when it has finished.
+
+    Optuna refuses attrs on a finished trial (``RDBStorage.check_trial_is_updatable``), but a
+    study's outputs (test scores, a removed policy) are known only later. This upserts the row
+    by ``(trial_id, key)`` in ``optuna.storages._rdb.models.TrialUserAttributeModel`` (table
+    ``trial_user_attributes``; ``TrialSystemAttributeModel``, ``trial_system_attributes``, with
+    ``system``), the value stored as ``json.dumps(value)`` as ``RDBStorage`` stores it, so
+    ``trial.user_attrs[key] == value`` for every reader. Then the study's ``_CachedStorage``
+    re-reads the trial on its next ``get_trials`` (the id goes into
+    ``_StudyInfo.unfinished_trial_ids``); other processes' caches keep the old value until they
+    load the study afresh. Optuna 4.9.0.
+
+    Args:
+        study: the trial's study (RDB storage).
+        trial: a trial of it, or its storage id (:func:`trial_id`).
+        key: the attribute name.
+        value: any JSON-serialisable value.
+        system: write a system attr (e.g. ``artifacts:<id>``) instead of a user attr.
+
+    Raises:
+        TypeError: the study is not on an ``RDBStorage``, or ``value`` is not JSON-serialisable.
+        KeyError: no trial with that id in this study.
+    """
+    import json
+
+    from optuna.storages._cached_storage import _CachedStorage
+    from optuna.storages._rdb.models import TrialModel, TrialSystemAttributeModel, TrialUserAttributeModel
+
+    tid = trial if isinstance(trial, int) else trial_id(trial)
+    text = json.dumps(value)
+    table = (TrialSystemAttributeModel if system else TrialUserAttributeModel).__table__
+    where = (table.c.trial_id == tid) & (table.c.key == key)
+    engine = rdb_engine(study)
+    for attempt in (1, 2):
+        try:
+            with engine.begin() as conn:
+                owner = conn.execute(sa.select(TrialModel.study_id).where(TrialModel.trial_id == tid)).scalar()
+                if owner is None or int(owner) != study_id(study):
+                    raise KeyError(f"no trial with id {tid} in study {study.study_name!r}")
+                if conn.execute(sa.update(table).where(where).values(value_json=text)).rowcount == 0:
+                    conn.execute(sa.insert(table).values(trial_id=tid, key=key, value_json=text))
+            break
+        except sa.exc.IntegrityError:  # a concurrent writer inserted the row first: update it (once)
+            if attempt == 2:
+                raise
+    cached = study_storage(study)
+    if isinstance(cached, _CachedStorage):
+        with cached._lock:
+            info = cached._studies.get(study_id(study))
+            if info is not None:
+                info.unfinished_trial_ids.add(tid)

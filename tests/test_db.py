@@ -5,6 +5,7 @@ from __future__ import annotations
 import types
 import warnings
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
@@ -37,7 +38,9 @@ def any_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
 @pytest.fixture
 def no_sleep(monkeypatch: pytest.MonkeyPatch) -> None:
     """Retries back off with time.sleep; tests of giving up need not wait."""
-    monkeypatch.setattr(db, "time", types.SimpleNamespace(sleep=lambda _s: None))
+    import time
+
+    monkeypatch.setattr(db, "time", types.SimpleNamespace(sleep=lambda _s: None, monotonic=time.monotonic))
 
 
 # -- URL check and engines --------------------------------------------------------------------
@@ -218,6 +221,317 @@ def test_open_optuna_storage_gives_up_with_a_registry_error(
     def locked(*_a: object, **_k: object) -> None:
         raise sa.exc.OperationalError("CREATE TABLE …", {}, Exception("database is locked"))
 
-    monkeypatch.setattr(optuna.storages, "RDBStorage", locked)
+    monkeypatch.setattr(optuna.storages.RDBStorage, "__init__", locked)
     with pytest.raises(RegistryError, match=r"opening the Optuna storage failed .*database is locked"):
         open_optuna_storage(f"sqlite:///{tmp_path}/locked.db")
+
+
+# -- the database's clock ----------------------------------------------------------------------
+def test_db_now_is_the_servers_clock_not_the_clients(any_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import time
+
+    engine = create_engine(any_url)
+    try:
+        real = time.time()
+        monkeypatch.setattr(time, "time", lambda: real + 600.0)  # this client's clock runs 10 minutes ahead
+        monkeypatch.setenv("TZ", "Asia/Tokyo")
+        time.tzset()
+        now = db.read_db_now(engine)
+        assert abs(now - real) < 5.0
+        with engine.connect() as conn:  # the expression evaluates inside any statement
+            inside = conn.execute(sa.select(db.db_now(engine) + 1.0)).scalar_one()
+        assert abs(inside - real - 1.0) < 5.0
+    finally:
+        monkeypatch.undo()
+        time.tzset()
+        engine.dispose()
+
+
+def test_db_now_refuses_other_databases() -> None:
+    with pytest.raises(RegistryError, match="mysql database is not supported"):
+        db.db_now("mysql")
+
+
+# -- transient errors ---------------------------------------------------------------------------
+def _op(message: str, orig: BaseException | None = None) -> sa.exc.OperationalError:
+    return sa.exc.OperationalError("SELECT 1", {}, orig if orig is not None else Exception(message))
+
+
+def _storage_internal(cause: BaseException) -> BaseException:
+    try:
+        raise optuna.exceptions.StorageInternalError("commit failed") from cause
+    except optuna.exceptions.StorageInternalError as exc:
+        return exc
+
+
+def _transient_cases() -> list[tuple[BaseException, bool]]:
+    import sqlite3
+
+    import psycopg
+    import psycopg2
+
+    return [
+        (_op("x", psycopg.OperationalError("server closed the connection unexpectedly")), True),
+        (_op("x", psycopg2.OperationalError("could not connect to server: Connection refused")), True),
+        (sa.exc.InterfaceError("SELECT 1", {}, psycopg2.InterfaceError("connection already closed")), True),
+        (sa.exc.DisconnectionError("pre-ping failed"), True),
+        (sa.exc.DBAPIError("SELECT 1", {}, Exception("gone"), connection_invalidated=True), True),
+        (_op("x", sqlite3.OperationalError("database is locked")), True),
+        (_storage_internal(_op("x", psycopg.OperationalError("terminating connection due to administrator"))), True),
+        (psycopg.OperationalError("connection refused"), True),  # a raw DB-API error
+        (_op("x", sqlite3.OperationalError("no such table: studies")), False),
+        (sa.exc.IntegrityError("INSERT", {}, Exception("duplicate key")), False),
+        (sa.exc.ProgrammingError("SELECT", {}, psycopg.ProgrammingError("syntax error")), False),
+        (_storage_internal(ValueError("too long")), False),
+        (KeyError("no study"), False),
+        (optuna.exceptions.UpdateFinishedTrialError("finished"), False),
+    ]
+
+
+def test_is_transient_knows_blips_from_bugs() -> None:
+    for exc, expected in _transient_cases():
+        assert db.is_transient(exc) is expected, repr(exc)
+
+
+def test_retry_transient_retries_blips_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    import psycopg
+
+    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    calls: list[int] = []
+
+    def flaky() -> str:
+        calls.append(1)
+        if len(calls) < 4:
+            raise _op("x", psycopg.OperationalError("the database system is starting up"))
+        return "ok"
+
+    assert db.retry_transient("x", flaky) == "ok" and len(calls) == 4
+    calls.clear()
+
+    def bug() -> None:
+        calls.append(1)
+        raise sa.exc.IntegrityError("INSERT", {}, Exception("duplicate"))
+
+    with pytest.raises(sa.exc.IntegrityError):
+        db.retry_transient("x", bug)
+    assert calls == [1]
+
+
+def test_retry_transient_gives_up_after_its_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    import psycopg
+
+    monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "0.3")
+    calls: list[int] = []
+
+    def down() -> None:
+        calls.append(1)
+        raise _op("x", psycopg.OperationalError("connection refused"))
+
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(sa.exc.OperationalError):
+        db.retry_transient("x", down)
+    assert 0.25 < time.monotonic() - t0 < 3 and len(calls) >= 2
+
+
+@pytest.mark.postgres
+def test_postgres_engine_retries_reconnects_once_it_has_connected(
+    postgres_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import psycopg2
+
+    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    engine = create_engine(postgres_url)
+    try:
+        with engine.connect() as conn:
+            assert conn.execute(sa.text("SELECT 1")).scalar() == 1
+        engine.dispose()  # every new connection now goes through do_connect again
+        real = engine.dialect.connect
+        fails = [2]
+
+        def refusing(*a: object, **k: object) -> object:
+            if fails[0] > 0:
+                fails[0] -= 1
+                raise psycopg2.OperationalError("connection refused (the server is restarting)")
+            return real(*a, **k)
+
+        monkeypatch.setattr(engine.dialect, "connect", refusing)
+        with engine.connect() as conn:  # two refusals, then connected
+            assert conn.execute(sa.text("SELECT 1")).scalar() == 1
+        assert fails == [0]
+    finally:
+        engine.dispose()
+    fresh = create_engine(postgres_url.rsplit("/", 1)[0] + "/no_such_database_here")
+    try:
+        with pytest.raises(sa.exc.OperationalError, match="no_such_database_here"):  # a first connect: no retry
+            fresh.connect()
+    finally:
+        fresh.dispose()
+
+
+# -- the retrying Optuna storage ----------------------------------------------------------------
+@pytest.fixture
+def storage(tmp_path: Path) -> Any:
+    s = open_optuna_storage(f"sqlite:///{tmp_path}/retry.db")
+    yield s
+    rdb_engine(s).dispose()
+
+
+def _blip() -> sa.exc.OperationalError:
+    import psycopg
+
+    return _op("x", psycopg.OperationalError("server closed the connection unexpectedly"))
+
+
+def _flaky(monkeypatch: pytest.MonkeyPatch, name: str, *, fails: int = 1, commit_first: bool = False) -> list[int]:
+    """Make ``RDBStorage.<name>`` (the base the retrying storage calls) fail ``fails`` times with
+    a dropped connection; ``commit_first``: the first call runs (commits) and *then* fails, as
+    when the connection drops after the commit and before its reply."""
+    original = getattr(optuna.storages.RDBStorage, name)
+    calls: list[int] = []
+
+    def flaky(self: Any, *a: Any, **k: Any) -> Any:
+        calls.append(1)
+        if len(calls) <= fails:
+            if commit_first:
+                original(self, *a, **k)
+            raise optuna.exceptions.StorageInternalError("commit failed") from _blip()
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(optuna.storages.RDBStorage, name, flaky)
+    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    return calls
+
+
+def test_open_optuna_storage_returns_the_retrying_storage(storage: Any, tmp_path: Path) -> None:
+    import pickle
+
+    assert isinstance(storage, db.RetryingRDBStorage) and isinstance(storage, optuna.storages.RDBStorage)
+    optuna.create_study(study_name="p", storage=storage)
+    clone = pickle.loads(pickle.dumps(storage))  # Optuna pickles storages (e.g. to other processes)
+    assert isinstance(clone, db.RetryingRDBStorage)
+    assert [s.study_name for s in clone.get_all_studies()] == ["p"]
+    rdb_engine(clone).dispose()
+
+
+@pytest.mark.parametrize(
+    ("name", "call"),
+    [
+        ("record_heartbeat", lambda s, sid, tid: s.record_heartbeat(tid)),
+        ("set_trial_intermediate_value", lambda s, sid, tid: s.set_trial_intermediate_value(tid, 3, 0.5)),
+        ("set_trial_user_attr", lambda s, sid, tid: s.set_trial_user_attr(tid, "k", 1)),
+        ("set_trial_system_attr", lambda s, sid, tid: s.set_trial_system_attr(tid, "k", 1)),
+        ("get_trial", lambda s, sid, tid: s.get_trial(tid)),
+        ("_get_trials", lambda s, sid, tid: s.get_all_trials(sid)),
+        ("get_study_id_from_name", lambda s, sid, tid: s.get_study_id_from_name("r")),
+        ("get_study_name_from_id", lambda s, sid, tid: s.get_study_name_from_id(sid)),
+        ("get_study_directions", lambda s, sid, tid: s.get_study_directions(sid)),
+        ("get_study_user_attrs", lambda s, sid, tid: s.get_study_user_attrs(sid)),
+        ("get_study_system_attrs", lambda s, sid, tid: s.get_study_system_attrs(sid)),
+        ("set_study_user_attr", lambda s, sid, tid: s.set_study_user_attr(sid, "k", 1)),
+        ("set_study_system_attr", lambda s, sid, tid: s.set_study_system_attr(sid, "k", 1)),
+        ("get_all_studies", lambda s, sid, tid: s.get_all_studies()),
+        ("_get_stale_trial_ids", lambda s, sid, tid: s._get_stale_trial_ids(sid)),
+        (
+            "get_trial_id_from_study_id_trial_number",
+            lambda s, sid, tid: s.get_trial_id_from_study_id_trial_number(sid, 0),
+        ),
+        (
+            "set_trial_state_values",
+            lambda s, sid, tid: s.set_trial_state_values(tid, optuna.trial.TrialState.COMPLETE, [1.0]),
+        ),
+    ],
+)
+def test_a_running_trials_storage_calls_outlive_a_blip(
+    storage: Any, monkeypatch: pytest.MonkeyPatch, name: str, call: Any
+) -> None:
+    sid = storage.create_new_study([optuna.study.StudyDirection.MINIMIZE], "r")
+    tid = storage.create_new_trial(sid)
+    storage.heartbeat_interval = 60  # _get_stale_trial_ids needs one
+    calls = _flaky(monkeypatch, name, fails=2)
+    call(storage, sid, tid)
+    assert len(calls) == 3  # two blips, then through
+
+
+def test_non_transient_errors_are_not_retried(storage: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = _flaky(monkeypatch, "get_study_id_from_name", fails=0)
+    with pytest.raises(KeyError):
+        storage.get_study_id_from_name("no such study")
+    assert calls == [1]
+
+
+def test_a_state_update_whose_reply_was_lost_is_not_an_error(storage: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    from optuna.trial import TrialState
+
+    sid = storage.create_new_study([optuna.study.StudyDirection.MAXIMIZE], "s")
+    tid = storage.create_new_trial(sid)
+    calls = _flaky(monkeypatch, "set_trial_state_values", fails=1, commit_first=True)
+    # the commit went through, the reply did not; the retry finds the trial finished as asked
+    assert storage.set_trial_state_values(tid, TrialState.COMPLETE, [0.75]) is True
+    assert len(calls) == 2
+    trial = storage.get_trial(tid)
+    assert (trial.state, trial.values) == (TrialState.COMPLETE, [0.75])
+    # a trial finished otherwise (say FAILed by another worker) is still refused
+    other = storage.create_new_trial(sid)
+    storage.set_trial_state_values(other, TrialState.FAIL)
+    _flaky(monkeypatch, "set_trial_state_values", fails=1)
+    with pytest.raises(optuna.exceptions.UpdateFinishedTrialError):
+        storage.set_trial_state_values(other, TrialState.COMPLETE, [1.0])
+
+
+def test_trial_creation_is_retried_without_duplicates(storage: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    study = optuna.create_study(study_name="c", storage=storage)
+    calls = _flaky(monkeypatch, "_create_new_trial", fails=1, commit_first=True)
+    trial = study.ask()  # the insert committed, its reply was lost: the token finds it
+    assert len(calls) == 1  # found by its token: not inserted again
+    _flaky(monkeypatch, "_create_new_trial", fails=1)  # failed before committing: inserted on the retry
+    second = study.ask()
+    trials = study.get_trials()
+    assert [t.number for t in trials] == [trial.number, second.number] == [0, 1]
+    tokens = {t.system_attrs[db.CREATE_TOKEN_ATTR] for t in trials}
+    assert len(tokens) == 2
+    assert all(t.state == optuna.trial.TrialState.RUNNING for t in trials)
+
+
+def test_the_heartbeat_thread_survives_a_blip(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Optuna's heartbeat thread has no ``try``: one failed ``record_heartbeat`` ends it and the
+    trial, alive, goes stale. The retrying storage keeps it beating."""
+    import threading
+    import time
+
+    storage = open_optuna_storage(
+        f"sqlite:///{tmp_path}/hb.db", heartbeat=HeartbeatSettings(interval=1, grace_period=60)
+    )
+    died: list[BaseException | None] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: died.append(args.exc_value))
+    monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "0.2")  # even past its retry budget, it does not raise
+    original = optuna.storages.RDBStorage.record_heartbeat
+    beats: list[float] = []
+
+    def flaky(self: Any, trial_id: int) -> None:
+        beats.append(time.monotonic())
+        if len(beats) <= 3:
+            raise optuna.exceptions.StorageInternalError("commit failed") from _blip()
+        original(self, trial_id)
+
+    monkeypatch.setattr(optuna.storages.RDBStorage, "record_heartbeat", flaky)
+    study = optuna.create_study(study_name="hb", storage=storage)
+    study.optimize(lambda _t: time.sleep(2.5) or 1.0, n_trials=1)
+    assert died == []
+    assert len(beats) >= 4  # the beats after the failed ones were recorded
+    from autorl._optuna_compat import heartbeat_trial_ids, trial_id
+
+    assert heartbeat_trial_ids(study) == {trial_id(study.trials[0])}
+    assert study.trials[0].state == optuna.trial.TrialState.COMPLETE
+    rdb_engine(storage).dispose()
+
+
+def test_the_retry_budget_comes_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert db.retry_seconds() == db.TRANSIENT_RETRY_SECONDS == 30.0
+    monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "2.5")
+    assert db.retry_seconds() == 2.5
+    for bad in ("soon", "-1", "nan"):
+        monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", bad)
+        with pytest.raises(RegistryError, match="AUTORL_DB_RETRY_SECONDS="):
+            db.retry_seconds()

@@ -160,3 +160,76 @@ def test_cache_alembic_scripts(tmp_path: Path) -> None:
             assert storage.get_current_version() == storage.get_head_version()
             compat.rdb_engine(storage).dispose()
     assert _VersionManager._create_alembic_script is original
+
+
+@pytest.mark.parametrize(
+    ("name", "action"),
+    [
+        ("_create_new_trial", lambda study: study.ask()),
+        ("_get_trials", lambda study: study.get_trials()),
+        ("_set_trial_param", lambda study: study.ask().suggest_float("x", 0.0, 1.0)),
+        ("_get_best_trial_id", lambda study: study.best_trial),
+        ("_get_stale_trial_ids", lambda study: optuna.storages.fail_stale_trials(study)),
+    ],
+)
+def test_cached_storage_calls_the_private_methods_the_retrying_storage_overrides(
+    url: str, monkeypatch: pytest.MonkeyPatch, name: str, action: object
+) -> None:
+    """``optuna.storages._CachedStorage`` reaches its ``RDBStorage`` backend through these private
+    methods (``_create_new_trial``, ``_get_trials``, ``_set_trial_param``, ``_get_best_trial_id``,
+    ``_get_stale_trial_ids``; Optuna 4.9.0); ``autorl._db.RetryingRDBStorage`` overrides each to
+    retry blips, so a rename would silently drop the retries of a running trial's calls."""
+    import warnings
+
+    from autorl import _db
+
+    storage = open_optuna_storage(url, heartbeat=HeartbeatSettings(interval=60))
+    cls = _db.RetryingRDBStorage
+    assert name in vars(cls) and callable(getattr(optuna.storages.RDBStorage, name))
+    study = optuna.create_study(study_name="cached", storage=storage, direction="maximize")
+    assert isinstance(compat.study_storage(study), optuna.storages._CachedStorage)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        study.tell(study.ask(), 1.0)
+    original = getattr(cls, name)
+    seen: list[str] = []
+
+    def spy(self: object, *a: object, **k: object) -> object:
+        seen.append(name)
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(cls, name, spy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # ask() outside optimize() with heartbeats; fail_stale_trials is experimental
+        action(study)  # type: ignore[operator]
+    assert name in seen
+    compat.rdb_engine(storage).dispose()
+
+
+def test_write_finished_trial_attr(url: str) -> None:
+    """``optuna.storages._rdb.models.TrialUserAttributeModel`` / ``TrialSystemAttributeModel`` rows,
+    and ``_CachedStorage._studies[…].unfinished_trial_ids`` (the cache re-reads the trial)."""
+    study = optuna.create_study(study_name="done", storage=url, direction="maximize")
+    other = optuna.create_study(study_name="other", storage=url)
+    trial = study.ask()
+    trial.set_user_attr("kept", {"a": 1})
+    study.tell(trial, 1.0)
+    frozen = study.get_trials()[0]  # cached now: a finished trial is never re-read by Optuna itself
+    with pytest.raises(RuntimeError):  # what Optuna does: finished trials are read-only
+        compat.study_storage(study).set_trial_user_attr(compat.trial_id(frozen), "x", 1)
+    compat.write_finished_trial_attr(study, frozen, "test_seeds", [100, 101])  # insert
+    compat.write_finished_trial_attr(study, frozen, "kept", {"a": 2, "b": [1.5, None]})  # update in place
+    compat.write_finished_trial_attr(study, compat.trial_id(frozen), "artifacts:x", None, system=True)
+    assert study.get_trials()[0].user_attrs == {"kept": {"a": 2, "b": [1.5, None]}, "test_seeds": [100, 101]}
+    fresh = optuna.load_study(study_name="done", storage=url).trials[0]
+    assert fresh.user_attrs["test_seeds"] == [100, 101]
+    assert fresh.system_attrs["artifacts:x"] is None
+    assert fresh.state == optuna.trial.TrialState.COMPLETE and fresh.value == 1.0
+    with compat.rdb_engine(study).connect() as conn:  # one row per (trial, key), JSON as Optuna writes it
+        rows = conn.execute(sa.text("SELECT key, value_json FROM trial_user_attributes ORDER BY key")).all()
+    assert [tuple(r) for r in rows] == [("kept", json.dumps({"a": 2, "b": [1.5, None]})), ("test_seeds", "[100, 101]")]
+    with pytest.raises(KeyError, match="no trial with id"):
+        compat.write_finished_trial_attr(other, frozen, "x", 1)  # not that study's trial
+    with pytest.raises(TypeError):
+        compat.write_finished_trial_attr(study, frozen, "x", object())
+    compat.rdb_engine(study).dispose()

@@ -75,9 +75,11 @@ def pretrain(
     load. Example: autorl pretrain --dataset reach.h5 --delta 0.06 --window 10000 --patience 2
     --storage sqlite:///studies/reach.db --artifacts studies/artifacts --json
     """
+    from autorl.cli._data import refuse_overwrite, sqlite_path
     from autorl.data import load_dataset
     from autorl.latent import CVAEConfig, CVAERegistry
 
+    refuse_overwrite({"--storage": sqlite_path(storage), "--artifacts": Path(artifacts)}, {"--dataset": dataset})
     config = CVAEConfig(
         learning_rate=learning_rate,
         optimizer=optimizer,
@@ -180,13 +182,29 @@ def registry_gc(
     storage: StorageOpt,
     artifacts: ArtifactsOpt,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Report what would be removed; remove nothing.")] = False,
-    min_age: Annotated[float, typer.Option(help="Keep artifacts and builds younger than this (seconds).")] = 3600.0,
+    min_age: Annotated[
+        float,
+        typer.Option(
+            help="Keep artifacts published or used, and builds alive, within this many seconds "
+            "(at least the lease: 60 s, or AUTORL_CVAE_LEASE_SECONDS)."
+        ),
+    ] = 3600.0,
     json_out: JsonOpt = False,
 ) -> None:
-    """Remove failed rows, abandoned builds, artifacts no trial references, stray payloads."""
+    """Remove failed rows, abandoned builds, artifacts no trial references, stray payloads.
+
+    Never removes a build with a live lease, an artifact loaded within --min-age, or a payload
+    that is not an artifact of the registry study.
+    """
+    from autorl.errors import RegistryError
     from autorl.latent import CVAERegistry
 
     with CVAERegistry(storage, artifacts) as registry:
+        if not min_age >= registry.lease_seconds:  # also refuses nan
+            raise RegistryError(
+                f"--min-age: must be at least the lease ({registry.lease_seconds:g} s; AUTORL_CVAE_LEASE_SECONDS), "
+                f"got {min_age:g}"
+            )
         report = registry.gc(dry_run=dry_run, min_age_seconds=min_age)
     if json_out:
         print_json(report.to_dict())

@@ -4,9 +4,11 @@ Two tables live in the same database as the Optuna storage (prefix ``autorl_``):
 
 ``autorl_cvae_artifacts``
     one row per CVAE key: ``status`` (training | ready | failed), a ``generation`` counter that
-    every claim or takeover increments, the ``owner`` and its ``lease_expires`` (epoch
-    seconds, client clock), the build's progress, the count of failed builds, and once ready
-    the Optuna ``artifact_id``, the payload's sha256 ``checksum`` and the training cost.
+    every claim or takeover increments, the ``owner`` and its ``lease_expires``, the build's
+    progress, the count of failed builds, and once ready the Optuna ``artifact_id``, the
+    payload's sha256 ``checksum``, the training cost and ``last_used_at`` (when a consumer last
+    loaded it; gc keeps recently used artifacts). Every time column holds epoch seconds of the
+    *database's* clock (:func:`autorl._db.db_now`), never a client's.
 ``autorl_cvae_uses``
     one row per (key, consumer): which trial (or other consumer) used which CVAE, whether it
     was reused, and the seconds the reuse saved. Keyed so that a retried trial never
@@ -15,6 +17,10 @@ Two tables live in the same database as the Optuna storage (prefix ``autorl_``):
 The engines, retries and the Optuna storage factory live in :mod:`autorl._db` (DESIGN.md §5:
 concurrent creation on a fresh database crashes, so :func:`ensure_tables` retries and treats
 "already exists" as success).
+
+**Migrations.** Columns added after a table may already exist are added by
+:func:`ensure_tables` with ``ALTER TABLE … ADD COLUMN`` when missing (:data:`ADDED_COLUMNS`;
+nullable, so old rows stay valid; a concurrent "duplicate column" counts as success).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import sqlalchemy as sa
 from autorl._db import retrying
 
 __all__ = [
+    "ADDED_COLUMNS",
     "ARTIFACTS_TABLE",
     "METADATA",
     "USES_TABLE",
@@ -65,7 +72,11 @@ artifacts_table = sa.Table(
     sa.Column("created_at", sa.Float(precision=53), nullable=False),
     sa.Column("updated_at", sa.Float(precision=53), nullable=False),
     sa.Column("ready_at", sa.Float(precision=53), nullable=True),
+    sa.Column("last_used_at", sa.Float(precision=53), nullable=True),
 )
+
+ADDED_COLUMNS: dict[str, tuple[str, ...]] = {ARTIFACTS_TABLE: ("last_used_at",)}
+"""Columns newer than their table: added to existing tables by :func:`ensure_tables`."""
 
 uses_table = sa.Table(
     USES_TABLE,
@@ -78,8 +89,33 @@ uses_table = sa.Table(
 )
 
 
+def _missing_columns(engine: sa.Engine) -> list[sa.Column[object]]:
+    insp = sa.inspect(engine)
+    missing = []
+    for table_name, names in ADDED_COLUMNS.items():
+        have = {c["name"] for c in insp.get_columns(table_name)}
+        table = METADATA.tables[table_name]
+        missing += [table.c[n] for n in names if n not in have]
+    return missing
+
+
+def _add_missing_columns(engine: sa.Engine) -> None:
+    """``ALTER TABLE … ADD COLUMN`` for each :data:`ADDED_COLUMNS` entry an existing table lacks."""
+    for column in _missing_columns(engine):
+        ddl = f"ALTER TABLE {column.table.name} ADD COLUMN {column.name} {column.type.compile(engine.dialect)}"
+        try:
+            with engine.begin() as conn:
+                conn.execute(sa.text(ddl))
+        except sa.exc.SQLAlchemyError as exc:
+            text = str(exc).lower()
+            if "duplicate column" in text or "already exists" in text:
+                continue  # another process added it first
+            raise
+
+
 def ensure_tables(engine: sa.Engine) -> None:
-    """Create the registry tables if missing; safe when many processes do it at once."""
+    """Create the registry tables if missing and add newer columns to old ones; safe when many
+    processes do it at once."""
 
     def create() -> None:
         try:
@@ -94,3 +130,4 @@ def ensure_tables(engine: sa.Engine) -> None:
             raise
 
     retrying("creating the CVAE registry tables", create)
+    retrying("adding new columns to the CVAE registry tables", lambda: _add_missing_columns(engine))

@@ -8,7 +8,7 @@ one row per key in ``autorl_cvae_artifacts`` and each step a single statement:
 1. **claim** a new key: ``INSERT … ON CONFLICT DO NOTHING`` (status ``training``,
    generation 1, owner, lease expiry); the caller whose insert wrote the row trains;
 2. **take over** a failed or lease-expired build: ``UPDATE … SET generation = generation + 1
-   WHERE generation = :seen AND (status = 'failed' OR lease_expires < :now)``, the row count
+   WHERE generation = :seen AND (status = 'failed' OR lease_expires < NOW)``, the row count
    saying who won; a killed trainer's build counts as failed, and after ``max_failed_builds``
    failed builds callers get a :class:`RegistryError` naming the last error;
 3. **renew** the lease from a background thread while training (``UPDATE … WHERE
@@ -19,18 +19,33 @@ one row per key in ``autorl_cvae_artifacts`` and each step a single statement:
    the registry study), then ``UPDATE … SET status = 'ready' WHERE generation = :mine``. A
    stale builder (paused past its lease while someone else took over) is refused here; its
    upload is removed and it loads the winner's artifact instead;
-5. **wait**: everyone else polls the row (with a timeout) until it is ready, then loads and
-   verifies the payload's sha256; a reader never sees a half-written artifact because the
-   row turns ready only after the bytes are complete;
-6. **record** each use as a row keyed by (key, consumer), so a retried trial never
-   double-counts the compute it saved.
+5. **wait**: everyone else polls the row (with a timeout) until it is ready, then records
+   its use (``last_used_at``, and a row keyed by (key, consumer) so a retried trial never
+   double-counts the compute it saved) *before* it loads and verifies the payload's sha256,
+   so that a gc deciding at the same moment either sees the use or has already removed the
+   row (then the caller re-reads); a reader never sees a half-written artifact because the
+   row turns ready only after the bytes are complete.
 
 The bytes go through an Optuna artifact store, attached to a dedicated study
 (:data:`REGISTRY_STUDY`) in an Optuna ``RDBStorage`` on the same URL, so they appear in
 optuna-dashboard and survive the deletion of user studies.
 
-Leases use the client's clock (``time.time()``): machines sharing a registry need clocks
-within a small fraction of the lease (60 s by default; ``AUTORL_CVAE_LEASE_SECONDS``).
+**Clocks.** Leases and ages use the database's clock, computed inside each statement
+(:func:`autorl._db.db_now`): a worker whose clock is minutes off, or in another time zone,
+neither takes over a live lease nor keeps a dead one alive. Only the wait timeout and
+progress bars use the local (monotonic) clock.
+
+**Blips.** Every statement of the protocol is idempotent or re-checked, and is retried on
+transient errors (:func:`autorl._db.retry_transient`: connection dropped, server restarted,
+SQLite locked) for up to 30 s (``AUTORL_DB_RETRY_SECONDS``): the wait loop's reads, claims
+and takeovers (a claim that committed although its call failed is recognised by its owner
+token on the next read), lease renewals (:class:`._claims.Lease`), the publish ``UPDATE`` (a
+refusal is double-checked against the row before the upload is removed), and use records.
+
+**Deletion.** ``delete``/``gc`` remove a payload only if its artifact id is an Optuna uuid *and*
+an artifact of the registry study (:meth:`CVAERegistry._discard_payload`); gc refuses a minimum
+age below the lease, and its ``DELETE`` re-checks, by the database's clock, that the row has no
+live lease, was not used within that age, and (when ready) has no recorded use.
 
 **Size.** This module is over the 600-line guide on purpose: it is one class whose build, wait,
 publish and clean-up paths share the protocol's invariants (generation, owner token, the
@@ -42,6 +57,7 @@ from __future__ import annotations
 
 import builtins
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -51,11 +67,13 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from autorl._db import create_engine, open_optuna_storage, retrying, root_cause
+import sqlalchemy as sa
+
+from autorl._db import create_engine, open_optuna_storage, retry_seconds, retry_transient, retrying, root_cause
 from autorl._fs import canonical_json
 from autorl._optuna_compat import rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
@@ -69,12 +87,14 @@ from autorl.latent._claims import (
     LeaseLost,
     claim,
     drop_row,
+    forget_use,
     mark_failed,
     publish_ready,
     read_row,
     read_rows,
     record_use,
     take_over,
+    touch_ready,
     uses_by_key,
 )
 from autorl.latent._config import CVAEConfig
@@ -98,6 +118,7 @@ __all__ = [
 ]
 
 _log = logging.getLogger("autorl.latent.registry")
+T = TypeVar("T")
 
 REGISTRY_STUDY = "autorl-cvae-registry"
 """Optuna study that holds every CVAE payload (never a user study, so deleting one is safe)."""
@@ -109,6 +130,19 @@ DEFAULT_LEASE_SECONDS = 60.0
 DEFAULT_POLL_SECONDS = 1.0
 DEFAULT_WAIT_TIMEOUT = 24 * 3600.0
 DEFAULT_MAX_FAILED_BUILDS = 3
+
+
+def _check_min_age(min_age_seconds: object, lease_seconds: float) -> float:
+    """gc's minimum age: a number of seconds ≥ the lease."""
+    if isinstance(min_age_seconds, bool) or not isinstance(min_age_seconds, (int, float)):
+        raise RegistryError(f"min_age_seconds: must be a number of seconds, got {min_age_seconds!r}")
+    value = float(min_age_seconds)
+    if not value >= lease_seconds:  # also refuses NaN
+        raise RegistryError(
+            f"min_age_seconds: must be at least the lease ({lease_seconds:g} s; AUTORL_CVAE_LEASE_SECONDS), "
+            f"got {min_age_seconds!r}: a younger artifact may be in use or a live build merely slow to renew"
+        )
+    return value
 
 
 def _env_float(name: str, default: float) -> float:
@@ -222,6 +256,16 @@ class CVAERegistry:
             raise RegistryError("this registry was opened without an artifact store; pass artifacts= (--artifacts)")
         return self._store
 
+    def _db(self, what: str, fn: Callable[[], T]) -> T:
+        """``fn()`` (one idempotent statement), retrying database blips; a RegistryError when the
+        database stays unreachable."""
+        try:
+            return retry_transient(what, fn)
+        except RegistryError:
+            raise
+        except sa.exc.SQLAlchemyError as exc:
+            raise RegistryError(f"{what} failed ({type(root_cause(exc)).__name__}: {root_cause(exc)})") from exc
+
     def _ensure_tables(self) -> None:
         if not self._tables_ready:
             with self._lock:
@@ -302,33 +346,47 @@ class CVAERegistry:
         deadline = started + (wait_timeout if wait_timeout is not None else self.wait_timeout)
         superseded = False
         bar: Any = None
+        mine = ""  # owner token of this call's last claim or takeover attempt
         try:
             while True:
-                row = read_row(self._engine, key)
-                now = time.time()
+                row = self._db(f"CVAE {key[:12]}: reading its row", lambda: read_row(self._engine, key))
                 generation: int | None = None
                 owner = ""
-                if row is None:
-                    owner = self._owner()
-                    if claim(self._engine, self._new_row(key, config, dataset, source_key, owner, now)):
+                if row is not None and mine and row["owner"] == mine and row["status"] == TRAINING:
+                    # our claim/takeover committed although its call reported an error (a blip)
+                    generation, owner = int(row["generation"]), mine
+                    _log.info("CVAE %s: the claim of generation %d was ours", key[:12], generation)
+                elif row is None:
+                    owner = mine = self._owner()
+                    values = self._new_row(key, config, dataset, source_key, owner)
+                    if self._db(
+                        f"CVAE {key[:12]}: claiming it",
+                        functools.partial(claim, self._engine, values, lease_seconds=self.lease_seconds),
+                    ):
                         _log.info("CVAE %s: claimed (generation 1) by %s", key[:12], owner)
                         generation = 1
                 elif row["status"] == READY:
-                    artifact = self._load_row(row)
-                    self._record_use(key, consumer, reused=True, seconds_saved=float(row["seconds"] or 0.0))
-                    return self._result(row, artifact, reused=True, started=started, superseded=superseded)
-                elif row["status"] == FAILED or float(row["lease_expires"] or 0.0) < now:
+                    loaded = self._use_and_load(row, consumer)
+                    if loaded is None:
+                        continue  # removed or replaced since it was read: read again
+                    return self._result(row, loaded, reused=True, started=started, superseded=superseded)
+                elif row["status"] == FAILED or float(row["lease_expires"] or 0.0) < float(row["db_now"]):
                     expired = row["status"] == TRAINING
                     failures = int(row["failures"]) + (1 if expired else 0)
                     if failures >= self.max_failed_builds:
                         self._give_up(row, failures)
-                    owner = self._owner()
-                    values = self._lease_values(owner, now, config) | {"failures": failures}
-                    if take_over(self._engine, row, values=values, now=now):
+                    owner = mine = self._owner()
+                    values = self._lease_values(owner, config) | {"failures": failures}
+                    if self._db(
+                        f"CVAE {key[:12]}: taking its build over",
+                        functools.partial(
+                            take_over, self._engine, row, values=values, lease_seconds=self.lease_seconds
+                        ),
+                    ):
                         generation = int(row["generation"]) + 1
                         why = f"lease of {row['owner']} expired" if expired else "the last build failed"
                         _log.warning("CVAE %s: took over the build (%s; generation %d)", key[:12], why, generation)
-                else:  # another worker holds a live lease: wait for it
+                else:  # another worker holds a live lease (by the database's clock): wait for it
                     if time.monotonic() > deadline:
                         raise RegistryError(
                             f"CVAE {key[:12]}: timed out waiting for {row['owner']} to finish training "
@@ -343,9 +401,30 @@ class CVAERegistry:
                 if result is not None:
                     return result
                 superseded = True  # lost the lease mid-build: wait for the winner and load
+                mine = ""
         finally:
             if bar is not None:
                 bar.close()
+
+    def _use_and_load(self, row: dict[str, Any], consumer: str | None) -> CVAEArtifact | None:
+        """Record the use of a ready row, *then* load its payload; None when the row changed.
+
+        The order matters: ``last_used_at`` (and the consumer's use row) are committed before the
+        payload is read, so a concurrent gc's conditional ``DELETE`` refuses the row; if gc won
+        the race instead, :func:`touch_ready` finds no row and nothing is loaded.
+        """
+        key = str(row["key"])
+        validate_artifact_id(row["artifact_id"])  # a tampered row fails here, before anything is recorded
+        if not self._db(f"CVAE {key[:12]}: recording its use", lambda: touch_ready(self._engine, row)):
+            return None
+        new_use = self._record_use(key, consumer, reused=True, seconds_saved=float(row["seconds"] or 0.0))
+        try:
+            return self._load_row(row)
+        except BaseException:
+            if new_use and consumer is not None:  # a use that never happened; keep the old one of a retry
+                with contextlib.suppress(Exception):
+                    forget_use(self._engine, key, consumer)
+            raise
 
     def load(self, key: str) -> CVAEArtifact:
         """Load and verify the ready artifact ``key``.
@@ -361,7 +440,10 @@ class CVAERegistry:
             raise RegistryError(f"no CVAE with key {key}; see `autorl registry list`")
         if row["status"] != READY:
             raise RegistryError(f"CVAE {key[:12]} is not ready (status {row['status']}); nothing is loaded before then")
-        return self._load_row(row)
+        artifact = self._use_and_load(row, None)
+        if artifact is None:
+            raise RegistryError(f"CVAE {key[:12]} changed while loading (removed or rebuilt); try again")
+        return artifact
 
     def list(self, *, status: str | None = None) -> list[RegistryEntry]:
         """Every registry row (newest first), optionally only those with one status."""
@@ -394,11 +476,14 @@ class CVAERegistry:
     def delete(self, key: str) -> bool:
         """Drop ``key``'s row, uses and payload (any status); True if a row was dropped.
 
-        The next ``get_or_train`` for the key trains it again.
+        The payload is removed only when the row's artifact id is a valid Optuna artifact id of
+        the registry study (:meth:`_discard_payload`); anything else (a tampered row, another
+        study's artifact) is left in place with a warning. The next ``get_or_train`` for the
+        key trains it again.
         """
         validate_key(key)
         self._ensure_tables()
-        row = read_row(self._engine, key)
+        row = self._db(f"CVAE {key[:12]}: reading its row", lambda: read_row(self._engine, key))
         return row is not None and self._drop(row)
 
     def gc(self, *, dry_run: bool = False, min_age_seconds: float = 3600.0) -> GCReport:
@@ -406,25 +491,39 @@ class CVAERegistry:
 
         A ready artifact is *referenced* when a row of ``autorl_cvae_uses`` names it, or a
         trial of any study in the storage has the user attribute ``cvae_key`` (see
-        :data:`TRIAL_ATTR_CVAE_KEY`) equal to it. Artifacts younger than
-        ``min_age_seconds`` are kept (their first trial may not have recorded its use yet),
-        as are builds whose lease expired less than that long ago.
+        :data:`TRIAL_ATTR_CVAE_KEY`) equal to it. Kept, by the database's clock: artifacts
+        published or loaded (``last_used_at``) less than ``min_age_seconds`` ago (their
+        consumer may not have recorded its use yet), builds whose lease expired less than that
+        long ago, and every row with a live lease. The ``DELETE`` re-checks all of it, so a use
+        recorded after gc read the rows still wins.
+
+        Raises:
+            RegistryError: ``min_age_seconds`` is below the lease (a build that is alive but
+                slow to renew, or an artifact being loaded, could be removed).
         """
+        min_age = _check_min_age(min_age_seconds, self.lease_seconds)
         self._ensure_tables()
-        now = time.time()
-        cutoff = now - float(min_age_seconds)
-        rows = read_rows(self._engine)
-        referenced = set(uses_by_key(self._engine)) | self._trial_references()
+        rows = self._db("gc: reading the registry", lambda: read_rows(self._engine))
+        referenced = set(self._db("gc: reading the uses", lambda: uses_by_key(self._engine))) | self._trial_references()
         groups: dict[str, list[dict[str, Any]]] = {"failed": [], "abandoned": [], "unreferenced": []}
         for row in rows:
+            cutoff = float(row["db_now"]) - min_age
+            idle = float(row["last_used_at"] or 0.0) < cutoff
             if row["status"] == FAILED:
-                groups["failed"].append(row)
+                if idle:
+                    groups["failed"].append(row)
             elif row["status"] == TRAINING and float(row["lease_expires"] or 0.0) < cutoff:
                 groups["abandoned"].append(row)
-            elif row["status"] == READY and row["key"] not in referenced and float(row["ready_at"] or now) < cutoff:
+            elif (
+                row["status"] == READY
+                and row["key"] not in referenced
+                and float(row["ready_at"] if row["ready_at"] is not None else row["db_now"]) < cutoff
+                and idle
+            ):
                 groups["unreferenced"].append(row)
         removed = {
-            name: tuple(str(r["key"]) for r in group if dry_run or self._drop(r)) for name, group in groups.items()
+            name: tuple(str(r["key"]) for r in group if dry_run or self._drop(r, idle_seconds=min_age))
+            for name, group in groups.items()
         }
         orphans = self._orphan_payloads(remove=not dry_run)
         return GCReport(
@@ -440,15 +539,10 @@ class CVAERegistry:
     def _owner() -> str:
         return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
-    def _lease_values(self, owner: str, now: float, config: CVAEConfig) -> dict[str, Any]:
-        return {
-            "owner": owner,
-            "lease_expires": now + self.lease_seconds,
-            "heartbeat_at": now,
-            "progress_steps": 0,
-            "step_limit": config.step_limit,
-            "updated_at": now,
-        }
+    @staticmethod
+    def _lease_values(owner: str, config: CVAEConfig) -> dict[str, Any]:
+        # the lease's times are the database's, set by the claim/takeover statement itself
+        return {"owner": owner, "progress_steps": 0, "step_limit": config.step_limit}
 
     def _new_row(
         self,
@@ -457,7 +551,6 @@ class CVAERegistry:
         dataset: OfflineDataset,
         source_key: str | None,
         owner: str,
-        now: float,
     ) -> dict[str, Any]:
         doc = key_document(config, dataset, source_key=source_key)
         return {
@@ -469,8 +562,7 @@ class CVAERegistry:
             "task": doc["task"],
             "source_key": doc["source"],
             "key_json": canonical_json(doc),
-            "created_at": now,
-            **self._lease_values(owner, now, config),
+            **self._lease_values(owner, config),
         }
 
     def _give_up(self, row: dict[str, Any], failures: int) -> None:
@@ -537,7 +629,9 @@ class CVAERegistry:
 
         data = encode_artifact(artifact)
         checksum = sha256_bytes(data)
-        if not lease.renew():  # early refusal: do not upload what cannot be published
+        # early refusal: do not upload what cannot be published (a blip is retried for the full
+        # budget, not just the lease: a trained CVAE is worth waiting for)
+        if not lease.renew(retry_seconds=retry_seconds()):
             _log.warning("CVAE %s: publish refused: generation %d was taken over", key[:12], generation)
             return None
         study = self._registry_study()
@@ -552,7 +646,6 @@ class CVAERegistry:
         meta = artifact.metadata
         summary = {k: v for k, v in meta.items() if k not in ("loss_history", "plateau_checks")}
         summary["plateau_checks"] = len(meta.get("plateau_checks", []))
-        now = time.time()
         values = {
             "artifact_id": artifact_id,
             "checksum": checksum,
@@ -566,10 +659,15 @@ class CVAERegistry:
             "progress_steps": artifact.steps,
             "lease_expires": None,
             "last_error": None,
-            "ready_at": now,
-            "updated_at": now,
         }
-        if not publish_ready(self._engine, key, generation, lease.owner, values):
+        published = self._db(
+            f"CVAE {key[:12]}: publishing it",
+            lambda: publish_ready(self._engine, key, generation, lease.owner, values),
+        )
+        if not published:  # refused, or committed by an attempt whose reply was lost (a blip)?
+            row = self._db(f"CVAE {key[:12]}: reading its row", lambda: read_row(self._engine, key))
+            published = row is not None and row["status"] == READY and row["artifact_id"] == artifact_id
+        if not published:
             _log.warning(
                 "CVAE %s: publish refused: generation %d is stale (another worker took the build over); "
                 "removing its upload %s",
@@ -592,19 +690,52 @@ class CVAERegistry:
                 },
             )
         _log.info("CVAE %s: published %s (generation %d)", key[:12], artifact_id, generation)
-        return read_row(self._engine, key)
+        return self._db(f"CVAE {key[:12]}: reading its row", lambda: read_row(self._engine, key))
 
-    def _discard_payload(self, artifact_id: str, *, study: Any = None) -> None:
-        """Remove a payload from the store and tombstone its study attribute (as optuna-dashboard does)."""
+    def _registry_artifact(self, artifact_id: object, study: Any) -> str | None:
+        """``artifact_id`` when it is a valid Optuna artifact id of the registry study, else None
+        (logged): what may be removed from the store."""
         from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
 
-        with contextlib.suppress(Exception):
-            self.store.remove(artifact_id)
-        with contextlib.suppress(Exception):
-            study = study if study is not None else self._registry_study()
-            study_storage(study).set_study_system_attr(
-                study_id(study), ARTIFACTS_ATTR_PREFIX + artifact_id, json.dumps(None)
+        try:
+            valid = validate_artifact_id(artifact_id)
+        except ArtifactError as exc:
+            _log.warning("not removing a payload: %s", exc)
+            return None
+        attrs = study_storage(study).get_study_system_attrs(study_id(study))
+        raw = attrs.get(ARTIFACTS_ATTR_PREFIX + valid)
+        meta = json.loads(raw) if isinstance(raw, str) else raw
+        if not isinstance(meta, dict) or meta.get("artifact_id") != valid:
+            _log.warning(
+                "not removing artifact %s: it is not an artifact of the registry study %r (another study's, "
+                "or already removed)",
+                valid,
+                self.study_name,
             )
+            return None
+        return valid
+
+    def _discard_payload(self, artifact_id: object, *, study: Any = None) -> bool:
+        """Remove a registry payload from the store and tombstone its study attribute (as
+        optuna-dashboard does); True when removed. Refuses (False, logged) any id that is not a
+        valid artifact id of the registry study, so a tampered row cannot point a removal at
+        another file or another study's artifact."""
+        from optuna.artifacts.exceptions import ArtifactNotFound
+
+        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
+
+        try:
+            study = study if study is not None else self._registry_study()
+            valid = self._registry_artifact(artifact_id, study)
+            if valid is None:
+                return False
+            with contextlib.suppress(ArtifactNotFound):
+                self.store.remove(valid)
+            study_storage(study).set_study_system_attr(study_id(study), ARTIFACTS_ATTR_PREFIX + valid, json.dumps(None))
+        except Exception as exc:  # the row is gone; a stray payload is what gc's orphan scan is for
+            _log.warning("could not remove payload %s (%s)", artifact_id, root_cause(exc))
+            return False
+        return True
 
     # -- load ---------------------------------------------------------------------------------
     def _load_row(self, row: dict[str, Any]) -> CVAEArtifact:
@@ -671,13 +802,20 @@ class CVAERegistry:
     def _record_use(self, key: str, consumer: str | None, *, reused: bool, seconds_saved: float) -> bool:
         if consumer is None:
             return False
-        return record_use(self._engine, key, consumer, reused=reused, seconds_saved=seconds_saved)
+        return self._db(
+            f"CVAE {key[:12]}: recording the use by {consumer}",
+            lambda: record_use(self._engine, key, consumer, reused=reused, seconds_saved=seconds_saved),
+        )
 
-    def _drop(self, row: dict[str, Any]) -> bool:
-        if not drop_row(self._engine, row):
+    def _drop(self, row: dict[str, Any], *, idle_seconds: float | None = None) -> bool:
+        """Drop the row (if unchanged; with ``idle_seconds``, only under gc's conditions), then its payload."""
+        key = str(row["key"])
+        if not self._db(
+            f"CVAE {key[:12]}: removing it", lambda: drop_row(self._engine, row, idle_seconds=idle_seconds)
+        ):
             return False
         if row["artifact_id"] and self._store is not None:
-            self._discard_payload(str(row["artifact_id"]))
+            self._discard_payload(row["artifact_id"])
         return True
 
     def _trial_references(self) -> set[str]:
@@ -705,8 +843,9 @@ class CVAERegistry:
         if self._store is None:
             return []
         study = self._registry_study()
+        # attributes first, rows second: an upload seen here belongs to a row read below
         attrs = study_storage(study).get_study_system_attrs(study_id(study))
-        rows = {str(r["key"]): r for r in read_rows(self._engine)}
+        rows = {str(r["key"]): r for r in self._db("gc: reading the registry", lambda: read_rows(self._engine))}
         live = {str(r["artifact_id"]) for r in rows.values() if r["artifact_id"]}
         orphans = []
         for attr, raw in attrs.items():
@@ -716,14 +855,14 @@ class CVAERegistry:
             if not isinstance(meta, dict):
                 continue  # a tombstone
             artifact_id = str(meta.get("artifact_id", ""))
-            if artifact_id in live:
+            if artifact_id in live or attr != ARTIFACTS_ATTR_PREFIX + artifact_id:
                 continue
             key = str(meta.get("filename", "")).removeprefix("cvae-").removesuffix(".pt")
             if rows.get(key, {}).get("status") == TRAINING:
                 continue  # a build may be between its upload and its publish
+            if remove and not self._discard_payload(artifact_id, study=study):
+                continue
             orphans.append(artifact_id)
-            if remove:
-                self._discard_payload(artifact_id, study=study)
         return orphans
 
 

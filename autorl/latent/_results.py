@@ -106,6 +106,8 @@ class RegistryEntry:
     created_at: float
     updated_at: float
     ready_at: float | None
+    last_used_at: float | None = None
+    """When a consumer last loaded it (database time); gc keeps recently used artifacts."""
     key_document: dict[str, Any] = field(default_factory=dict)
     """The JSON whose sha256 is the key (``show`` only)."""
     summary: dict[str, Any] = field(default_factory=dict)
@@ -164,6 +166,7 @@ def entry_from_row(row: dict[str, Any], uses: tuple[RegistryUse, ...] = (), *, d
         created_at=float(row["created_at"]),
         updated_at=float(row["updated_at"]),
         ready_at=row["ready_at"],
+        last_used_at=row.get("last_used_at"),
         key_document=_loads(row["key_json"]) if detail else {},
         summary=_loads(row["summary_json"]) if detail else {},
         uses=uses,

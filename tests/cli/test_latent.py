@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -59,7 +60,10 @@ def test_user_mistakes_are_one_line_exit_2(setup: tuple[list[str], list[str]], t
     assert res.exit_code == 2 and "no such dataset file" in res.stderr
 
 
-def test_registry_list_show_gc_rm(setup: tuple[list[str], list[str]], tmp_path: Path) -> None:
+def test_registry_list_show_gc_rm(
+    setup: tuple[list[str], list[str]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("AUTORL_CVAE_LEASE_SECONDS", "1")  # gc's --min-age may not be shorter than the lease
     pretrain, storage = setup
     artifacts = ["--artifacts", str(tmp_path / "artifacts")]
     key = json.loads(runner.invoke(app, [*pretrain, "--fixed-steps", "3", "--consumer", "me", "--json"]).stdout)["key"]
@@ -72,7 +76,8 @@ def test_registry_list_show_gc_rm(setup: tuple[list[str], list[str]], tmp_path: 
     assert shown["uses"][0]["consumer"] == "me"
     bad = runner.invoke(app, ["registry", "show", "../../etc/passwd", *storage])
     assert bad.exit_code == 2 and "invalid CVAE key" in bad.stderr
-    gc = json.loads(runner.invoke(app, ["registry", "gc", *storage, *artifacts, "--min-age", "0", "--json"]).stdout)
+    time.sleep(1.2)  # older than --min-age 1
+    gc = json.loads(runner.invoke(app, ["registry", "gc", *storage, *artifacts, "--min-age", "1", "--json"]).stdout)
     assert gc["unreferenced"] == []  # "me" references it
     rm = runner.invoke(app, ["registry", "rm", key, *storage, *artifacts])
     assert rm.exit_code == 0 and key in rm.stdout

@@ -43,13 +43,13 @@ ENV = {
 class Proc:
     """A running ``autorl pretrain`` with its stdout/stderr in files (no pipe deadlocks)."""
 
-    def __init__(self, args: list[str], out_dir: Path, name: str) -> None:
+    def __init__(self, args: list[str], out_dir: Path, name: str, env: dict[str, str] | None = None) -> None:
         self.name = name
         self.out_path = out_dir / f"{name}.out"
         self.err_path = out_dir / f"{name}.err"
         self._out: IO[bytes] = open(self.out_path, "wb")  # noqa: SIM115 - closed in wait()
         self._err: IO[bytes] = open(self.err_path, "wb")  # noqa: SIM115
-        self.popen = subprocess.Popen([AUTORL, *args], stdout=self._out, stderr=self._err, env=ENV)
+        self.popen = subprocess.Popen([AUTORL, *args], stdout=self._out, stderr=self._err, env={**ENV, **(env or {})})
 
     @property
     def pid(self) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import threading
+import time
 from typing import Any
 
 import optuna
@@ -117,7 +118,7 @@ def test_missing_payload_and_tampered_artifact_id(
 def test_failed_build_is_recorded_retried_and_bounded(
     make_registry: RegistryFactory, tiny_cfg: CVAEConfig, tiny_ds: OfflineDataset, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    reg = make_registry(max_failed_builds=2)
+    reg = make_registry(max_failed_builds=2, lease_seconds=0.5)
     key = cvae_key(tiny_cfg, tiny_ds)
 
     def boom(*_a: object, **_k: object) -> None:
@@ -139,7 +140,7 @@ def test_failed_build_is_recorded_retried_and_bounded(
     monkeypatch.undo()
     with pytest.raises(RegistryError, match=r"2 failed builds \(limit 2\); last error: NonFiniteLossError"):
         reg.get_or_train(tiny_cfg, tiny_ds, progress=False)
-    report = reg.gc(min_age_seconds=0)
+    report = reg.gc(min_age_seconds=0.5)
     assert report.failed == (key,)
     ok = reg.get_or_train(tiny_cfg, tiny_ds, progress=False)
     assert ok.reused is False and ok.generation == 1
@@ -178,7 +179,7 @@ def test_payload_lives_in_the_registry_study_and_survives_user_study_deletion(
 def test_gc_keeps_referenced_and_removes_the_rest(
     make_registry: RegistryFactory, store: StoreHandle, tiny_ds: OfflineDataset
 ) -> None:
-    reg = make_registry()
+    reg = make_registry(lease_seconds=0.3)
     used = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=1), tiny_ds, consumer="s#1")
     by_trial = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=2), tiny_ds, progress=False)
     loose = reg.get_or_train(CVAEConfig(fixed_steps=3, hidden_units=(8,), seed=3), tiny_ds, progress=False)
@@ -188,9 +189,10 @@ def test_gc_keeps_referenced_and_removes_the_rest(
     trial.set_user_attr("cvae_key", by_trial.key)
     rdb_engine(storage).dispose()
     assert reg.gc(min_age_seconds=3600).to_dict()["unreferenced"] == []  # too young
-    dry = reg.gc(dry_run=True, min_age_seconds=0)
+    time.sleep(0.4)
+    dry = reg.gc(dry_run=True, min_age_seconds=0.3)
     assert dry.unreferenced == (loose.key,) and loose.artifact_id in store.ids()
-    report = reg.gc(min_age_seconds=0)
+    report = reg.gc(min_age_seconds=0.3)
     assert report.unreferenced == (loose.key,)
     assert sorted(e.key for e in reg.list()) == sorted([used.key, by_trial.key])
     assert loose.artifact_id not in store.ids()
@@ -304,7 +306,7 @@ def test_half_written_upload_is_never_loaded(
     ok = reg.get_or_train(tiny_cfg, tiny_ds, consumer="s#0", progress=False)
     assert (ok.reused, ok.generation) == (False, 2)
     assert reg.load(key).steps == 8
-    report = reg.gc(min_age_seconds=0)
+    report = reg.gc(min_age_seconds=reg.lease_seconds)
     assert len(report.orphan_payloads) == 1 and store.ids() == [ok.artifact_id]
     # the registry study tombstones the removed upload (as optuna-dashboard does)
     study = reg._registry_study()
@@ -320,20 +322,10 @@ def test_waiter_times_out_with_a_clear_error(
     key = cvae_key(tiny_cfg, tiny_ds)
     from autorl.latent._claims import claim
 
-    now = 1e12  # a live lease held by someone else, far in the future
-    assert claim(
+    assert claim(  # a live lease held by someone else
         reg._engine,
-        {
-            "key": key,
-            "status": "training",
-            "generation": 1,
-            "owner": "elsewhere:1",
-            "lease_expires": now,
-            "progress_steps": 3,
-            "failures": 0,
-            "created_at": 0.0,
-            "updated_at": 0.0,
-        },
+        {"key": key, "status": "training", "generation": 1, "owner": "elsewhere:1", "progress_steps": 3, "failures": 0},
+        lease_seconds=1e6,
     )
     with pytest.raises(RegistryError, match=r"timed out waiting for elsewhere:1.*step 3"):
         reg.get_or_train(tiny_cfg, tiny_ds, progress=False, wait_timeout=0.2)
