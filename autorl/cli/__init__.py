@@ -17,6 +17,7 @@ from autorl.cli import (  # noqa: E402  (after quiet(): nothing below may print 
     _data,  # noqa: F401  (registers commands)
     _distill,  # noqa: F401  (registers commands)
     _latent,  # noqa: F401  (registers commands)
+    _outputs,  # noqa: F401  (registers commands)
     _policy,  # noqa: F401  (registers commands)
     _reproduce,  # noqa: F401  (registers commands)
     _study,  # noqa: F401  (registers commands)

@@ -149,8 +149,18 @@ def train(
 @app.command()
 @cli_errors
 def evaluate(
-    checkpoint: Annotated[Path, typer.Argument(help="checkpoint.zip from `autorl train` (or its run directory).")],
-    task: Annotated[str | None, typer.Option(help="Task to evaluate on (default: the checkpoint's).")] = None,
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(
+            help="checkpoint.zip from `autorl train`, policy.d3 from `autorl export`, or the directory holding one."
+        ),
+    ],
+    task: Annotated[
+        str | None,
+        typer.Option(
+            help="Task to evaluate on (default: the checkpoint's; a .d3 without its model_card.json needs it)."
+        ),
+    ] = None,
     seeds: SeedsOpt = 10,
     episodes: EpisodesOpt = 10,
     eval_seed: EvalSeedOpt = 0,
@@ -158,7 +168,9 @@ def evaluate(
     vectorization: VecOpt = "auto",
     json_out: JsonOpt = False,
 ) -> None:
-    """Evaluate a checkpoint: seeds × episodes in a vector env; mean ± std over per-seed means.
+    """Evaluate a checkpoint or an exported policy: seeds × episodes in a vector env; mean ± std over per-seed means.
+
+    Seeds are --eval-seed … --eval-seed + --seeds − 1 (`autorl test`'s default held-out seeds: --seeds 10 --eval-seed 100).
 
     Example: autorl evaluate runs/reach/checkpoint.zip --task FetchReachDense --seeds 10 --episodes 10 --json
     """

@@ -37,6 +37,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import pickle
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -62,6 +63,7 @@ __all__ = [
     "build_decoupled",
     "build_plas",
     "expected_architecture",
+    "load_d3",
     "to_plas_config",
 ]
 
@@ -404,6 +406,76 @@ def build_decoupled(
                 f"CVAE artifact {artifact.key[:12]}: {name} weights do not fit its declared architecture "
                 f"{arch.to_dict()}: {' '.join(x.strip() for x in first[:3])}"
             ) from None
+    return learner
+
+
+class _PlainUnpickler(pickle.Unpickler):
+    """Unpickles plain containers only: any class or function reference is refused."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+
+
+def load_d3(path: str | os.PathLike[str], *, device: str = "cpu:0") -> PLASLearner:
+    """Rebuild a :class:`PLASLearner` from d3rlpy's ``.d3`` file (:meth:`PLASLearner.save_d3`).
+
+    ``d3rlpy.load_learnable`` reads the same file but with a bare ``pickle.load`` and d3rlpy's
+    own ``torch.load`` (quirk 4): a crafted ``.d3`` would run code. Here the outer pickle may
+    hold only plain data (d3rlpy writes a dict of the config JSON, the version and the
+    ``save_model`` bytes: no class references), the config is d3rlpy's JSON, and the weights are
+    read weights-only (:meth:`PLASLearner.load_state`). A decoupled PLAS (no warm-up, imitator
+    learning rate 0, as :func:`to_plas_config` builds it) gets its VAE frozen and its decoder
+    clamped to the action space again (quirk 1), so it acts exactly as the learner that was saved.
+
+    Raises:
+        TrainingError: missing or unreadable file, not a PLAS, or weights that do not fit it
+            (messages start with the path).
+    """
+    import torch
+    from d3rlpy.algos import PLASConfig
+    from d3rlpy.base import LearnableConfigWithShape
+    from d3rlpy.models.encoders import VectorEncoderFactory
+
+    source = str(path)
+    try:
+        with open(path, "rb") as fh:
+            obj = _PlainUnpickler(fh).load()
+    except FileNotFoundError:
+        raise TrainingError(f"{source}: no such .d3 file") from None
+    except (pickle.UnpicklingError, EOFError, OSError, ValueError, TypeError, AttributeError, IndexError) as exc:
+        raise TrainingError(f"{source}: not a d3rlpy .d3 file of plain data ({exc})") from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("config"), str) or not isinstance(obj.get("torch"), bytes):
+        raise TrainingError(f"{source}: not a d3rlpy .d3 file (expected a dict with 'config' and 'torch')")
+    try:
+        shaped = LearnableConfigWithShape.deserialize(obj["config"])
+    except Exception as exc:  # dataclasses-json raises many types on a bad document
+        raise TrainingError(f"{source}: unreadable d3rlpy config ({type(exc).__name__}: {exc})") from None
+    plas = shaped.config
+    if not isinstance(plas, PLASConfig):
+        raise TrainingError(f"{source}: holds a {type(plas).__name__}, not a PLAS")
+    factory = plas.imitator_encoder_factory
+    if not isinstance(factory, VectorEncoderFactory) or len(shaped.observation_shape) != 1:
+        raise TrainingError(f"{source}: not a PLAS on flat states (vector encoders) as autorl builds it")
+    action_size = int(shaped.action_size)
+    architecture = expected_architecture(
+        observation_size=int(shaped.observation_shape[0]),
+        action_size=action_size,
+        hidden_units=tuple(int(u) for u in factory.hidden_units),
+        activation=str(factory.activation),
+    )
+    mode: Mode = "decoupled" if plas.warmup_steps == 0 and plas.imitator_learning_rate == 0.0 else "coupled"
+    algo = plas.create(device=device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)  # every weight is overwritten below
+        algo.create_impl((architecture.observation_size,), action_size)
+    learner = PLASLearner(algo=algo, mode=mode, architecture=architecture, warmup_steps=int(plas.warmup_steps))
+    try:
+        learner.load_state(obj["torch"], source=f"{source}: weights")
+    except (RuntimeError, KeyError, ValueError) as exc:
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise TrainingError(f"{source}: weights do not fit its config ({reason})") from None
+    if mode == "decoupled":  # load_state froze the VAE; the clamp is a hook, not a weight
+        algo.impl.modules.vae_decoder.register_forward_hook(_clip_decoder_output)
     return learner
 
 

@@ -13,7 +13,8 @@ the policy is evaluated and ``callback(policy_step, result)`` is called; a truth
 training (Optuna pruning: ``trial.report`` then ``trial.should_prune``). A NaN/inf loss raises
 :class:`~autorl.errors.NonFiniteLossError`. With ``out_dir`` a checkpoint is written atomically
 at every evaluation and at the end, and :func:`load_policy` / :func:`evaluate_checkpoint`
-read it back.
+read it back; they also read d3rlpy's ``.d3`` file of an exported policy (``autorl export``:
+``policy.d3`` next to its ``model_card.json``).
 
 **Checkpoint format** (``checkpoint.zip``, one file replaced atomically): ``policy.json``
 (schema version, mode, task, :class:`PolicyConfig`, CVAE architecture, warm-up, CVAE key,
@@ -22,6 +23,12 @@ module and optimiser ``state_dict``). ``unzip -p checkpoint.zip policy.json`` sh
 checkpoint is. ``model.pt`` is read with ``torch.load(..., weights_only=True)`` (never through
 d3rlpy's loader, which a ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` environment makes unpickle
 anything), so a crafted checkpoint is refused before any of it runs.
+
+**Exported policies** (``policy.d3``): d3rlpy's own format (``d3rlpy.load_learnable`` reads
+it), read here by :func:`autorl.policy.load_d3` (plain-data pickle, weights-only tensors). A
+``.d3`` does not record its task or :class:`PolicyConfig`; :func:`load_policy` takes them from
+the ``model_card.json`` beside it when that card names the file, and ``evaluate_checkpoint``
+otherwise needs ``task=``.
 """
 
 from __future__ import annotations
@@ -39,10 +46,10 @@ import numpy as np
 import numpy.typing as npt
 
 from autorl._fs import atomic_path, atomic_write_text
-from autorl.errors import TrainingError
+from autorl.errors import ConfigError, TrainingError
 from autorl.latent._artifact import CVAEArchitecture, CVAEArtifact
 from autorl.policy._config import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
-from autorl.policy._d3rlpy import PLASLearner, TransitionSampler, build_coupled, build_decoupled, build_plas
+from autorl.policy._d3rlpy import PLASLearner, TransitionSampler, build_coupled, build_decoupled, build_plas, load_d3
 from autorl.policy._evaluate import EvaluationResult, PolicyEvaluator
 
 if TYPE_CHECKING:
@@ -51,6 +58,8 @@ if TYPE_CHECKING:
 __all__ = [
     "CHECKPOINT_NAME",
     "CHECKPOINT_SCHEMA_VERSION",
+    "D3_NAME",
+    "MODEL_CARD_NAME",
     "CheckpointInfo",
     "EvalCallback",
     "EvaluationRecord",
@@ -65,6 +74,10 @@ CHECKPOINT_NAME = "checkpoint.zip"
 """File name of the checkpoint inside a training run's ``out_dir``."""
 CHECKPOINT_SCHEMA_VERSION = 1
 """Version of ``policy.json`` inside a checkpoint."""
+D3_NAME = "policy.d3"
+"""File name of an exported policy (d3rlpy's ``.d3`` format) in an export directory."""
+MODEL_CARD_NAME = "model_card.json"
+"""The JSON beside an exported ``policy.d3``: task, config, CVAE, scores, versions."""
 
 EvalCallback = Callable[[int, EvaluationResult], "bool | None"]
 """``(policy_step, result) -> stop?``; return ``True`` to stop training (e.g. pruned)."""
@@ -385,12 +398,14 @@ def _save_checkpoint(path: Path, learner: PLASLearner, meta_base: dict[str, Any]
 
 @dataclass(frozen=True, kw_only=True)
 class CheckpointInfo:
-    """``policy.json`` of a checkpoint: what the policy is and how it was trained."""
+    """``policy.json`` of a checkpoint (or the model card of a ``.d3``): what the policy is and how it was trained."""
 
     path: str
     mode: Mode
-    task: str
-    config: PolicyConfig
+    task: str | None
+    """The task it was trained on (``None``: a ``.d3`` without a model card)."""
+    config: PolicyConfig | None
+    """Its hyperparameters (``None``: a ``.d3`` without a model card)."""
     architecture: CVAEArchitecture
     warmup_steps: int
     coupled: CoupledCVAEConfig | None
@@ -400,15 +415,58 @@ class CheckpointInfo:
     dataset_fingerprint: str | None
     seed: int
     versions: dict[str, str]
+    format: Literal["checkpoint", "d3"] = "checkpoint"
+    """``checkpoint``: autorl's ``checkpoint.zip``; ``d3``: d3rlpy's ``.d3`` file."""
 
 
 def _resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
     p = Path(path)
     if p.is_dir():
-        p = p / CHECKPOINT_NAME
+        p = p / CHECKPOINT_NAME if (p / CHECKPOINT_NAME).exists() or not (p / D3_NAME).exists() else p / D3_NAME
     if not p.is_file():
-        raise TrainingError(f"{path}: no such checkpoint (expected a {CHECKPOINT_NAME} or the directory holding one)")
+        raise TrainingError(
+            f"{path}: no such checkpoint (expected a {CHECKPOINT_NAME}, an exported .d3, or the directory holding one)"
+        )
     return p
+
+
+def _is_d3(p: Path) -> bool:
+    """A ``.d3`` file (by name; a checkpoint is a zip, a ``.d3`` a pickle)."""
+    return p.suffix == ".d3"
+
+
+def _d3_info(p: Path, learner: PLASLearner) -> CheckpointInfo:
+    """The info of an exported ``.d3``: from the ``model_card.json`` beside it when it names this file."""
+    card: dict[str, Any] = {}
+    card_path = p.parent / MODEL_CARD_NAME
+    if card_path.is_file():
+        try:
+            loaded = json.loads(card_path.read_text(encoding="utf-8"))
+        except (ValueError, OSError) as exc:
+            raise TrainingError(f"{card_path}: unreadable model card ({exc})") from None
+        if isinstance(loaded, dict) and (loaded.get("files") or {}).get("policy") == p.name:
+            card = loaded
+    try:
+        policy = card.get("policy") or {}
+        config = PolicyConfig.from_dict(policy["config"]) if policy.get("config") is not None else None
+        return CheckpointInfo(
+            path=str(p),
+            mode=learner.mode,
+            task=None if card.get("task") is None else str(card["task"]),
+            config=config,
+            architecture=learner.architecture,
+            warmup_steps=learner.warmup_steps,
+            coupled=None,
+            cvae_key=(card.get("cvae") or {}).get("key"),
+            grad_step=int(policy.get("policy_steps") or 0),
+            policy_steps=int(policy.get("policy_steps") or 0),
+            dataset_fingerprint=(card.get("dataset") or {}).get("fingerprint"),
+            seed=int(policy.get("seed") or 0),
+            versions=dict(card.get("versions") or {}),
+            format="d3",
+        )
+    except (KeyError, TypeError, ValueError, AttributeError, ConfigError) as exc:
+        raise TrainingError(f"{card_path}: malformed model card ({exc})") from None
 
 
 def _read_checkpoint(path: str | os.PathLike[str]) -> tuple[CheckpointInfo, bytes]:
@@ -459,12 +517,18 @@ class TrainedPolicy:
 
 
 def load_policy(path: str | os.PathLike[str], *, device: str = "cpu:0") -> TrainedPolicy:
-    """Rebuild the PLAS saved by :func:`train_policy` (a ``checkpoint.zip`` or its directory).
+    """Rebuild the PLAS saved by :func:`train_policy` (a ``checkpoint.zip`` or its directory) or
+    exported by ``autorl export`` (a ``policy.d3`` or its directory; see the module docstring).
 
     Raises:
         TrainingError: missing, unreadable or incompatible checkpoint.
     """
-    info, model = _read_checkpoint(path)
+    p = _resolve_checkpoint(path)
+    if _is_d3(p):
+        learner = load_d3(p, device=device)
+        return TrainedPolicy(info=_d3_info(p, learner), learner=learner)
+    info, model = _read_checkpoint(p)
+    assert info.config is not None  # policy.json always holds it
     c = info.coupled
     learner = build_plas(
         info.config,
@@ -491,18 +555,26 @@ def evaluate_checkpoint(
     task: str | None = None,
     evaluation: EvaluationConfig | None = None,
 ) -> EvaluationResult:
-    """Load a checkpoint and run the evaluation protocol on ``task`` (default: its own task).
+    """Load a checkpoint (or an exported ``.d3``) and run the evaluation protocol on ``task``
+    (default: its own task; a ``.d3`` without a model card needs ``task``).
 
     Raises:
-        TrainingError: the checkpoint cannot be loaded or its state width differs from the task's.
+        TrainingError: the checkpoint cannot be loaded, its task is unknown, or its state width
+            differs from the task's.
     """
     from autorl.data import resolve_task
 
     policy = load_policy(path)
-    spec = resolve_task(task or policy.info.task)
+    name = task or policy.info.task
+    if name is None:
+        raise TrainingError(
+            f"{policy.info.path}: a .d3 file does not record its task and no {MODEL_CARD_NAME} beside it names "
+            "this file; pass the task (--task)"
+        )
+    spec = resolve_task(name)
     if spec.state_size != policy.info.architecture.observation_size:
         raise TrainingError(
-            f"checkpoint {policy.info.path} was trained on {policy.info.task} "
+            f"checkpoint {policy.info.path} was trained on {policy.info.task or 'another task'} "
             f"(state width {policy.info.architecture.observation_size}); {spec.name} has state width {spec.state_size}"
         )
     with PolicyEvaluator(spec, evaluation) as ev:

@@ -16,14 +16,14 @@ draws them:
   conservative setting (δ = 3 %, W = 5k);
 * Figure 5 — :func:`autorl.report.plot_k_sensitivity` on the reproduction's K sweep.
 
-:func:`write_paper_figures` writes them as HTML (plus PNG when kaleido is importable) next to
-the results table.
+:func:`write_paper_figures` writes them as HTML (each file opens offline: plotly.js inlined) plus
+PNG where kaleido and a Chrome/Chromium are installed (else one notice line), next to the results table.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,7 @@ from autorl.latent import LossCurve
 from autorl.report._html import escape_text
 from autorl.report._k_sensitivity import plot_k_sensitivity
 from autorl.report._loss import LossCurveLine, LossCurvesInfo, palette_color, plot_loss_curves
+from autorl.report._png import write_pngs
 from autorl.report._study import figures_to_html
 from autorl.reproduce import ReproduceResult
 
@@ -453,13 +454,18 @@ def paper_figures(result: ReproduceResult) -> dict[str, Any]:
 
 
 def write_paper_figures(
-    result: ReproduceResult, *, out_dir: str | os.PathLike[str] | None = None, png: bool | None = None
+    result: ReproduceResult,
+    *,
+    out_dir: str | os.PathLike[str] | None = None,
+    png: bool | None = None,
+    notice: Callable[[str], None] | None = None,
 ) -> dict[str, Path]:
     """Write Figures 2–5 into ``out_dir`` (default ``result.out_dir``).
 
-    Each figure goes to its own small HTML file (plotly.js from its CDN) and all of them, after
-    the results table, to ``figures.html`` (plotly.js inlined once: opens offline). With
-    ``png`` (default: when kaleido is importable) each figure is also saved as PNG.
+    Each figure goes to its own HTML file and all of them, after the results table, to
+    ``figures.html``; every file inlines plotly.js once, so each opens offline. Unless ``png``
+    is False each figure is also saved as PNG through kaleido; where kaleido or a Chrome/Chromium
+    is missing, ``notice`` (default: stderr) gets one line saying so and only the HTML is written.
 
     Returns:
         ``{"figure2": path, …, "figures": path}`` plus ``"figure2_png"``, … when written.
@@ -470,7 +476,7 @@ def write_paper_figures(
     paths: dict[str, Path] = {}
     for key, fig in figures.items():
         path = out / _FIGURE_FILES[key]
-        atomic_write_text(path, fig.to_html(include_plotlyjs="cdn", full_html=True))
+        atomic_write_text(path, fig.to_html(include_plotlyjs=True, full_html=True))
         paths[key] = path
     headings = {
         "figure2": "Figure 2: reward per configuration",
@@ -482,14 +488,8 @@ def write_paper_figures(
     index = out / "figures.html"
     atomic_write_text(index, figures_to_html(page, title=f"PLASDecoupledCVAE reproduction: {_subtitle(result)}"))
     paths["figures"] = index
-    if png is None:
-        png = importlib.util.find_spec("kaleido") is not None
-    if png:
-        for key, fig in figures.items():
-            target = out / _FIGURE_FILES[key].replace(".html", ".png")
-            try:
-                fig.write_image(str(target), width=1100, height=600)
-            except Exception:  # kaleido without a browser, etc.: the HTML is the figure of record
-                continue
+    if png is not False:
+        targets = {key: (fig, out / _FIGURE_FILES[key].replace(".html", ".png")) for key, fig in figures.items()}
+        for key, target in write_pngs(targets, notice=notice).items():
             paths[f"{key}_png"] = target
     return paths

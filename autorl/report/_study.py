@@ -5,8 +5,10 @@
 * :func:`autorl.report.loss_curves_info` / :func:`autorl.report.plot_loss_curves` — the
   reconstruction-loss curves of the study's CVAE artifacts (the same plot as the paper's
   Figure 3, from :meth:`autorl.latent.CVAEArtifact.loss_curve`);
-* :func:`write_study_report` — one self-contained HTML page: optimisation history, parameter
-  importances, compute saved, CVAE curves;
+* :func:`write_study_report` — one self-contained HTML page (plotly.js inlined once: opens
+  offline): optimisation history, parameter importances, compute saved, CVAE curves, and where
+  the trials hold them tuning vs held-out test scores and retraining intervals
+  (:mod:`autorl.report._heldout`);
 * :func:`serve_dashboard` — optuna-dashboard on the study storage with the artifact store.
 """
 
@@ -23,6 +25,7 @@ from autorl._db import open_optuna_storage
 from autorl._fs import atomic_write_text
 from autorl._redact import redact_url
 from autorl.latent import CVAEArtifact, CVAERegistry
+from autorl.report._heldout import heldout_figures
 from autorl.report._html import escape_text
 from autorl.report._loss import loss_curves_info, plot_loss_curves
 from autorl.study import ComputeReport, compute_report
@@ -122,6 +125,7 @@ def write_study_report(
                 except AutorlError:
                     continue
         figures.append(("CVAE loss curves of this study's artifacts", plot_loss_curves(loss_curves_info(arts))))
+    figures += heldout_figures(study)
     path = Path(out)
     atomic_write_text(path, figures_to_html(figures, title=f"autorl study {study_name}"))
     return path

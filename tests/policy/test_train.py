@@ -160,3 +160,127 @@ def test_train_policy_end_to_end_keeps_the_vae_frozen(
     result = train_policy(reach_dataset, latent=artifact, steps=10, config=small_config, final_eval=False)
     assert result.mode == "decoupled" and result.steps == result.policy_steps == 10 and result.warmup_steps == 0
     assert result.cvae_key == artifact.key
+
+
+# -- exported policies: d3rlpy's .d3 ---------------------------------------------------------------
+def test_load_d3_rebuilds_the_saved_decoupled_learner(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig, tmp_path: Path
+) -> None:
+    import d3rlpy
+    import torch
+
+    from autorl.policy._d3rlpy import load_d3
+
+    r = train_policy(reach_dataset, latent=artifact, steps=12, config=small_config, final_eval=False)
+    assert r.learner is not None
+    r.learner.save_d3(tmp_path / "p.d3")
+    loaded = load_d3(tmp_path / "p.d3")
+    assert loaded.mode == "decoupled" and loaded.architecture == r.learner.architecture and loaded.warmup_steps == 0
+    for name, state in r.learner.actor_critic_state().items():
+        for k, v in state.items():
+            assert torch.equal(loaded.actor_critic_state()[name][k], v)
+    x = reach_dataset.observations[:9] * 10.0
+    np.testing.assert_array_equal(loaded.predict(x), r.learner.predict(x))
+    assert not loaded.vae_parameters_trainable()  # frozen again
+    decoder = loaded.algo.impl.modules.vae_decoder
+    raw = decoder(torch.as_tensor(x, dtype=torch.float32), torch.full((9, 8), 50.0))
+    assert float(raw.abs().max()) <= 1.0  # the decoder clamp (a hook, not a weight) is restored
+    stock = d3rlpy.load_learnable(str(tmp_path / "p.d3"))  # the file stays d3rlpy's own
+    np.testing.assert_allclose(np.clip(stock.predict(x), -1, 1), loaded.predict(x), atol=1e-6)
+
+
+def test_load_d3_of_the_coupled_baseline(
+    reach_dataset: OfflineDataset, small_config: PolicyConfig, tmp_path: Path
+) -> None:
+    from autorl.policy._d3rlpy import load_d3
+
+    r = train_policy(reach_dataset, latent=CoupledCVAEConfig(), steps=8, config=small_config, final_eval=False)
+    assert r.learner is not None
+    r.learner.save_d3(tmp_path / "c.d3")
+    loaded = load_d3(tmp_path / "c.d3")
+    assert loaded.mode == "coupled" and loaded.warmup_steps == 4
+    x = reach_dataset.observations[:5]
+    np.testing.assert_array_equal(loaded.predict(x), r.learner.predict(x))
+
+
+def test_load_d3_refuses_anything_but_plain_data(tmp_path: Path) -> None:
+    import os
+    import pickle
+    import shlex
+
+    from autorl.policy._d3rlpy import load_d3
+
+    marker = tmp_path / "pwned"
+
+    class RunsCode:
+        def __reduce__(self) -> tuple[object, ...]:
+            return (os.system, (f"touch {shlex.quote(str(marker))}",))
+
+    evil = tmp_path / "evil.d3"
+    evil.write_bytes(pickle.dumps({"config": "{}", "torch": b"", "version": RunsCode()}))
+    with pytest.raises(
+        TrainingError, match=r"evil.d3: not a d3rlpy .d3 file of plain data \(refusing to load posix.system\)"
+    ):
+        load_d3(evil)
+    assert not marker.exists()
+    cases = {
+        "missing.d3": (None, "no such .d3 file"),
+        "garbage.d3": (b"not a pickle", "not a d3rlpy .d3 file of plain data"),
+        "list.d3": (pickle.dumps([1, 2]), "expected a dict with 'config' and 'torch'"),
+        "config.d3": (pickle.dumps({"config": "{nope", "torch": b""}), "unreadable d3rlpy config"),
+    }
+    for name, (data, problem) in cases.items():
+        if data is not None:
+            (tmp_path / name).write_bytes(data)
+        with pytest.raises(TrainingError, match=problem):
+            load_d3(tmp_path / name)
+
+
+def test_load_d3_refuses_another_algorithm(tmp_path: Path) -> None:
+    import d3rlpy
+
+    from autorl.policy._d3rlpy import load_d3
+
+    bc = d3rlpy.algos.BCConfig().create(device="cpu:0")
+    bc.create_impl((16,), 4)
+    bc.save(str(tmp_path / "bc.d3"))
+    with pytest.raises(TrainingError, match=r"bc.d3: holds a BCConfig, not a PLAS"):
+        load_d3(tmp_path / "bc.d3")
+
+
+def test_load_policy_and_evaluate_checkpoint_read_an_exported_d3(
+    reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig, tmp_path: Path
+) -> None:
+    from autorl.policy._train import D3_NAME, MODEL_CARD_NAME
+
+    r = train_policy(reach_dataset, latent=artifact, steps=6, config=small_config, evaluation=TINY_EVAL)
+    assert r.learner is not None and r.final_eval is not None
+    out = tmp_path / "export"
+    out.mkdir()
+    r.learner.save_d3(out / D3_NAME)
+    bare = load_policy(out / D3_NAME)
+    assert bare.info.format == "d3" and bare.info.task is None and bare.info.config is None
+    with pytest.raises(TrainingError, match="does not record its task"):
+        evaluate_checkpoint(out / D3_NAME, evaluation=TINY_EVAL)
+    with_task = evaluate_checkpoint(out / D3_NAME, task="FetchReachDense", evaluation=TINY_EVAL)
+    np.testing.assert_array_equal(with_task.episode_rewards, r.final_eval.episode_rewards)
+    with pytest.raises(TrainingError, match="state width"):
+        evaluate_checkpoint(out / D3_NAME, task="FetchPushDense", evaluation=TINY_EVAL)
+    card = {
+        "task": "FetchReachDense",
+        "policy": {"config": small_config.to_dict(), "policy_steps": 6, "seed": 3},
+        "cvae": {"key": artifact.key},
+        "dataset": {"fingerprint": "abc"},
+        "files": {"policy": D3_NAME},
+    }
+    (out / MODEL_CARD_NAME).write_text(json.dumps(card))
+    policy = load_policy(out)  # the export directory works too
+    assert policy.info.task == "FetchReachDense" and policy.info.config == small_config
+    assert (policy.info.cvae_key, policy.info.seed, policy.info.policy_steps) == (artifact.key, 3, 6)
+    again = evaluate_checkpoint(out, evaluation=TINY_EVAL)
+    np.testing.assert_array_equal(again.episode_rewards, r.final_eval.episode_rewards)
+    (out / MODEL_CARD_NAME).write_text(json.dumps({**card, "files": {"policy": "other.d3"}}))
+    assert load_policy(out / D3_NAME).info.task is None  # a card about another file is not this one's
+    (out / MODEL_CARD_NAME).write_text(json.dumps({**card, "policy": {"config": {"nope": 1}}}))
+    with pytest.raises(TrainingError, match="malformed model card"):
+        load_policy(out / D3_NAME)
