@@ -1,13 +1,60 @@
-"""``autorl collect`` and ``autorl dataset info``: the data stage's commands."""
+"""``autorl collect`` and ``autorl dataset info``: the data stage's commands.
+
+Also :func:`refuse_overwrite`, the one check every command with an output path runs first:
+an output that would replace one of the command's inputs is refused before any work.
+"""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from autorl.cli._app import app, cli_errors, print_json
+
+__all__ = ["dataset_app", "refuse_overwrite", "sqlite_path"]
+
+
+def sqlite_path(url: str | None) -> Path | None:
+    """The database file of a ``sqlite:///…`` URL (None for another backend, or no URL)."""
+    if not url:
+        return None
+    from autorl.study._checks import sqlite_file
+
+    return sqlite_file(url)
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.exists() and b.exists():
+        try:
+            return os.path.samefile(a, b)
+        except OSError:
+            pass
+    return a.expanduser().resolve() == b.expanduser().resolve()
+
+
+def refuse_overwrite(outputs: Mapping[str, Path | None], inputs: Mapping[str, Path | None]) -> None:
+    """Refuse, before any work, an output path that is one of the inputs (by any spelling or link).
+
+    Args:
+        outputs: option name → a path the command writes (None: not given).
+        inputs: option name → a path the command reads (None: not given).
+
+    Raises:
+        SpecError: ``--out reach.h5: would overwrite the input DATASET reach.h5; choose another path``.
+    """
+    from autorl.errors import SpecError
+
+    for out_name, out in outputs.items():
+        if out is None:
+            continue
+        for in_name, src in inputs.items():
+            if src is not None and _same(Path(out), Path(src)):
+                raise SpecError(f"{out_name} {out}: would overwrite the input {in_name} {src}; choose another path")
+
 
 dataset_app = typer.Typer(help="Inspect offline datasets.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -43,7 +90,11 @@ def collect(
     Example: autorl collect --task FetchReachDense --behaviour scripted --episodes 200 --out reach.h5
     """
     from autorl.data import collect_to_file, summarize_dataset
+    from autorl.errors import SpecError
 
+    if out.is_dir():
+        raise SpecError(f"--out {out}: is a directory; give the HDF5 file to write, e.g. {out / 'data.h5'}")
+    refuse_overwrite({"--out": out}, {"--models-dir": models_dir})
     ds = collect_to_file(
         out,
         task=task,

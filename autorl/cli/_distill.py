@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from autorl.cli._app import app, cli_errors, print_json
+from autorl.cli._data import refuse_overwrite
 
 __all__ = ["distill_app"]
 
@@ -110,6 +111,8 @@ def distill_run(
     from autorl.data import load_dataset, save_dataset
     from autorl.distill import distill_dataset
 
+    report = out.with_name(out.stem + ".distill.json")
+    refuse_overwrite({"--out": out, "its report": report}, {"DATASET": dataset})
     config = _config(
         alpha=alpha,
         k=k,
@@ -126,7 +129,6 @@ def distill_run(
     result = distill_dataset(ds, config, cache_dir=_cache_dir(cache_dir, no_cache), progress=progress)
     save_dataset(result.dataset, out)
     summary = result.to_dict() | {"input": str(dataset), "out": str(out)}
-    report = out.with_name(out.stem + ".distill.json")
     atomic_write_text(report, canonical_json(summary))
     summary["report"] = str(report)
     if json_out:
@@ -173,8 +175,13 @@ def distill_k_sweep(
     from autorl._fs import atomic_write_text, canonical_json
     from autorl.data import load_dataset
     from autorl.distill import KSweepConfig, sweep_k
+    from autorl.errors import SpecError
     from autorl.report import plot_k_sensitivity
 
+    if out.exists() and not out.is_dir():
+        raise SpecError(f"--out {out}: is a file; k-sweep writes k_sweep.json and k_sweep.html into a directory")
+    json_path, html_path = out / "k_sweep.json", out / "k_sweep.html"
+    refuse_overwrite({"--out": json_path, "its figure": html_path}, {"DATASET": dataset})
     dconfig = _config(
         alpha=alpha,
         k=1,  # replaced by each K
@@ -198,7 +205,6 @@ def distill_k_sweep(
     ds = load_dataset(dataset)
     result = sweep_k(ds, config, cache_dir=_cache_dir(cache_dir, no_cache), progress=progress)
     out.mkdir(parents=True, exist_ok=True)
-    json_path, html_path = out / "k_sweep.json", out / "k_sweep.html"
     payload = result.to_dict() | {"input": str(dataset)}
     atomic_write_text(json_path, canonical_json(payload))
     atomic_write_text(html_path, plot_k_sensitivity(result).to_html(include_plotlyjs=True, full_html=True))

@@ -14,6 +14,7 @@ from typing import Annotated, Any
 import typer
 
 from autorl.cli._app import app, cli_errors, fail, print_json
+from autorl.cli._data import refuse_overwrite
 
 
 def _command(spec: Path, scale: str, train_seeds: int, workers: int, out: Path | None) -> str:
@@ -48,6 +49,10 @@ def reproduce(
 
     if scale not in ("smoke", "cpu", "paper"):
         raise fail(f"--scale: must be smoke, cpu or paper, got {scale!r}")
+    if out is not None:
+        if out.exists() and not out.is_dir():
+            raise fail(f"--out {out}: is a file; give the results root directory")
+        refuse_overwrite({"--out": out}, {"SPEC": spec})
     log = None if json_out else (lambda m: typer.echo(m, err=True))
     result = run_reproduction(
         spec,

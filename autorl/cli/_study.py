@@ -40,13 +40,25 @@ def _print_summary(summary: dict[str, Any]) -> None:
 @cli_errors
 def optimize(
     spec: Annotated[Path, typer.Argument(help="YAML study spec, e.g. studies/quickstart.yaml.")],
-    n_trials: Annotated[int | None, typer.Option(help="Total COMPLETE+PRUNED trials (default: the spec's).")] = None,
-    workers: Annotated[int, typer.Option(help="Local worker processes sharing the storage.")] = 1,
+    n_trials: Annotated[
+        int | None, typer.Option(help="Total COMPLETE+PRUNED trials, ≥ 1 (default: the spec's).")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Local worker processes sharing the storage (1–64).")] = 1,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
+    allow_spec_change: Annotated[
+        bool,
+        typer.Option(
+            "--allow-spec-change",
+            help="Resume a study created with another spec or dataset (the change is recorded in the study).",
+        ),
+    ] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run (or resume) a study: each latent space trained once, reused by many pruned trials.
+
+    Resuming with a spec or dataset that differs from the one the study was created with is
+    refused (with the diff) unless --allow-spec-change.
 
     Example: autorl optimize studies/quickstart.yaml --workers 2
     """
@@ -55,14 +67,31 @@ def optimize(
     s = load_spec(spec)
     log = None if json_out else (lambda m: typer.echo(m))
     study = run_study(
-        s, n_trials=n_trials, workers=workers, storage=storage, study_name=study_name, log=log, progress=not json_out
+        s,
+        n_trials=n_trials,
+        workers=workers,
+        storage=storage,
+        study_name=study_name,
+        log=log,
+        progress=not json_out,
+        allow_spec_change=allow_spec_change,
     )
     summary = summarize_study(study, storage or s.storage_url).to_dict()
     if json_out:
         print_json(summary)
     else:
         _print_summary(summary)
-        typer.echo(f"inspect: autorl dashboard --storage {storage or s.storage_url} --artifacts {s.artifacts_dir}")
+        shown = _hide_password(storage or s.storage_url)
+        typer.echo(f"inspect: autorl dashboard --storage {shown} --artifacts {s.artifacts_dir}")
+
+
+def _hide_password(url: str) -> str:
+    import sqlalchemy as sa
+
+    try:
+        return sa.make_url(url).render_as_string(hide_password=True)
+    except (sa.exc.ArgumentError, ValueError):
+        return url
 
 
 @app.command()
@@ -72,9 +101,19 @@ def worker(
     storage: Annotated[str, typer.Option(help="Shared storage, e.g. postgresql://user@host/db.")],
     study_name: Annotated[str | None, typer.Option(help="Study name (default: the spec's).")] = None,
     artifacts: Annotated[str | None, typer.Option(help="Shared artifact root (default: the spec's).")] = None,
-    n_trials: Annotated[int | None, typer.Option(help="Total trials of the study.")] = None,
+    n_trials: Annotated[int | None, typer.Option(help="Total trials of the study, ≥ 1.")] = None,
+    allow_spec_change: Annotated[
+        bool,
+        typer.Option(
+            "--allow-spec-change",
+            help="Join a study created with another spec or dataset (the change is recorded in the study).",
+        ),
+    ] = False,
 ) -> None:
     """Join an existing study from another machine and run trials until the study is done.
+
+    The spec and dataset must be the ones the study was created with (else refused, with the
+    diff, unless --allow-spec-change); the worker's sampler seed is made unique in the study.
 
     Example: autorl worker studies/reach-cpu.yaml --storage postgresql://autorl@db/autorl --artifacts /shared/autorl
     """
@@ -83,7 +122,7 @@ def worker(
     s = load_spec(spec)
     if artifacts is not None:
         s = s.model_copy(update={"storage": s.storage.model_copy(update={"artifacts": artifacts})})
-    join_study(s, storage=storage, study_name=study_name, n_trials=n_trials)
+    join_study(s, storage=storage, study_name=study_name, n_trials=n_trials, allow_spec_change=allow_spec_change)
 
 
 @app.command()
@@ -166,7 +205,9 @@ def report(
 
     Example: autorl report quickstart --out dashboards/quickstart.html
     """
+    from autorl.cli._data import refuse_overwrite, sqlite_path
     from autorl.report import write_study_report
 
+    refuse_overwrite({"--out": out}, {"--storage": sqlite_path(storage), "--artifacts": artifacts})
     path = write_study_report(study_name=study, storage=storage, artifacts=artifacts, out=out)
     typer.echo(f"wrote {path}")

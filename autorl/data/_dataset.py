@@ -46,6 +46,28 @@ FORMAT_VERSION = 1
 FloatArray = npt.NDArray[np.float32]
 
 
+class MetadataError(ValueError):
+    """A metadata field has the wrong shape; the message starts with its name (``metadata.layout: …``)."""
+
+
+def _layout_from(value: Any) -> dict[str, list[int]]:
+    if not isinstance(value, dict):
+        raise MetadataError(
+            "metadata.layout: must be a mapping of observation, achieved_goal, desired_goal to [start, stop], "
+            f"got {value!r}"
+        )
+    out: dict[str, list[int]] = {}
+    for name, pair in value.items():
+        if not (
+            isinstance(pair, (list, tuple))
+            and len(pair) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+        ):
+            raise MetadataError(f"metadata.layout.{name}: must be [start, stop] (two integers), got {pair!r}")
+        out[str(name)] = [int(pair[0]), int(pair[1])]
+    return out
+
+
 @dataclass(frozen=True, kw_only=True)
 class DatasetMetadata:
     """What a dataset is: kept in the file, hashed into the fingerprint."""
@@ -82,11 +104,15 @@ class DatasetMetadata:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DatasetMetadata:
+        """The metadata of a file; a malformed ``layout`` or ``behaviours`` raises :class:`MetadataError`."""
+        behaviours = data["behaviours"]
+        if not isinstance(behaviours, (list, tuple)) or not all(isinstance(b, str) for b in behaviours):
+            raise MetadataError(f"metadata.behaviours: must be a list of labels, got {behaviours!r}")
         return cls(
             task=str(data["task"]),
             env_id=str(data["env_id"]),
-            layout={k: [int(x) for x in v] for k, v in data["layout"].items()},
-            behaviours=tuple(str(b) for b in data["behaviours"]),
+            layout=_layout_from(data["layout"]),
+            behaviours=tuple(behaviours),
             behaviour_policy=str(data["behaviour_policy"]),
             seed=int(data["seed"]),
             generator=str(data["generator"]),
@@ -218,6 +244,12 @@ class OfflineDataset:
         except DatasetError as exc:
             fail(str(exc))
             raise  # unreachable; keeps type checkers happy
+        expected = task.layout.to_dict()
+        layout = self.metadata.layout
+        if set(layout) != set(expected):
+            fail(f"metadata.layout: must have the keys {', '.join(expected)}, got {', '.join(layout) or 'none'}")
+        if {k: list(v) for k, v in layout.items()} != expected:
+            fail(f"metadata.layout: must be {expected} for {task.name}, got {layout}")
         n = self.observations.shape[0]
         if n == 0:
             fail("dataset is empty (0 transitions); collect some episodes first")
@@ -247,8 +279,9 @@ class OfflineDataset:
             fail(f"final_observations has shape {self.final_observations.shape}, expected ({e}, {task.state_size})")
         if self.episode_behaviour.shape != (e,):
             fail(f"episode_behaviour has shape {self.episode_behaviour.shape}, expected ({e},)")
-        if e and (self.episode_behaviour.min() < 0 or self.episode_behaviour.max() >= len(self.metadata.behaviours)):
-            fail("episode_behaviour indexes outside metadata.behaviours")
+        wrong = _bad_behaviour(self.episode_behaviour, len(self.metadata.behaviours))
+        if wrong is not None:
+            fail(wrong)
 
 
 # -- I/O -------------------------------------------------------------------------------------
@@ -275,14 +308,48 @@ def save_dataset(dataset: OfflineDataset, path: str | os.PathLike[str]) -> str:
 
 
 _REQUIRED = ("observations", "actions", "rewards", "terminals", "timeouts")
+_PER_EPISODE = ("autorl/final_observations", "autorl/episode_behaviour")
+
+
+def _bad_behaviour(values: np.ndarray[Any, Any], n_labels: int) -> str | None:
+    """Why ``values`` are not episode indices into ``n_labels`` behaviour labels (None: they are)."""
+    if values.size == 0:
+        return None
+    bad = np.flatnonzero((values < 0) | (values >= n_labels))
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    return (
+        f"autorl/episode_behaviour: must index metadata.behaviours (0..{n_labels - 1}), "
+        f"got {int(values[i])} at episode {i}"
+    )
+
+
+def _read_array(h5: Any, name: str, src: str, *, per: str) -> np.ndarray[Any, Any]:
+    """The values of HDF5 dataset ``name``, refusing groups, scalars and non-numeric dtypes by name."""
+    import h5py
+
+    obj = h5.get(name)
+    if obj is None:
+        raise DatasetError(f"{src}: {name}: missing; was it written by autorl collect?")
+    if not isinstance(obj, h5py.Dataset):
+        kind = "an HDF5 group" if isinstance(obj, h5py.Group) else f"a {type(obj).__name__}"
+        raise DatasetError(f"{src}: {name}: must be an array, found {kind}")
+    if obj.shape is None or len(obj.shape) == 0:
+        raise DatasetError(f"{src}: {name}: must be an array with one entry per {per}, got a 0-d (scalar) value")
+    if obj.dtype.kind not in "biuf":
+        raise DatasetError(f"{src}: {name}: must hold numbers, got dtype {obj.dtype}")
+    return np.asarray(obj[()])
 
 
 def load_dataset(path: str | os.PathLike[str], *, verify_fingerprint: bool = True) -> OfflineDataset:
     """Read and validate a dataset written by :func:`save_dataset`.
 
     Raises:
-        DatasetError: the file is missing, not HDF5, truncated, lacks arrays or metadata, is
-            internally inconsistent, or its content no longer matches its fingerprint.
+        DatasetError: the file is missing, not HDF5, truncated, lacks arrays or metadata, holds
+            a group, a scalar or non-numeric values where an array belongs, has a malformed
+            metadata field, is internally inconsistent, or its content no longer matches its
+            fingerprint. The message names the file and the field.
     """
     import h5py
 
@@ -303,16 +370,22 @@ def load_dataset(path: str | os.PathLike[str], *, verify_fingerprint: bool = Tru
                 raise DatasetError(f"{src}: no autorl_metadata attribute; was it written by autorl collect?")
             try:
                 meta = DatasetMetadata.from_dict(json.loads(str(h5.attrs["autorl_metadata"])))
-            except (ValueError, KeyError, TypeError) as exc:
+            except MetadataError as exc:
+                raise DatasetError(f"{src}: {exc}") from None
+            except KeyError as exc:
+                raise DatasetError(f"{src}: autorl_metadata lacks {exc.args[0]!r}") from None
+            except (ValueError, TypeError, AttributeError) as exc:
                 raise DatasetError(f"{src}: unreadable autorl_metadata ({exc})") from None
             stored_fp = str(h5.attrs.get("autorl_fingerprint", ""))
-            arrays: dict[str, Any] = {k: h5[k][()] for k in _REQUIRED}
-            final = h5["autorl/final_observations"][()] if "autorl/final_observations" in h5 else None
-            behaviour = h5["autorl/episode_behaviour"][()] if "autorl/episode_behaviour" in h5 else None
+            arrays = {k: _read_array(h5, k, src, per="transition") for k in _REQUIRED}
+            final, behaviour = (_read_array(h5, k, src, per="episode") for k in _PER_EPISODE)
     except OSError as exc:
         raise DatasetError(f"{src}: HDF5 read failed (truncated file?): {exc}") from None
-    if final is None or behaviour is None:
-        raise DatasetError(f"{src}: missing autorl/final_observations or autorl/episode_behaviour")
+    if behaviour.dtype.kind not in "iu":
+        raise DatasetError(f"{src}: autorl/episode_behaviour: must hold integers, got dtype {behaviour.dtype}")
+    bad = _bad_behaviour(behaviour.reshape(-1), len(meta.behaviours))  # before the int16 cast can wrap a value
+    if bad is not None:
+        raise DatasetError(f"{src}: {bad}")
     ds = OfflineDataset(
         observations=np.asarray(arrays["observations"], dtype=np.float32),
         actions=np.asarray(arrays["actions"], dtype=np.float32),

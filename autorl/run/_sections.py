@@ -12,7 +12,7 @@ frozen config with its own validation (``DistillConfig``, ``CVAEConfig``, ``Poli
 * :func:`format_errors` — one line for a pydantic error, with the key path of every problem.
   A :class:`~autorl.errors.ConfigError` is re-pathed under the section's key from its
   attributes (``distill.k: must be an integer ≥ 1, got 0``); no message is parsed;
-* :func:`read_yaml` — ``yaml.safe_load`` with one-line errors;
+* :func:`read_yaml` — a safe YAML load with one-line errors (bad UTF-8, bad YAML, a repeated key);
 * :class:`DatasetSpec` — the ``dataset:`` section both specs share (path + collect).
 """
 
@@ -148,13 +148,85 @@ def format_errors(
     return "; ".join(dict.fromkeys(parts))
 
 
+class _DuplicateKeyError(yaml.YAMLError):
+    """A mapping repeats a key (YAML requires unique keys; PyYAML would silently keep the last)."""
+
+    def __init__(self, key: str, line: int, where: str) -> None:
+        super().__init__(f"line {line}: duplicate key {key!r} {where}")
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key repeated in any mapping, at any depth.
+
+    The composed node tree is walked before construction, so the error names the key, its
+    line and the key path of the mapping that repeats it. Merge keys (``<<``) may still
+    override merged values, as YAML allows.
+    """
+
+    def get_single_data(self) -> Any:
+        node = self.get_single_node()
+        if node is None:
+            return None
+        _check_unique_keys(node)
+        return self.construct_document(node)
+
+
+def _check_unique_keys(root: yaml.Node) -> None:
+    stack: list[tuple[yaml.Node, str]] = [(root, "")]
+    visited: set[int] = set()
+    while stack:
+        node, path = stack.pop()
+        if id(node) in visited:  # an alias: checked where its anchor is
+            continue
+        visited.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            seen: set[tuple[str, str]] = set()
+            for key_node, value_node in node.value:
+                if key_node.tag == _MERGE_TAG:
+                    stack.append((value_node, path))
+                    continue
+                if isinstance(key_node, yaml.ScalarNode):
+                    ident = (key_node.tag, key_node.value)
+                    if ident in seen:
+                        where = f"in {path}" if path else "at the top level"
+                        raise _DuplicateKeyError(key_node.value, key_node.start_mark.line + 1, where)
+                    seen.add(ident)
+                    child = f"{path}.{key_node.value}" if path else str(key_node.value)
+                else:
+                    child = path
+                stack.append((value_node, child))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend((item, f"{path}[{i}]") for i, item in enumerate(node.value))
+
+
 def read_yaml(path: str | os.PathLike[str], *, what: str) -> tuple[Path, Any]:
-    """``yaml.safe_load`` a spec file; a missing file or bad YAML is a one-line :class:`SpecError`."""
+    """Load a YAML spec file safely; every problem is a one-line :class:`SpecError`.
+
+    Refuses a missing file, text that is not UTF-8 (names the first bad byte), bad YAML
+    (names the line), and a key repeated in any mapping
+    (``spec.yaml: line 12: duplicate key 'delta' in latent``). No arbitrary objects are
+    constructed (a ``yaml.SafeLoader``).
+    """
     p = Path(path)
     if not p.is_file():
         raise SpecError(f"{p}: no such {what}")
     try:
-        return p, yaml.safe_load(p.read_text())
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise SpecError(f"{p}: cannot read the {what} ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise SpecError(
+            f"{p}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); save the file as UTF-8"
+        ) from None
+    try:
+        return p, yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass
+    except _DuplicateKeyError as exc:
+        raise SpecError(f"{p}: {exc}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""

@@ -5,6 +5,8 @@
 * :func:`optimize` — create or resume the study and run it (the Python API of
   ``autorl optimize``); :func:`join_study` — ``autorl worker``.
 * :func:`compute_report` — the ledger's per-trial and total compute (``autorl compute``).
+* :func:`reap_orphans` — fail and re-queue trials whose worker died before its first heartbeat
+  (database time); :func:`spec_hash` — what a study refuses to be resumed with a different one of.
 """
 
 from __future__ import annotations
@@ -13,9 +15,12 @@ from typing import Any
 
 import optuna
 
+from autorl.study._checks import MAX_WORKERS
+from autorl.study._identity import spec_hash, spec_identity
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
 from autorl.study._objective import Objective, SearchSpace
 from autorl.study._optuna import build_pruner, build_sampler
+from autorl.study._reaper import mark_study
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
 from autorl.study._space import CategoricalParam, FloatParam, IntParam, space_section, suggest
 from autorl.study._spec import BUDGET_PRESETS, LATENT_PARAMS, StudySpec, load_spec, parse_spec
@@ -23,6 +28,7 @@ from autorl.study._spec import BUDGET_PRESETS, LATENT_PARAMS, StudySpec, load_sp
 __all__ = [
     "BUDGET_PRESETS",
     "LATENT_PARAMS",
+    "MAX_WORKERS",
     "CategoricalParam",
     "ComputeReport",
     "FloatParam",
@@ -38,12 +44,15 @@ __all__ = [
     "compute_report",
     "join_study",
     "load_spec",
+    "mark_study",
     "optimize",
     "parse_spec",
     "prepare_dataset",
     "reap_orphans",
     "run_study",
     "space_section",
+    "spec_hash",
+    "spec_identity",
     "suggest",
     "summarize_study",
 ]
@@ -69,7 +78,7 @@ def optimize(
         storage: SQLAlchemy URL overriding the spec's.
         study_name: overrides the spec's name.
         workers: local worker processes.
-        **kwargs: forwarded to :func:`run_study` (``log``, ``progress``).
+        **kwargs: forwarded to :func:`run_study` (``log``, ``progress``, ``allow_spec_change``).
 
     Example:
         >>> import autorl

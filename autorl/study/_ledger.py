@@ -1,7 +1,10 @@
 """The compute ledger: per-trial CVAE/policy/evaluation cost, in the study's own database.
 
 One row per (study, trial number) in ``autorl_trial_compute``, next to Optuna's tables
-(DESIGN.md §3 "Ledger"). The study's compute saved is a query over it:
+(DESIGN.md §3 "Ledger"). The same metadata holds the runner's two coordination tables,
+created with it: ``autorl_orphan_watch`` (:func:`autorl.study.reap_orphans`) and
+``autorl_study_workers`` (each worker's number within its study, which seeds its sampler).
+The study's compute saved is a query over the ledger:
 
 * ``cvae_seconds_trained``: CVAE seconds actually spent (trials that trained their key);
 * ``cvae_seconds_saved``: for every reuse, the artifact's recorded training cost;
@@ -23,7 +26,7 @@ from autorl._db import create_engine, retrying
 if TYPE_CHECKING:
     from autorl.run import RunRecord
 
-__all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report"]
+__all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report", "ensure_tables"]
 
 _metadata = sa.MetaData()
 
@@ -49,6 +52,36 @@ trial_compute = sa.Table(
     sa.Column("recorded_at", sa.Float, nullable=False),
     sa.UniqueConstraint("study_name", "trial_number", name="uq_autorl_trial_compute"),
 )
+
+orphan_watch = sa.Table(
+    "autorl_orphan_watch",
+    _metadata,
+    # a RUNNING trial without a heartbeat, and when the reaper first saw it so (the database's clock)
+    sa.Column("trial_id", sa.Integer, primary_key=True, autoincrement=False),
+    sa.Column("study_name", sa.String(512), nullable=False, index=True),
+    sa.Column("trial_number", sa.Integer, nullable=False),
+    sa.Column("first_seen", sa.Float(precision=53), nullable=False),
+)
+"""Orphan candidates of :func:`autorl.study.reap_orphans` (``first_seen``: epoch seconds, DB time)."""
+
+study_workers = sa.Table(
+    "autorl_study_workers",
+    _metadata,
+    sa.Column("id", sa.Integer, primary_key=True, autoincrement=True),
+    sa.Column("study_name", sa.String(512), nullable=False),
+    sa.Column("worker", sa.Integer, nullable=False),
+    sa.Column("host", sa.String(255), nullable=False),
+    sa.Column("pid", sa.Integer, nullable=False),
+    sa.Column("joined_at", sa.Float(precision=53), nullable=False),
+    sa.UniqueConstraint("study_name", "worker", name="uq_autorl_study_workers"),
+)
+"""One row per worker process that joined a study; ``worker`` is its number, unique within the study."""
+
+
+def ensure_tables(engine: sa.Engine) -> None:
+    """Create the study's tables (ledger, orphan watch, workers) if missing, retrying creation races."""
+    # concurrent first-time creation on a fresh DB races (DESIGN.md §5): same retry as the registry's tables
+    retrying("creating the study tables", lambda: _metadata.create_all(engine, checkfirst=True))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,8 +150,7 @@ class Ledger:
 
     def __init__(self, url: str) -> None:
         self._engine = create_engine(url)
-        # concurrent first-time creation on a fresh DB races (DESIGN.md §5): same retry as the registry's tables
-        retrying("creating the ledger table", lambda: _metadata.create_all(self._engine, checkfirst=True))
+        ensure_tables(self._engine)
 
     def record(self, row: TrialCompute) -> None:
         """Insert or replace the row of (study, trial number): a retried write never double-counts."""

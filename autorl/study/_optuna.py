@@ -12,6 +12,7 @@ import optuna
 
 from autorl.errors import SpecError
 from autorl.study._spec import OptunaComponentSpec
+from autorl.study._workers import worker_seed
 
 __all__ = ["build_pruner", "build_sampler", "uses_wilcoxon"]
 
@@ -29,15 +30,27 @@ def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: An
         raise SpecError(f"{kind}.kwargs: {spec.name}({', '.join(kwargs)}) is invalid: {exc}") from None
 
 
-def build_sampler(spec: OptunaComponentSpec, *, seed: int | None) -> optuna.samplers.BaseSampler:
-    """``optuna.samplers.<name>(**kwargs)``; ``seed`` is passed when the sampler takes one and the spec doesn't."""
+def build_sampler(
+    spec: OptunaComponentSpec, *, seed: int | None, worker: int | None = None
+) -> optuna.samplers.BaseSampler:
+    """``optuna.samplers.<name>(**kwargs)``, seeded when the sampler takes a seed.
+
+    The base seed is the spec's ``kwargs.seed`` when given, else ``seed``. With ``worker`` (a
+    number unique within the study, :func:`~autorl.study._workers.register_worker`) the sampler
+    gets :func:`~autorl.study._workers.worker_seed` of (base, worker) instead, so that parallel
+    workers never draw the same sequence; without it (validation) the base seed itself.
+    """
     import inspect
 
     cls = getattr(optuna.samplers, spec.name, None)
-    defaults: dict[str, Any] = {}
-    if isinstance(cls, type) and "seed" in inspect.signature(cls).parameters and "seed" not in spec.kwargs:
-        defaults["seed"] = seed
-    sampler: optuna.samplers.BaseSampler = _component(optuna.samplers, "sampler", spec, **defaults)
+    if not (isinstance(cls, type) and "seed" in inspect.signature(cls).parameters):
+        sampler: optuna.samplers.BaseSampler = _component(optuna.samplers, "sampler", spec)
+        return sampler
+    base = spec.kwargs.get("seed", seed)
+    if worker is not None and isinstance(base, int) and not isinstance(base, bool):
+        base = worker_seed(base, worker)
+    seeded = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "seed": base})
+    sampler = _component(optuna.samplers, "sampler", seeded)
     return sampler
 
 

@@ -1,12 +1,19 @@
-"""Running a study: the dataset first, the study created once, then N worker processes.
+"""Running a study: checks first, the study created once, then N worker processes.
 
 DESIGN.md §5: workers that create a study (or its tables) at the same moment on a fresh
 database die, so the parent creates the study and the tables, then workers only
 ``load_study``. The total budget is counted over COMPLETE and PRUNED trials
 (``MaxTrialsCallback``), so re-running a study resumes it: finished trials are kept and only
-the remainder runs. Heartbeats mark a killed worker's trial FAIL and re-queue it
+the remainder runs.
+
+Before anything is written, the arguments, the dataset (when its file exists), the artifact
+root and the storage are checked (:mod:`autorl.study._checks`), and a study that exists
+already must have been created with the same spec and dataset (:mod:`autorl.study._identity`).
+Every worker, local or remote, registers a number unique within the study that seeds its
+sampler (:mod:`autorl.study._workers`). Heartbeats mark a killed worker's trial FAIL and re-queue it
 (``RetryHeartbeatStaleTrialCallback``); a trial killed before its first heartbeat would stay
-RUNNING forever, so :func:`reap_orphans` fails such trials once their grace period is over.
+RUNNING forever, so :func:`reap_orphans` (:mod:`autorl.study._reaper`) fails and re-queues
+such trials, by the database's clock, before each trial and around the study.
 """
 
 from __future__ import annotations
@@ -20,17 +27,30 @@ from dataclasses import dataclass
 from typing import Any
 
 import optuna
+import sqlalchemy as sa
 from optuna.trial import TrialState
 
 from autorl._db import open_optuna_storage
-from autorl._optuna_compat import heartbeat_trial_ids, study_storage, trial_id
 from autorl.data import OfflineDataset
-from autorl.errors import AutorlError, SpecError
+from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
+from autorl.study._checks import check_artifacts, check_counts, check_storage, existing_dataset, sqlite_file
+from autorl.study._identity import (
+    DATASET_ATTR,
+    SPEC_HASH_ATTR,
+    dataset_change,
+    dataset_changed_message,
+    record_identity,
+    spec_change,
+    spec_changed_message,
+    spec_hash,
+)
 from autorl.study._ledger import Ledger, compute_report
 from autorl.study._objective import Objective, SearchSpace
 from autorl.study._optuna import build_pruner, build_sampler
+from autorl.study._reaper import mark_study, reap_orphans
 from autorl.study._spec import StudySpec
+from autorl.study._workers import register_worker
 
 __all__ = ["StudySummary", "join_study", "prepare_dataset", "reap_orphans", "run_study", "summarize_study"]
 
@@ -46,32 +66,19 @@ def _counted(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=_COUNTED))
 
 
-def reap_orphans(study: optuna.Study, grace_period: float) -> list[int]:
-    """FAIL RUNNING trials that never wrote a heartbeat and started over ``grace_period`` s ago."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        optuna.storages.fail_stale_trials(study)
-    running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
-    if not running:
-        return []
-    beating = heartbeat_trial_ids(study)
-    storage = study_storage(study)
-    now = time.time()
-    reaped = []
-    for t in running:
-        started = t.datetime_start.timestamp() if t.datetime_start else now
-        if trial_id(t) not in beating and now - started > grace_period:
-            storage.set_trial_state_values(trial_id(t), TrialState.FAIL)
-            study.enqueue_trial(t.params, user_attrs={"retried_from": t.number})
-            reaped.append(t.number)
-    return reaped
+def _shown(url: str) -> str:
+    try:
+        return sa.make_url(url).render_as_string(hide_password=True)
+    except (sa.exc.ArgumentError, ValueError):
+        return "<storage>"
 
 
-def _make_study(spec: StudySpec, study_name: str, storage_url: str, *, worker: int, create: bool) -> optuna.Study:
-    storage = open_optuna_storage(storage_url, heartbeat=spec.storage.heartbeat)
-    sampler = build_sampler(spec.sampler, seed=spec.seed + worker)
+def _make_study(
+    spec: StudySpec, study_name: str, storage: str | optuna.storages.BaseStorage, *, worker: int | None, create: bool
+) -> optuna.Study:
+    if isinstance(storage, str):
+        storage = open_optuna_storage(storage, heartbeat=spec.storage.heartbeat)
+    sampler = build_sampler(spec.sampler, seed=spec.seed, worker=worker)
     pruner = build_pruner(spec.pruner)
     if create:
         return optuna.create_study(
@@ -83,6 +90,14 @@ def _make_study(spec: StudySpec, study_name: str, storage_url: str, *, worker: i
             load_if_exists=True,
         )
     return optuna.load_study(study_name=study_name, storage=storage, sampler=sampler, pruner=pruner)
+
+
+def _reap_quietly(study: optuna.Study, spec: StudySpec) -> None:
+    """:func:`reap_orphans` between trials; a storage error there is reported, not fatal."""
+    try:
+        reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
+    except (sa.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError, RegistryError) as exc:
+        print(f"worker: storage error while reaping orphans ({type(exc).__name__}); continuing", file=sys.stderr)
 
 
 def _optimize(
@@ -98,6 +113,7 @@ def _optimize(
     while _counted(study) < n_trials:
         if deadline is not None and time.monotonic() >= deadline:
             break
+        _reap_quietly(study, objective.spec)
         try:
             study.optimize(
                 objective,
@@ -112,14 +128,17 @@ def _optimize(
             time.sleep(1.0)
 
 
-def _worker_main(
-    spec_json: str, study_name: str, storage_url: str, n_trials: int, worker: int, vectorization: str = "sync"
-) -> None:
+def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: int, vectorization: str = "sync") -> None:
+    """One worker process: register a number in the study (its sampler's seed), then run trials."""
+    from autorl._quiet import quiet
+
+    quiet()  # a forkserver/spawn worker re-imports d3rlpy and gymnasium-robotics: keep their notices off
     import torch
 
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = StudySpec.model_validate_json(spec_json)
+    worker = register_worker(storage_url, study_name)
     study = _make_study(spec, study_name, storage_url, worker=worker, create=False)
     objective = Objective(
         spec,
@@ -133,6 +152,13 @@ def _worker_main(
         objective.close()
 
 
+def _existing_study(storage: optuna.storages.BaseStorage, name: str) -> optuna.Study | None:
+    try:
+        return optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return None
+
+
 def run_study(
     spec: StudySpec,
     *,
@@ -143,36 +169,60 @@ def run_study(
     search_space: SearchSpace | None = None,
     log: Callable[[str], None] | None = None,
     progress: bool = True,
+    allow_spec_change: bool = False,
 ) -> optuna.Study:
     """Create (or resume) the spec's study and run it to ``n_trials`` COMPLETE+PRUNED trials.
 
     Args:
         spec: the validated study spec.
         n_trials: total trials (default: the budget's); already finished ones count.
-        workers: local worker processes sharing the storage (1: run in this process).
+        workers: local worker processes sharing the storage (1: run in this process; at most
+            :data:`~autorl.study._checks.MAX_WORKERS`).
         storage: overrides the spec's storage URL.
         study_name: overrides the spec's name.
         search_space: a ``search_space(trial) -> dict`` replacing the spec's policy space
             (in-process only: ``workers`` must be 1).
         log: where per-trial progress lines go.
         progress: show progress bars for dataset collection.
+        allow_spec_change: resume a study created with another spec or dataset (the change is
+            recorded in its ``spec_changes`` user attr) instead of refusing.
+
+    Raises:
+        AutorlError: bad arguments, dataset, artifact root or storage (checked before anything
+            is written), or a spec/dataset that differs from the study's (one line, with the diff).
     """
     if search_space is not None and workers != 1:
         raise SpecError("workers: a Python search_space callable runs in-process only; use workers=1")
-    if workers < 1:
-        raise SpecError(f"workers: must be ≥ 1, got {workers}")
+    check_counts(n_trials=n_trials, workers=workers)
     url = storage or spec.storage_url
     name = study_name or spec.name
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))
-    # everything that can reject the spec runs before the database is touched
+    # everything that can reject the input runs before anything is written
     build_sampler(spec.sampler, seed=spec.seed)
     build_pruner(spec.pruner)
-    prepare_dataset(spec, progress=progress)
-    study = _make_study(spec, name, url, worker=0, create=True)
+    dataset = existing_dataset(spec)
+    check_artifacts(spec.artifacts_dir)
+    check_storage(url)
+    optuna_storage = open_optuna_storage(url, heartbeat=spec.storage.heartbeat)
+    existing = _existing_study(optuna_storage, name)
+    attrs: dict[str, Any] = dict(existing.user_attrs) if existing is not None else {}
+    diff = spec_change(attrs, spec) if existing is not None else None
+    if diff and not allow_spec_change:
+        raise SpecError(spec_changed_message(diff))
+    fingerprint = (dataset if dataset is not None else prepare_dataset(spec, progress=progress)).fingerprint()
+    del dataset  # the objective loads its own copy
+    data_change = dataset_change(attrs, fingerprint)
+    if data_change and not allow_spec_change:
+        raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
+    study = _make_study(spec, name, optuna_storage, worker=None, create=True)
     Ledger(url).dispose()  # our tables exist before any worker starts
-    study.set_user_attr("spec", spec.model_dump(mode="json"))
-    reap_orphans(study, spec.storage.grace_period)
+    record_identity(
+        study, spec, fingerprint, diff=diff, data_change=data_change, previous_hash=attrs.get(SPEC_HASH_ATTR)
+    )
+    mark_study(study, spec.storage.heartbeat)
+    reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     if workers == 1:
+        study.sampler = build_sampler(spec.sampler, seed=spec.seed, worker=register_worker(url, name))
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
         try:
             _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)
@@ -181,8 +231,8 @@ def run_study(
     else:
         ctx: Any = mp.get_context("spawn" if os.name == "nt" else "forkserver")
         procs = [
-            ctx.Process(target=_worker_main, args=(spec.model_dump_json(), name, url, total, w), daemon=False)
-            for w in range(workers)
+            ctx.Process(target=_worker_main, args=(spec.model_dump_json(), name, url, total), daemon=False)
+            for _ in range(workers)
         ]
         for p in procs:
             p.start()
@@ -196,22 +246,53 @@ def run_study(
         failed = [p.exitcode for p in procs if p.exitcode != 0]
         if failed:
             print(f"warning: {len(failed)} worker(s) exited with codes {failed}", file=sys.stderr)
-    reap_orphans(study, spec.storage.grace_period)
+    reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     totals = compute_report(url, name).totals
     study.set_user_attr("compute", totals)
     return study
 
 
-def join_study(spec: StudySpec, *, storage: str, study_name: str | None = None, n_trials: int | None = None) -> None:
-    """``autorl worker``: join an existing study from another machine and run trials until done."""
+def join_study(
+    spec: StudySpec,
+    *,
+    storage: str,
+    study_name: str | None = None,
+    n_trials: int | None = None,
+    allow_spec_change: bool = False,
+) -> None:
+    """``autorl worker``: join an existing study from another machine and run trials until done.
+
+    The same checks as :func:`run_study` come first; the study must exist (``autorl optimize``
+    creates it) and have been created with the same spec and dataset unless
+    ``allow_spec_change``.
+    """
+    check_counts(n_trials=n_trials)
     name = study_name or spec.name
-    prepare_dataset(spec, progress=False)
-    try:
-        optuna.load_study(study_name=name, storage=open_optuna_storage(storage, heartbeat=spec.storage.heartbeat))
-    except KeyError:
-        raise AutorlError(f"no study {name!r} in {storage}; start it with `autorl optimize` first") from None
+    missing = f"no study {name!r} in {_shown(storage)}; start it with `autorl optimize` first"
+    dataset = existing_dataset(spec)
+    check_artifacts(spec.artifacts_dir)
+    db_file = sqlite_file(storage)
+    if db_file is not None and not db_file.is_file():  # opening it would create an empty database
+        raise AutorlError(missing)
+    check_storage(storage)
+    study = _existing_study(open_optuna_storage(storage, heartbeat=spec.storage.heartbeat), name)
+    if study is None:
+        raise AutorlError(missing)
+    attrs = dict(study.user_attrs)
+    diff = spec_change(attrs, spec)
+    if diff and not allow_spec_change:
+        raise SpecError(spec_changed_message(diff))
+    fingerprint = (dataset if dataset is not None else prepare_dataset(spec, progress=False)).fingerprint()
+    del dataset  # the objective loads its own copy
+    data_change = dataset_change(attrs, fingerprint)
+    if data_change and not allow_spec_change:
+        raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
+    if attrs.get(SPEC_HASH_ATTR) != spec_hash(spec) or attrs.get(DATASET_ATTR) != fingerprint:  # adopted or allowed
+        record_identity(
+            study, spec, fingerprint, diff=diff, data_change=data_change, previous_hash=attrs.get(SPEC_HASH_ATTR)
+        )
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))
-    _worker_main(spec.model_dump_json(), name, storage, total, worker=os.getpid() % 1000, vectorization="auto")
+    _worker_main(spec.model_dump_json(), name, storage, total, vectorization="auto")
 
 
 @dataclass(frozen=True, kw_only=True)

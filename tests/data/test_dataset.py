@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -173,3 +176,84 @@ def test_save_refuses_invalid_and_leaves_nothing(tmp_path: Path, reach_dataset: 
     with pytest.raises(DatasetError):
         save_dataset(bad, path)
     assert list(tmp_path.iterdir()) == []
+
+
+# -- bad input written by other producers: a wrong kind of HDF5 object or value, named by field --
+def _edited(tmp_path: Path, ds: OfflineDataset, edit: Callable[[h5py.File], None]) -> Path:
+    """A copy of ``ds``'s file with ``edit`` applied to the raw HDF5 (keeps the stored fingerprint)."""
+    path = _write(tmp_path, ds)
+    with h5py.File(path, "r+") as h5:
+        edit(h5)
+    return path
+
+
+def _replace(name: str, value: Any) -> Callable[[h5py.File], None]:
+    def edit(h5: h5py.File) -> None:
+        del h5[name]
+        h5.create_dataset(name, data=value)
+
+    return edit
+
+
+def _group(name: str) -> Callable[[h5py.File], None]:
+    def edit(h5: h5py.File) -> None:
+        del h5[name]
+        h5.create_group(name).create_dataset("x", data=np.zeros(3))
+
+    return edit
+
+
+def _metadata(**changes: Any) -> Callable[[h5py.File], None]:
+    def edit(h5: h5py.File) -> None:
+        meta = json.loads(str(h5.attrs["autorl_metadata"]))
+        meta.update(changes)
+        h5.attrs["autorl_metadata"] = json.dumps(meta)
+
+    return edit
+
+
+def _behaviour(value: Any, dtype: Any) -> Callable[[h5py.File], None]:
+    def edit(h5: h5py.File) -> None:
+        arr = np.asarray(h5["autorl/episode_behaviour"][()]).astype(dtype)
+        arr[1] = value
+        del h5["autorl/episode_behaviour"]
+        h5.create_dataset("autorl/episode_behaviour", data=arr)
+
+    return edit
+
+
+READ_LAYOUT = {"observation": [0, 10], "achieved_goal": [10, 13], "desired_goal": [13, 16]}
+
+
+@pytest.mark.parametrize(
+    ("edit", "fragments"),
+    [
+        (_replace("rewards", np.float32(1.0)), ["rewards: must be an array with one entry per transition, got a 0-d"]),
+        (_replace("observations", np.float32(0.0)), ["observations: must be an array", "0-d"]),
+        (_replace("terminals", np.array([b"yes", b"no"])), ["terminals: must hold numbers, got dtype |S3"]),
+        (_replace("actions", np.array(["a", "b"], dtype=h5py.string_dtype())), ["actions: must hold numbers"]),
+        (_group("observations"), ["observations: must be an array, found an HDF5 group"]),
+        (_group("autorl/final_observations"), ["autorl/final_observations: must be an array, found an HDF5 group"]),
+        (_group("autorl"), ["autorl/final_observations: missing"]),
+        (_metadata(layout=[[0, 10], [10, 13], [13, 16]]), ["metadata.layout: must be a mapping"]),
+        (
+            _metadata(layout={**READ_LAYOUT, "observation": [0, 10, 3]}),
+            ["metadata.layout.observation: must be [start, stop] (two integers), got [0, 10, 3]"],
+        ),
+        (_metadata(layout={**READ_LAYOUT, "observation": 10}), ["metadata.layout.observation: must be [start, stop]"]),
+        (
+            _metadata(layout={**READ_LAYOUT, "desired_goal": [13, 17]}),
+            ["metadata.layout: must be", "for FetchReachDense", "[13, 17]"],
+        ),
+        (_metadata(layout={"observation": [0, 10]}), ["metadata.layout: must have the keys"]),
+        (_behaviour(7, np.int16), ["autorl/episode_behaviour: must index metadata.behaviours", "got 7 at episode 1"]),
+        (_behaviour(-1, np.int16), ["autorl/episode_behaviour", "got -1 at episode 1"]),
+        (_behaviour(65536, np.int64), ["autorl/episode_behaviour", "got 65536 at episode 1"]),  # wrapped to 0 before
+        (_behaviour(0.5, np.float32), ["autorl/episode_behaviour: must hold integers, got dtype float32"]),
+        (_metadata(behaviours="expert"), ["metadata.behaviours: must be a list of labels"]),
+    ],
+)
+def test_malformed_fields_are_named(
+    tmp_path: Path, reach_dataset: OfflineDataset, edit: Callable[[h5py.File], None], fragments: list[str]
+) -> None:
+    _assert_error(_edited(tmp_path, reach_dataset, edit), *fragments)

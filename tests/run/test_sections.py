@@ -277,6 +277,43 @@ def test_read_yaml_invalid_yaml_names_the_line(tmp_path: Path, text: str, line: 
     assert info.value.__suppress_context__
 
 
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("name: a\ntask: t\nname: b\n", "line 3: duplicate key 'name' at the top level"),
+        ("latent:\n  delta: 0.1\n  window: 5\n  delta: 0.2\n", "line 4: duplicate key 'delta' in latent"),
+        (
+            "policy:\n  actor_learning_rate:\n    type: float\n    low: 0.1\n    low: 0.2\n",
+            "line 5: duplicate key 'low' in policy.actor_learning_rate",
+        ),
+        ("sampler: {name: X, kwargs: {a: 1, a: 2}}\n", "line 1: duplicate key 'a' in sampler.kwargs"),
+        ("runs:\n- {x: 1}\n- x: 1\n  y: 2\n  x: 3\n", "line 5: duplicate key 'x' in runs[1]"),
+        ("a: 1\n'a': 2\n", "line 2: duplicate key 'a' at the top level"),  # quoting does not make it another key
+    ],
+)
+def test_read_yaml_refuses_a_repeated_key_at_any_depth(tmp_path: Path, text: str, expected: str) -> None:
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    with pytest.raises(SpecError) as info:
+        read_yaml(path, what="study spec")
+    assert str(info.value) == f"{path}: {expected}"
+
+
+def test_read_yaml_keeps_merge_keys_and_distinct_keys(tmp_path: Path) -> None:
+    path = tmp_path / "spec.yaml"
+    path.write_text("base: &b {x: 1, y: 2}\nother:\n  <<: *b\n  x: 3\n1: a\n'1': b\n")
+    assert read_yaml(path, what="spec")[1] == {"base": {"x": 1, "y": 2}, "other": {"x": 3, "y": 2}, 1: "a", "1": "b"}
+
+
+def test_read_yaml_refuses_non_utf8_text(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.yaml"
+    path.write_bytes("name: caf\u00e9\n".encode("latin-1"))
+    with pytest.raises(SpecError) as info:
+        read_yaml(path, what="study spec")
+    assert str(info.value) == f"{path}: not UTF-8 text (byte 0xe9 at offset 9); save the file as UTF-8"
+    assert info.value.__cause__ is None
+
+
 # -- DatasetSpec ----------------------------------------------------------------------------
 def test_dataset_spec_defaults_and_collect() -> None:
     spec = DatasetSpec()

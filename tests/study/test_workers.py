@@ -100,3 +100,24 @@ def test_killed_worker_trial_fails_and_is_retried(spec_data: Any, tmp_path: Path
     retried = [t for t in trials if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == killed]
     assert retried and retried[0].state in (TrialState.COMPLETE, TrialState.PRUNED)
     assert not [t for t in trials if t.state == TrialState.RUNNING]
+
+
+def test_parallel_workers_on_a_seeded_sampler_never_draw_the_same_params(spec_data: Any, tmp_path: Path) -> None:
+    """``sampler.kwargs.seed`` used to seed every worker alike: trials 0, 1, 2 had identical params."""
+    url = f"sqlite:///{tmp_path / 'seeded.db'}"
+    spec = parse_spec(
+        spec_data(
+            storage={"url": url, "artifacts": str(tmp_path / "artifacts")},
+            sampler={"name": "TPESampler", "kwargs": {"seed": 0}},
+            budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 6},
+        )
+    )
+    study = run_study(spec, workers=3, progress=False)
+    drawn = [tuple(sorted(t.params.items())) for t in study.trials]
+    assert len(drawn) >= 6
+    assert len(set(drawn)) == len(drawn), drawn
+    engine = sa.create_engine(url)
+    with engine.connect() as conn:
+        numbers = [r[0] for r in conn.execute(sa.text("SELECT worker FROM autorl_study_workers ORDER BY worker"))]
+    engine.dispose()
+    assert numbers == [1, 2, 3]
