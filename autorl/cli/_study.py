@@ -44,6 +44,13 @@ def optimize(
         int | None, typer.Option(help="Total COMPLETE+PRUNED trials, ≥ 1 (default: the spec's).")
     ] = None,
     workers: Annotated[int, typer.Option(help="Local worker processes sharing the storage (1–64).")] = 1,
+    batch: Annotated[
+        int | None, typer.Option(help="Trials each worker trains at once (budget.batch; 1: one at a time).")
+    ] = None,
+    device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
+    precision: Annotated[
+        str | None, typer.Option(help="fp32 or bf16 arithmetic of batched training (budget.precision).")
+    ] = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
     allow_spec_change: Annotated[
@@ -64,7 +71,7 @@ def optimize(
     """
     from autorl.study import load_spec, run_study, summarize_study
 
-    s = load_spec(spec)
+    s = load_spec(spec).with_compute(batch=batch, precision=precision, device=device)
     log = None if json_out else (lambda m: typer.echo(m))
     study = run_study(
         s,
@@ -102,6 +109,13 @@ def worker(
     study_name: Annotated[str | None, typer.Option(help="Study name (default: the spec's).")] = None,
     artifacts: Annotated[str | None, typer.Option(help="Shared artifact root (default: the spec's).")] = None,
     n_trials: Annotated[int | None, typer.Option(help="Total trials of the study, ≥ 1.")] = None,
+    batch: Annotated[
+        int | None, typer.Option(help="Trials each worker trains at once (budget.batch; 1: one at a time).")
+    ] = None,
+    device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
+    precision: Annotated[
+        str | None, typer.Option(help="fp32 or bf16 arithmetic of batched training (budget.precision).")
+    ] = None,
     allow_spec_change: Annotated[
         bool,
         typer.Option(
@@ -119,7 +133,7 @@ def worker(
     """
     from autorl.study import join_study, load_spec
 
-    s = load_spec(spec)
+    s = load_spec(spec).with_compute(batch=batch, precision=precision, device=device)
     if artifacts is not None:
         s = s.model_copy(update={"storage": s.storage.model_copy(update={"artifacts": artifacts})})
     join_study(s, storage=storage, study_name=study_name, n_trials=n_trials, allow_spec_change=allow_spec_change)

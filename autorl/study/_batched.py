@@ -117,6 +117,7 @@ def optimize_batched(
     device: str = "cpu",
     precision: Precision = "fp32",
     log: Callable[[str], None] | None = None,
+    before_ask: Callable[[], None] | None = None,
 ) -> None:
     """Run trials K at a time until the study holds ``n_trials`` COMPLETE + PRUNED trials.
 
@@ -129,6 +130,7 @@ def optimize_batched(
         device: torch device of the batch.
         precision: ``fp32`` or ``bf16``.
         log: per-trial progress lines.
+        before_ask: called before each ask (the runner reaps orphaned trials there).
     """
     say = log or (lambda _m: None)
     spec = objective.spec
@@ -150,6 +152,8 @@ def optimize_batched(
         return _counted(study) + len(live) + len(waiting) < n_trials
 
     def ask() -> _Asked | None:
+        if before_ask is not None:
+            before_ask()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             optuna.storages.fail_stale_trials(study)

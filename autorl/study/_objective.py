@@ -70,6 +70,11 @@ class Objective:
 
     # -- lazily opened resources (one per worker process) ---------------------------------
     @property
+    def log(self) -> Callable[[str], None]:
+        """Where per-trial progress lines go."""
+        return self._log
+
+    @property
     def datasets(self) -> DatasetCache:
         """D_full, loaded once per process."""
         return self._datasets

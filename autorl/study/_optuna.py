@@ -31,7 +31,7 @@ def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: An
 
 
 def build_sampler(
-    spec: OptunaComponentSpec, *, seed: int | None, worker: int | None = None
+    spec: OptunaComponentSpec, *, seed: int | None, worker: int | None = None, concurrent: bool = False
 ) -> optuna.samplers.BaseSampler:
     """``optuna.samplers.<name>(**kwargs)``, seeded when the sampler takes a seed.
 
@@ -39,8 +39,13 @@ def build_sampler(
     number unique within the study, :func:`~autorl.study._workers.register_worker`) the sampler
     gets :func:`~autorl.study._workers.worker_seed` of (base, worker) instead, so that parallel
     workers never draw the same sequence; without it (validation) the base seed itself.
+    ``concurrent`` (batched trials: K asks before any tell) builds TPE with
+    ``constant_liar=True`` unless the spec sets it.
     """
     import inspect
+
+    if concurrent and spec.name == "TPESampler" and "constant_liar" not in spec.kwargs:
+        spec = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "constant_liar": True})
 
     cls = getattr(optuna.samplers, spec.name, None)
     if not (isinstance(cls, type) and "seed" in inspect.signature(cls).parameters):

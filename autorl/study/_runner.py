@@ -34,6 +34,7 @@ from autorl._db import open_optuna_storage
 from autorl.data import OfflineDataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
+from autorl.study._batched import optimize_batched
 from autorl.study._checks import check_artifacts, check_counts, check_storage, existing_dataset, sqlite_file
 from autorl.study._identity import (
     DATASET_ATTR,
@@ -78,7 +79,7 @@ def _make_study(
 ) -> optuna.Study:
     if isinstance(storage, str):
         storage = open_optuna_storage(storage, heartbeat=spec.storage.heartbeat)
-    sampler = build_sampler(spec.sampler, seed=spec.seed, worker=worker)
+    sampler = build_sampler(spec.sampler, seed=spec.seed, worker=worker, concurrent=spec.budget.batch > 1)
     pruner = build_pruner(spec.pruner)
     if create:
         return optuna.create_study(
@@ -107,7 +108,24 @@ def _optimize(
     n_trials: int,
     timeout: float | None,
 ) -> None:
-    """Run trials until the study holds ``n_trials`` COMPLETE+PRUNED trials (or the timeout)."""
+    """Run trials until the study holds ``n_trials`` COMPLETE+PRUNED trials (or the timeout).
+
+    With ``budget.batch`` > 1 the trials run K at a time (:func:`~autorl.study._batched.optimize_batched`).
+    """
+    budget = objective.spec.budget
+    if budget.batch > 1:
+        optimize_batched(
+            study,
+            objective,
+            n_trials=n_trials,
+            batch=budget.batch,
+            timeout=timeout,
+            device=budget.device,
+            precision=budget.precision,
+            log=objective.log,
+            before_ask=lambda: _reap_quietly(study, objective.spec),
+        )
+        return
     stop = optuna.study.MaxTrialsCallback(n_trials, states=_COUNTED)
     deadline = None if timeout is None else time.monotonic() + timeout
     while _counted(study) < n_trials:
@@ -222,7 +240,9 @@ def run_study(
     mark_study(study, spec.storage.heartbeat)
     reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     if workers == 1:
-        study.sampler = build_sampler(spec.sampler, seed=spec.seed, worker=register_worker(url, name))
+        study.sampler = build_sampler(
+            spec.sampler, seed=spec.seed, worker=register_worker(url, name), concurrent=spec.budget.batch > 1
+        )
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
         try:
             _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)

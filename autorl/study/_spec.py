@@ -75,6 +75,14 @@ class BudgetSpec(_Spec):
     n_trials: int | None = Field(default=None, ge=1)
     timeout: float | None = Field(default=None, gt=0)
     """Seconds; the study stops starting trials after this."""
+    batch: int = Field(default=1, ge=1, le=1024)
+    """K: trials each worker trains at once on the frozen decoders (1: one trial at a time, the
+    d3rlpy path; > 1: :mod:`autorl.study._batched`, DESIGN.md §7)."""
+    precision: Literal["fp32", "bf16"] = "bf16"
+    """Arithmetic of batched training (``batch`` > 1): bf16 with fp32 master weights learned as fp32
+    did here (benchmarks/batched.py --quality) and runs 1.5–1.8× faster on CPUs with AMX."""
+    device: str = "cpu"
+    """Torch device of batched training, e.g. ``cuda`` (the single-trial path uses the CPU)."""
 
     def resolved(self, name: str) -> Any:
         """A field's value, else the preset's (``smoke`` when no preset is named)."""
@@ -201,6 +209,17 @@ class StudySpec(_Spec):
     def dataset_ref(self) -> DatasetRef:
         """D_full as the run layer takes it."""
         return DatasetRef(path=str(self.dataset_path), task=self.task, collect=self.dataset.collect)
+
+    def with_compute(
+        self, *, batch: int | None = None, precision: str | None = None, device: str | None = None
+    ) -> StudySpec:
+        """A copy with the budget's batch size, precision or device replaced (``--batch`` etc.)."""
+        changes = {k: v for k, v in (("batch", batch), ("precision", precision), ("device", device)) if v is not None}
+        if not changes:
+            return self
+        data = self.model_dump(mode="json")
+        data["budget"] = {**data["budget"], **changes}
+        return parse_spec(data, source="options")
 
     def with_overrides(self, **changes: Any) -> StudySpec:
         """A copy with top-level fields replaced (re-validated)."""

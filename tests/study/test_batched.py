@@ -88,3 +88,91 @@ def test_batched_member_equals_the_single_trial_path(spec_data: Any, tmp_path: P
     for lr in a:
         assert b[lr].value == pytest.approx(a[lr].value, rel=1e-4, abs=1e-4)
         assert b[lr].intermediate_values.keys() == a[lr].intermediate_values.keys()
+
+
+def test_tpe_asked_k_at_a_time_uses_constant_liar() -> None:
+    from autorl.study import build_sampler
+    from autorl.study._spec import OptunaComponentSpec
+
+    tpe = OptunaComponentSpec(name="TPESampler", kwargs={"seed": 0})
+    assert build_sampler(tpe, seed=0, concurrent=True)._constant_liar is True
+    assert build_sampler(tpe, seed=0)._constant_liar is False
+    told = OptunaComponentSpec(name="TPESampler", kwargs={"constant_liar": False})
+    assert build_sampler(told, seed=0, concurrent=True)._constant_liar is False  # the spec's choice wins
+    assert isinstance(
+        build_sampler(OptunaComponentSpec(name="RandomSampler"), seed=0, concurrent=True), optuna.samplers.RandomSampler
+    )
+
+
+def test_cli_optimize_with_batch_runs_the_batched_path(spec_data: Any, tmp_path: Path) -> None:
+    import yaml
+    from typer.testing import CliRunner
+
+    from autorl.cli import app
+
+    data = spec_data(budget={"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 5})
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(data))
+    res = CliRunner().invoke(app, ["optimize", str(path), "--batch", "3", "--precision", "fp32", "--json"])
+    assert res.exit_code == 0, res.output
+    spec = parse_spec(data)
+    study = optuna.load_study(study_name=spec.name, storage=spec.storage_url)
+    trials = study.get_trials()
+    assert [t.number for t in trials] == list(range(len(trials)))
+    assert sum(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials) >= 5
+    assert TrialState.RUNNING not in [t.state for t in trials]
+    rows = compute_report(spec.storage_url, spec.name).trials
+    assert len(rows) == sum(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in trials)
+    bad = CliRunner().invoke(app, ["optimize", str(path), "--batch", "0"])
+    assert bad.exit_code == 2 and "budget.batch" in bad.stderr
+
+
+@pytest.mark.slow
+def test_a_killed_batched_workers_trials_are_failed_and_retried(spec_data: Any, tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    from autorl._db import open_optuna_storage
+
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    data = spec_data(
+        storage={"url": url, "artifacts": str(tmp_path / "artifacts"), "heartbeat_interval": 1, "grace_period": 3},
+        budget={"policy_steps": 400, "eval_every": 100, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 3, "batch": 2},
+        latent={"window": 10, "patience": 1, "max_steps": 30, "hidden_units": [32, 32]},
+    )
+    spec_path = tmp_path / "spec.yaml"
+    spec_path.write_text(yaml.safe_dump(data))
+    spec = parse_spec(data)
+    optuna.create_study(
+        study_name=spec.name, storage=open_optuna_storage(url, heartbeat=spec.storage.heartbeat), direction="maximize"
+    )
+    cmd = [sys.executable, "-m", "autorl.cli", "worker", str(spec_path), "--storage", url]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    victim = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    study = optuna.load_study(study_name=spec.name, storage=url)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # both slots filled and training
+        running = [t for t in study.get_trials(states=(TrialState.RUNNING,)) if "cvae_key" in t.user_attrs]
+        if len(running) == 2:
+            break
+        time.sleep(0.5)
+    else:
+        victim.kill()
+        pytest.fail("the batched worker never had two trials running")
+    time.sleep(1.0)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    killed = sorted(t.number for t in running)
+    survivor = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert survivor.returncode == 0, survivor.stderr[-2000:]
+    trials = optuna.load_study(study_name=spec.name, storage=url).get_trials()
+    assert [trials[n].state for n in killed] == [TrialState.FAIL, TrialState.FAIL]
+    for n in killed:
+        retried = [t for t in trials if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == n]
+        assert retried and retried[0].state in (TrialState.COMPLETE, TrialState.PRUNED)
+    assert not [t for t in trials if t.state == TrialState.RUNNING]

@@ -1,0 +1,307 @@
+"""Export: a trial's policy, CVAE and model card, written as files that outlive the study.
+
+This module owns getting a trial back out of the study. :func:`rebuild_run_spec` rebuilds the
+exact :class:`~autorl.run.RunSpec` a trial ran (retraining, :mod:`autorl.study._retrain`, reruns
+it), and :func:`export_trial` writes a trial's kept ``policy.d3`` (``d3rlpy.load_learnable`` and
+``autorl evaluate`` read it), its CVAE weights and metadata, and a ``model_card.json`` with its
+tuning, held-out test and retraining scores.
+
+It writes no trial user attrs; it reads those of :mod:`autorl.study._keep`,
+:mod:`autorl.study._heldout` and the ``retrain_*`` ones (:data:`RETRAIN_ATTRS`, defined here for
+the model card and written by :func:`~autorl.study._retrain.retrain_trial`), reading the trials
+fresh from the database.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
+
+import optuna
+from optuna.trial import FrozenTrial, TrialState
+
+from autorl._fs import atomic_write_bytes, atomic_write_text
+from autorl.errors import AutorlError, ConfigError, SpecError
+from autorl.latent import CVAEConfig, CVAERegistry
+from autorl.policy import PolicyConfig
+from autorl.run import RunSpec
+from autorl.study._heldout import TEST_ATTRS, tuning_evaluation
+from autorl.study._keep import POLICY_CONFIG_ATTR, _kept, _store, fresh_trials, load_kept_policy, top_trials
+from autorl.study._spec import StudySpec
+
+if TYPE_CHECKING:
+    from autorl._optuna_compat import ArtifactStore
+
+__all__ = [
+    "RETRAIN_ATTRS",
+    "export_trial",
+    "rebuild_run_spec",
+]
+
+RETRAIN_ATTRS = (
+    "retrain_train_seeds",
+    "retrain_rewards",
+    "retrain_success_rates",
+    "retrain_reward_mean",
+    "retrain_ci_low",
+    "retrain_ci_high",
+    "retrain_test_seeds",
+    "retrain_episodes",
+)
+"""Trial user attrs written by :func:`~autorl.study._retrain.retrain_trial` (rewards: mean test reward per
+training seed); defined here because the model card reads them."""
+MODEL_CARD_SCHEMA = 1
+
+
+# -- rebuilding a trial's run ------------------------------------------------------------------
+def _config_of(trial: FrozenTrial) -> PolicyConfig | None:
+    data = trial.user_attrs.get(POLICY_CONFIG_ATTR)
+    if not isinstance(data, dict):
+        return None
+    try:
+        return PolicyConfig.from_dict(data)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise AutorlError(f"trial {trial.number}: unreadable {POLICY_CONFIG_ATTR} user attr ({exc})") from None
+
+
+def rebuild_run_spec(spec: StudySpec, trial: FrozenTrial) -> RunSpec:
+    """The trial's :class:`~autorl.run.RunSpec`, rebuilt as the objective built it.
+
+    :meth:`Objective.suggest` is replayed on the finished trial (a ``FrozenTrial`` answers
+    each ``suggest_*`` with its recorded value, and refuses a name or range it does not hold);
+    the fixed values come from ``spec``. The policy config is the trial's ``policy_config``
+    user attr when it has one (also a Python ``search_space``'s), else the spec's policy space.
+
+    Raises:
+        SpecError: the trial's params do not fit the spec (another spec: pass the study's).
+    """
+    from autorl.study._objective import Objective
+
+    config = _config_of(trial)
+    space = None
+    if config is not None:
+        fixed = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+        space = lambda _t: dict(fixed)  # noqa: E731
+    objective = Objective(spec, search_space=space)
+    try:
+        latent, policy = objective.suggest(cast(optuna.Trial, trial))
+        return objective.run_spec(latent, policy)
+    except (ValueError, TypeError, ConfigError) as exc:
+        raise SpecError(
+            f"trial {trial.number}: its params do not fit this spec's search space ({exc}); "
+            "use the spec the study was run with (the study's stored spec, or --spec FILE)"
+        ) from None
+
+
+def _registry(spec: StudySpec, store: ArtifactStore | None = None) -> CVAERegistry:
+    return CVAERegistry(storage=spec.storage_url, artifacts=store if store is not None else spec.artifacts_dir)
+
+
+def _cvae_key_of(spec: StudySpec, run_spec: RunSpec, registry: CVAERegistry) -> str:
+    """The CVAE key ``run_spec`` gives (distilling through the spec's cache; nothing is trained)."""
+    from autorl.distill import distill_dataset
+    from autorl.run import DatasetCache
+
+    assert isinstance(run_spec.cvae, CVAEConfig)
+    dataset = DatasetCache().get(run_spec.dataset)
+    subset = (
+        None
+        if run_spec.distill is None
+        else distill_dataset(dataset, run_spec.distill, cache_dir=spec.cache_dir, progress=False)
+    )
+    return registry.key_for(
+        run_spec.cvae,
+        subset.dataset if subset is not None else dataset,
+        source_key=subset.cache_key if subset is not None else None,
+    )
+
+
+# -- export ------------------------------------------------------------------------------------
+def _versions() -> dict[str, str]:
+    import d3rlpy
+    import torch
+
+    from autorl import __version__
+
+    return {
+        "autorl": __version__,
+        "torch": str(torch.__version__),
+        "d3rlpy": str(d3rlpy.__version__),
+        "optuna": str(optuna.__version__),
+    }
+
+
+def _trial(study: optuna.Study, number: int) -> FrozenTrial:
+    for t in fresh_trials(study):
+        if t.number == number:
+            return t
+    raise AutorlError(f"study {study.study_name!r} has no trial {number}")
+
+
+def _pick(study: optuna.Study, trial: int | None, best: bool) -> FrozenTrial:
+    if (trial is None) == (not best):
+        raise SpecError("give exactly one of --trial N or --best")
+    if best:
+        top = top_trials(study, 1)
+        if not top:
+            raise AutorlError(f"study {study.study_name!r} has no COMPLETE trial")
+        return top[0]
+    assert trial is not None
+    t = _trial(study, trial)
+    if t.state != TrialState.COMPLETE:
+        raise AutorlError(f"trial {trial} is {t.state.name}; only COMPLETE trials have a policy to export")
+    return t
+
+
+def _dataset_fingerprint(study: optuna.Study, spec: StudySpec) -> str | None:
+    stored = study.user_attrs.get("dataset_fingerprint")
+    if isinstance(stored, str):
+        return stored
+    if spec.dataset_path.is_file():
+        from autorl.data import load_dataset
+
+        return load_dataset(spec.dataset_path).fingerprint()
+    return None
+
+
+def _scores(trial: FrozenTrial, spec: StudySpec) -> dict[str, Any]:
+    a = trial.user_attrs
+    tuning = tuning_evaluation(spec)
+    test = None
+    if isinstance(a.get("test_reward_mean"), (int, float)):
+        test = {k.removeprefix("test_"): a.get(k) for k in TEST_ATTRS}
+    retrain = None
+    if isinstance(a.get("retrain_reward_mean"), (int, float)):
+        retrain = {k.removeprefix("retrain_"): a.get(k) for k in RETRAIN_ATTRS}
+    return {
+        "tuning": {
+            "reward_mean": trial.value,
+            "reward_std": a.get("reward_std"),
+            "success_rate": a.get("success_rate"),
+            "seeds": list(tuning.seeds),
+            "episodes": tuning.n_episodes,
+        },
+        "test": test,
+        "retrain": retrain,
+    }
+
+
+def export_trial(
+    study: optuna.Study,
+    spec: StudySpec,
+    *,
+    trial: int | None = None,
+    best: bool = False,
+    out_dir: str | os.PathLike[str],
+    force: bool = False,
+    artifact_store: ArtifactStore | str | os.PathLike[str] | None = None,
+) -> Path:
+    """Write a trial's policy, CVAE and model card into ``out_dir``; returns the directory.
+
+    Files (each written atomically):
+
+    * ``policy.d3`` — the kept policy, byte for byte (``d3rlpy.load_learnable`` loads it;
+      ``autorl evaluate out_dir/policy.d3`` evaluates it, reading the model card for its task);
+    * ``cvae.pt`` — ``torch.save({"encoder": state_dict, "decoder": state_dict})`` of its CVAE
+      (tensors only: ``torch.load(..., weights_only=True)`` reads it); ``cvae.json`` — the
+      artifact's key, architecture and metadata;
+    * ``model_card.json`` — task, dataset fingerprint, CVAE key, the full :class:`PolicyConfig`,
+      the trial's run, tuning/test/retraining scores, versions.
+
+    ``best``: the study's best trial by tuning score (Optuna's ``best_trial``).
+
+    Raises:
+        SpecError: not exactly one of ``trial``/``best``, or ``out_dir`` is a file or is not
+            empty (pass ``force`` to write into it anyway).
+        AutorlError: no such COMPLETE trial, no kept policy, or its CVAE is not in the registry.
+    """
+    import torch
+
+    from autorl.policy._d3rlpy import load_d3
+    from autorl.policy._train import D3_NAME, MODEL_CARD_NAME
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise SpecError(f"--out {out}: is a file; give a directory")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise SpecError(f"--out {out}: is not empty; choose another directory or pass --force")
+    t = _pick(study, trial, best)
+    store = _store(artifact_store, spec)
+    aid = _kept(t)
+    if aid is None:
+        load_kept_policy(t, artifact_store=store)  # raises with the reason
+    assert aid is not None
+    key = t.user_attrs.get("cvae_key")
+    if not isinstance(key, str):
+        raise AutorlError(f"trial {t.number} records no cvae_key (a coupled run, or not an autorl study)")
+    config = _config_of(t)
+    run_spec: RunSpec | None = None
+    try:
+        run_spec = rebuild_run_spec(spec, t)
+    except SpecError:
+        if config is None:
+            raise
+    if config is None:
+        assert run_spec is not None
+        config = run_spec.policy
+
+    from optuna.artifacts import download_artifact
+
+    from autorl.latent._store import validate_artifact_id
+
+    with tempfile.TemporaryDirectory(prefix="autorl-export-") as tmp:
+        d3_tmp = Path(tmp) / D3_NAME
+        try:
+            download_artifact(artifact_store=store, file_path=str(d3_tmp), artifact_id=validate_artifact_id(aid))
+        except Exception as exc:
+            raise AutorlError(f"trial {t.number}: its policy artifact {aid} cannot be read ({exc})") from None
+        learner = load_d3(d3_tmp)  # refuse to export what cannot be loaded
+        policy_bytes = d3_tmp.read_bytes()
+    with _registry(spec, store) as registry:
+        artifact = registry.load(key)
+        entry = registry.show(key)
+    buf = io.BytesIO()
+    torch.save({"encoder": dict(artifact.encoder_state), "decoder": dict(artifact.decoder_state)}, buf)
+    card = {
+        "format": "autorl-model-card",
+        "schema": MODEL_CARD_SCHEMA,
+        "study": study.study_name,
+        "trial": t.number,
+        "task": spec.task,
+        "dataset": {"path": str(spec.dataset_path), "fingerprint": _dataset_fingerprint(study, spec)},
+        "cvae": {
+            "key": key,
+            "artifact_id": entry.artifact_id,
+            "subset_key": t.user_attrs.get("subset_key"),
+            "architecture": artifact.architecture.to_dict(),
+            "steps": artifact.steps,
+            "stop_reason": artifact.stop_reason,
+            "final_recon_loss": artifact.final_recon_loss,
+        },
+        "policy": {
+            "config": config.to_dict(),
+            "mode": learner.mode,
+            "artifact_id": aid,
+            "policy_steps": t.user_attrs.get("policy_steps"),
+            "seed": None if run_spec is None else run_spec.seed,
+            "params": dict(t.params),
+        },
+        "run": None if run_spec is None else run_spec.to_dict(),
+        "scores": _scores(t, spec),
+        "files": {"policy": D3_NAME, "cvae_weights": "cvae.pt", "cvae_metadata": "cvae.json"},
+        "versions": _versions(),
+        "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    cvae_meta = {"key": key, "architecture": artifact.architecture.to_dict(), "metadata": artifact.metadata}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / D3_NAME, policy_bytes)
+    atomic_write_bytes(out / "cvae.pt", buf.getvalue())
+    atomic_write_text(out / "cvae.json", json.dumps(cvae_meta, indent=2, default=str) + "\n")
+    atomic_write_text(out / MODEL_CARD_NAME, json.dumps(card, indent=2, default=str) + "\n")
+    return out

@@ -1,0 +1,366 @@
+"""Held-out test seeds: re-evaluating the best trials' kept policies on seeds Optuna never saw.
+
+A trial's score is its mean reward on the *tuning* seeds (``seed … seed + eval_seeds − 1``),
+the seeds Optuna selected on, so the best score is optimistic. This module owns the check:
+:func:`test_trials` re-evaluates the top-k COMPLETE trials' kept policies
+(:mod:`autorl.study._keep`) on seeds disjoint from the tuning seeds (:func:`validate_test_seeds`,
+:func:`spec_test_seeds`, default :func:`default_test_seeds`: 100 … 109, 10 episodes each) with
+the study's protocol (:func:`tuning_evaluation`, :func:`evaluate_on_seeds`), and
+:func:`summarize_tests` sets tuning against test score (:class:`TestSummary`).
+
+Trial user attrs written here (a public contract, like those of the objective):
+``test_reward_mean``, ``test_reward_std``, ``test_success_rate``, ``test_seeds``,
+``test_episodes`` (:data:`TEST_ATTRS`).
+"""
+
+# ruff: noqa: PT028
+# (PT028 takes ``test_trials``, a library function named as the CLI command it backs, for a pytest test)
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Literal
+
+import optuna
+
+from autorl.errors import AutorlError, SpecError
+from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator
+from autorl.study._keep import POLICY_REMOVED_ATTR, _kept, _store, _write, load_kept_policy, top_trials
+from autorl.study._spec import StudySpec
+
+if TYPE_CHECKING:
+    from autorl._optuna_compat import ArtifactStore
+
+__all__ = [
+    "TEST_ATTRS",
+    "TestResult",
+    "TestRow",
+    "TestSummary",
+    "default_test_seeds",
+    "evaluate_on_seeds",
+    "spec_test_seeds",
+    "summarize_tests",
+    "test_trials",
+    "tuning_evaluation",
+    "validate_test_seeds",
+]
+
+TEST_ATTRS = ("test_reward_mean", "test_reward_std", "test_success_rate", "test_seeds", "test_episodes")
+"""Trial user attrs written by :func:`test_trials`."""
+DEFAULT_TEST_SEED = 100
+DEFAULT_N_TEST_SEEDS = 10
+DEFAULT_TEST_EPISODES = 10
+
+Vectorization = Literal["auto", "sync", "async"]
+
+
+def default_test_seeds() -> tuple[int, ...]:
+    """10 seeds from 100 (``100 … 109``): apart from every budget preset's tuning seeds."""
+    return tuple(range(DEFAULT_TEST_SEED, DEFAULT_TEST_SEED + DEFAULT_N_TEST_SEEDS))
+
+
+def validate_test_seeds(
+    tuning: EvaluationConfig, test_seeds: Sequence[int], *, field: str = "evaluation.test_seeds"
+) -> tuple[int, ...]:
+    """``test_seeds`` as a tuple, checked: non-empty, distinct integers ≥ 0, none a tuning seed.
+
+    Raises:
+        SpecError: one line naming ``field``, e.g. ``evaluation.test_seeds: must be disjoint
+            from the tuning seeds 0…9, got 5, 100 (5 is a tuning seed)``.
+    """
+    seeds = tuple(test_seeds)
+    if not seeds:
+        raise SpecError(f"{field}: must name at least one seed")
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+    if bad:
+        raise SpecError(f"{field}: must be integers ≥ 0, got {', '.join(map(repr, bad))}")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise SpecError(f"{field}: must be distinct, got {', '.join(map(str, dup))} more than once")
+    shared = sorted(set(seeds) & set(tuning.seeds))
+    if shared:
+        lo, hi = tuning.seeds[0], tuning.seeds[-1]
+        tuned = f"{lo}…{hi}" if hi != lo else str(lo)
+        raise SpecError(
+            f"{field}: must be disjoint from the tuning seeds {tuned}, got {', '.join(map(str, seeds))} "
+            f"({', '.join(map(str, shared))} {'is a tuning seed' if len(shared) == 1 else 'are tuning seeds'})"
+        )
+    return seeds
+
+
+def tuning_evaluation(spec: StudySpec) -> EvaluationConfig:
+    """The evaluation the study's trials were scored with (``budget.eval_seeds`` from ``seed``)."""
+    from autorl.study._objective import Objective
+
+    return Objective(spec).evaluation
+
+
+def spec_test_seeds(spec: StudySpec) -> tuple[int, ...]:
+    """The spec's held-out seeds (``evaluation.test_seeds`` when the spec has that section), else
+    :func:`default_test_seeds`; checked against the tuning seeds."""
+    section = getattr(spec, "evaluation", None)
+    seeds = getattr(section, "test_seeds", None)
+    return validate_test_seeds(tuning_evaluation(spec), default_test_seeds() if seeds is None else tuple(seeds))
+
+
+def _seed_runs(seeds: Sequence[int]) -> list[tuple[int, int]]:
+    """``(first, count)`` of each run of consecutive seeds, in order (an EvaluationConfig is one run)."""
+    runs: list[tuple[int, int]] = []
+    for s in seeds:
+        if runs and runs[-1][0] + runs[-1][1] == s:
+            runs[-1] = (runs[-1][0], runs[-1][1] + 1)
+        else:
+            runs.append((s, 1))
+    return runs
+
+
+def _evaluation_configs(
+    seeds: Sequence[int], n_episodes: int, vectorization: Vectorization, n_envs: int | None
+) -> list[EvaluationConfig]:
+    return [
+        EvaluationConfig(n_seeds=n, n_episodes=n_episodes, seed=first, vectorization=vectorization, n_envs=n_envs)
+        for first, n in _seed_runs(seeds)
+    ]
+
+
+def _merge(results: Sequence[EvaluationResult]) -> EvaluationResult:
+    import numpy as np
+
+    if len(results) == 1:
+        return results[0]
+    first = results[0]
+    return EvaluationResult(
+        task=first.task,
+        seeds=tuple(s for r in results for s in r.seeds),
+        episode_rewards=np.concatenate([r.episode_rewards for r in results]),
+        episode_lengths=np.concatenate([r.episode_lengths for r in results]),
+        episode_success=np.concatenate([r.episode_success for r in results]),
+        seconds=sum(r.seconds for r in results),
+        n_envs=first.n_envs,
+        n_workers=first.n_workers,
+        vectorization=first.vectorization,
+    )
+
+
+@contextlib.contextmanager
+def _evaluators(
+    task: str, seeds: Sequence[int], n_episodes: int, vectorization: Vectorization, n_envs: int | None
+) -> Iterator[Callable[[Callable[[Any], Any]], EvaluationResult]]:
+    """``evaluate(policy)`` over every seed (one vector env per run of consecutive seeds, reused)."""
+    evs = [PolicyEvaluator(task, cfg) for cfg in _evaluation_configs(seeds, n_episodes, vectorization, n_envs)]
+    try:
+        yield lambda policy: _merge([ev.evaluate(policy) for ev in evs])
+    finally:
+        for ev in evs:
+            ev.close()
+
+
+def evaluate_on_seeds(
+    policy: Callable[[Any], Any],
+    task: str,
+    seeds: Sequence[int],
+    *,
+    n_episodes: int = DEFAULT_TEST_EPISODES,
+    vectorization: Vectorization = "auto",
+    n_envs: int | None = None,
+) -> EvaluationResult:
+    """The evaluation protocol on any seeds: for consecutive seeds ``s … s+n−1`` exactly what
+    ``autorl evaluate --eval-seed s --seeds n`` (same episodes, vectorisation and ``--n-envs``) computes."""
+    with _evaluators(task, seeds, n_episodes, vectorization, n_envs) as evaluate:
+        return evaluate(policy)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
+class TestResult:
+    """One trial re-evaluated on the held-out seeds."""
+
+    __test__ = False  # not a pytest test class
+
+    trial: int
+    tuning_value: float
+    """The score the study reported (mean reward on the tuning seeds)."""
+    result: EvaluationResult
+    """Every test episode."""
+
+    @property
+    def reward_mean(self) -> float:
+        return self.result.reward_mean
+
+    @property
+    def gap(self) -> float:
+        """Test score − tuning score (negative: the tuning score was optimistic)."""
+        return self.result.reward_mean - self.tuning_value
+
+    def to_dict(self) -> dict[str, Any]:
+        r = self.result
+        return {
+            "trial": self.trial,
+            "tuning_value": self.tuning_value,
+            "test_reward_mean": r.reward_mean,
+            "test_reward_std": r.reward_std,
+            "test_success_rate": r.success_rate,
+            "test_seeds": list(r.seeds),
+            "test_episodes": r.n_episodes,
+            "gap": self.gap,
+        }
+
+
+def _positive(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise SpecError(f"{name}: must be an integer ≥ 1, got {value!r}")
+    return value
+
+
+def test_trials(
+    study: optuna.Study,
+    spec: StudySpec,
+    *,
+    top_k: int = 5,
+    seeds: Sequence[int] | None = None,
+    n_episodes: int = DEFAULT_TEST_EPISODES,
+    artifact_store: ArtifactStore | str | os.PathLike[str] | None = None,
+    progress: bool = False,
+    vectorization: Vectorization = "auto",
+    n_envs: int | None = None,
+    seeds_field: str = "evaluation.test_seeds",
+) -> list[TestResult]:
+    """Re-evaluate the top-k COMPLETE trials' kept policies on held-out seeds.
+
+    The protocol is the study's (Appendix A.3: per-seed means, mean ± std over seeds) on
+    ``seeds`` (default :func:`spec_test_seeds`) × ``n_episodes``. Each trial gets the user attrs
+    ``test_reward_mean``, ``test_reward_std``, ``test_success_rate``, ``test_seeds`` and
+    ``test_episodes`` (written although it has finished).
+
+    Raises:
+        SpecError: bad ``top_k``/``n_episodes``, or seeds that are not disjoint from the tuning seeds.
+        AutorlError: no COMPLETE trial, or one of the top k has no kept policy.
+    """
+    _positive("top_k", top_k)
+    _positive("n_episodes", n_episodes)
+    tuning = tuning_evaluation(spec)
+    test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
+    top = top_trials(study, top_k)
+    if not top:
+        raise AutorlError(f"study {study.study_name!r} has no COMPLETE trial to test")
+    missing = [i for i, t in enumerate(top) if _kept(t) is None]
+    if missing:
+        first = top[missing[0]]
+        why = first.user_attrs.get(POLICY_REMOVED_ATTR) or "never kept"
+        fix = f"test fewer trials (--top-k {missing[0]})" if missing[0] else "rerun the study keeping policies"
+        raise AutorlError(
+            f"trial {first.number} (rank {missing[0] + 1} of the top {top_k}) has no kept policy ({why}); "
+            f"{fix}, or keep more policies (keep_policies)"
+        )
+    store = _store(artifact_store, spec)
+    results: list[TestResult] = []
+    bar: Any = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(top), desc="testing", unit="trial")
+    try:
+        with _evaluators(spec.task, test_seeds, n_episodes, vectorization, n_envs) as evaluate:
+            for t in top:
+                learner = load_kept_policy(t, artifact_store=store)
+                result = evaluate(learner.predict)
+                tested = TestResult(trial=t.number, tuning_value=float(t.value), result=result)  # type: ignore[arg-type]
+                d = tested.to_dict()
+                _write(study, t, {k: d[k] for k in TEST_ATTRS})
+                results.append(tested)
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+test_trials.__test__ = False  # type: ignore[attr-defined]  # a library function, not a pytest test
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TestRow:
+    """One tested trial: its tuning score next to its held-out test score."""
+
+    __test__ = False
+
+    trial: int
+    rank: int
+    """1 = the study's best by tuning score."""
+    tuning_value: float
+    test_reward_mean: float
+    test_reward_std: float
+    test_success_rate: float | None
+    test_seeds: tuple[int, ...]
+
+    @property
+    def gap(self) -> float:
+        return self.test_reward_mean - self.tuning_value
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "trial": self.trial,
+            "rank": self.rank,
+            "tuning_value": self.tuning_value,
+            "test_reward_mean": self.test_reward_mean,
+            "test_reward_std": self.test_reward_std,
+            "test_success_rate": self.test_success_rate,
+            "test_seeds": list(self.test_seeds),
+            "gap": self.gap,
+        }
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TestSummary:
+    """Tuning vs test score of every tested trial (best tuning score first)."""
+
+    __test__ = False
+
+    study_name: str
+    rows: tuple[TestRow, ...]
+
+    @property
+    def best_on_test(self) -> int | None:
+        """The trial with the best test score (ties: the better tuning rank)."""
+        if not self.rows:
+            return None
+        return max(self.rows, key=lambda r: (r.test_reward_mean, -r.rank)).trial
+
+    @property
+    def best_on_tuning(self) -> int | None:
+        """The best-ranked tested trial."""
+        return min(self.rows, key=lambda r: r.rank).trial if self.rows else None
+
+    def to_dict(self) -> dict[str, Any]:
+        gaps = [r.gap for r in self.rows]
+        return {
+            "study_name": self.study_name,
+            "trials": [r.to_dict() for r in self.rows],
+            "best_on_tuning": self.best_on_tuning,
+            "best_on_test": self.best_on_test,
+            "mean_gap": sum(gaps) / len(gaps) if gaps else None,
+        }
+
+
+def summarize_tests(study: optuna.Study) -> TestSummary:
+    """Every COMPLETE trial with test attrs: tuning score, test score, gap; the best on test seeds."""
+    rows = []
+    for rank, t in enumerate(top_trials(study), start=1):
+        a = t.user_attrs
+        if not isinstance(a.get("test_reward_mean"), (int, float)):
+            continue
+        rate = a.get("test_success_rate")
+        rows.append(
+            TestRow(
+                trial=t.number,
+                rank=rank,
+                tuning_value=float(t.value),  # type: ignore[arg-type]
+                test_reward_mean=float(a["test_reward_mean"]),
+                test_reward_std=float(a.get("test_reward_std") or 0.0),
+                test_success_rate=None if rate is None else float(rate),
+                test_seeds=tuple(int(s) for s in a.get("test_seeds") or ()),
+            )
+        )
+    return TestSummary(study_name=study.study_name, rows=tuple(rows))

@@ -1,0 +1,265 @@
+"""Policies kept: a COMPLETE trial's trained PLAS, stored as an Optuna artifact of the trial.
+
+This module owns the policies a study leaves behind. :func:`keep_policy` uploads a COMPLETE
+trial's trained PLAS (d3rlpy's ``.d3``) as an Optuna artifact of the trial (optuna-dashboard
+lists it on the trial page) and records ``policy_artifact_id`` and ``policy_config``;
+:func:`prune_policies` (or the :class:`PolicyPruner` callback) removes the policies of trials
+that left the top k (:class:`KeepPolicies`), and of trials that ended PRUNED or FAIL; and
+:func:`load_kept_policy` downloads a kept policy and rebuilds its PLAS. PRUNED trials keep
+nothing: the objective calls :func:`keep_policy` only on its COMPLETE path.
+
+It is the lowest of the study's output modules (held-out tests :mod:`autorl.study._heldout`,
+export :mod:`autorl.study._export`, retraining :mod:`autorl.study._retrain`, dashboard notes
+:mod:`autorl.study._notes`), so it also holds the helpers they share: :func:`fresh_trials` and
+:func:`top_trials` read the trials fresh from the database (another process may have written),
+and attrs of finished trials go through :func:`autorl._optuna_compat.write_finished_trial_attr`
+(Optuna refuses them otherwise).
+
+Trial user attrs written here (a public contract, like those of the objective):
+``policy_artifact_id``, ``policy_config``, ``policy_artifact_removed``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import optuna
+from optuna.trial import FrozenTrial, TrialState
+
+from autorl._optuna_compat import rdb_storage, study_id, write_finished_trial_attr
+from autorl._validate import choice, number
+from autorl.errors import AutorlError
+from autorl.latent import resolve_artifact_store
+from autorl.policy import PLASLearner, PolicyConfig
+from autorl.study._spec import StudySpec
+
+if TYPE_CHECKING:
+    from autorl._optuna_compat import ArtifactStore
+
+__all__ = [
+    "POLICY_ARTIFACT_ATTR",
+    "POLICY_CONFIG_ATTR",
+    "POLICY_REMOVED_ATTR",
+    "KeepPolicies",
+    "PolicyPruner",
+    "fresh_trials",
+    "keep_policy",
+    "load_kept_policy",
+    "prune_policies",
+    "top_trials",
+]
+
+POLICY_ARTIFACT_ATTR = "policy_artifact_id"
+"""Trial user attr: the Optuna artifact id of the trial's kept ``.d3`` policy."""
+POLICY_CONFIG_ATTR = "policy_config"
+"""Trial user attr: the trial's resolved :class:`PolicyConfig` (``to_dict()``)."""
+POLICY_REMOVED_ATTR = "policy_artifact_removed"
+"""Trial user attr: why its kept policy was removed (e.g. ``left the top 5``)."""
+
+
+# -- trials, read fresh ----------------------------------------------------------------------
+def fresh_trials(study: optuna.Study, *, states: Sequence[TrialState] | None = None) -> list[FrozenTrial]:
+    """The study's trials read from the database now (not from the study's trial cache, which
+    never re-reads a finished trial: another process may have written its attrs since)."""
+    trials = rdb_storage(study).get_all_trials(study_id(study), deepcopy=False)
+    return [t for t in trials if states is None or t.state in states]
+
+
+def _sign(study: optuna.Study) -> float:
+    return -1.0 if study.direction == optuna.study.StudyDirection.MAXIMIZE else 1.0
+
+
+def top_trials(study: optuna.Study, k: int | None = None) -> list[FrozenTrial]:
+    """COMPLETE trials best first (ties: the earlier trial first); the first ``k`` (None: all)."""
+    sign = _sign(study)
+    ranked = sorted(
+        (t for t in fresh_trials(study, states=(TrialState.COMPLETE,)) if t.value is not None),
+        key=lambda t: (sign * float(t.value), t.number),  # type: ignore[arg-type]
+    )
+    return ranked if k is None else ranked[:k]
+
+
+def _write(study: optuna.Study, trial: FrozenTrial, attrs: dict[str, Any]) -> None:
+    for key, value in attrs.items():
+        write_finished_trial_attr(study, trial, key, value)
+
+
+def _store(artifact_store: ArtifactStore | str | os.PathLike[str] | None, spec: StudySpec | None) -> ArtifactStore:
+    if artifact_store is None:
+        if spec is None:
+            raise AutorlError("an artifact store is needed (--artifacts)")
+        artifact_store = spec.artifacts_dir
+    return resolve_artifact_store(artifact_store)
+
+
+# -- policies kept ---------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KeepPolicies:
+    """Which trials' trained policies a study keeps as artifacts.
+
+    ``all``: every COMPLETE trial's; ``top-k``: those of the ``k`` best COMPLETE trials (a trial
+    that leaves the top k loses its policy); ``none``: no policy is kept. PRUNED and FAILED
+    trials never keep one.
+    """
+
+    mode: Literal["all", "top-k", "none"] = "top-k"
+    k: int = 5
+
+    def __post_init__(self) -> None:
+        choice("KeepPolicies", "mode", self.mode, ("all", "top-k", "none"))
+        number("KeepPolicies", "k", self.k, integer=True, ge=1)
+
+    @property
+    def keeps_any(self) -> bool:
+        """Whether :func:`keep_policy` should be called at all."""
+        return self.mode != "none"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mode": self.mode, "k": self.k}
+
+
+def keep_policy(
+    trial: optuna.Trial,
+    learner: PLASLearner,
+    *,
+    artifact_store: ArtifactStore | str | os.PathLike[str],
+    config: PolicyConfig | None = None,
+) -> str:
+    """Upload a running trial's trained policy (``.d3``) as an artifact of the trial.
+
+    Call it for a trial that completes (the objective's COMPLETE path, before returning its
+    value), never for a pruned one. Sets the user attrs ``policy_artifact_id`` and, with
+    ``config``, ``policy_config`` (the full :meth:`PolicyConfig.to_dict`, which export and
+    retraining read back).
+
+    Returns:
+        The artifact id.
+    """
+    from optuna.artifacts import upload_artifact
+
+    store = resolve_artifact_store(artifact_store)
+    with tempfile.TemporaryDirectory(prefix="autorl-policy-") as tmp:
+        path = Path(tmp) / f"trial-{trial.number}-policy.d3"
+        learner.save_d3(path)
+        artifact_id = str(
+            upload_artifact(
+                artifact_store=store,
+                file_path=str(path),
+                study_or_trial=trial,
+                mimetype="application/octet-stream",
+            )
+        )
+    trial.set_user_attr(POLICY_ARTIFACT_ATTR, artifact_id)
+    if config is not None:
+        trial.set_user_attr(POLICY_CONFIG_ATTR, config.to_dict())
+    return artifact_id
+
+
+def _kept(trial: FrozenTrial) -> str | None:
+    """The trial's kept policy artifact id (None: never kept, or removed)."""
+    aid = trial.user_attrs.get(POLICY_ARTIFACT_ATTR)
+    if not isinstance(aid, str) or POLICY_REMOVED_ATTR in trial.user_attrs:
+        return None
+    return aid
+
+
+def prune_policies(
+    study: optuna.Study, *, artifact_store: ArtifactStore | str | os.PathLike[str], keep: KeepPolicies
+) -> list[int]:
+    """Remove the kept policies that ``keep`` no longer allows; returns those trials' numbers.
+
+    ``top-k``: COMPLETE trials ranked below ``k`` (by value, the study's direction; ties keep
+    the earlier trial); ``none``: every COMPLETE trial's; any mode: trials that ended PRUNED or
+    FAIL. Each removed policy's bytes leave the store (``artifact_store.remove``), its trial gets
+    ``policy_artifact_removed`` (``left the top 5``) and its artifact entry is cleared the way
+    optuna-dashboard's delete clears it (so the trial page stops listing it). Idempotent, and
+    safe to run from several workers at once. Call it after a trial finishes (the
+    :class:`PolicyPruner` callback of ``study.optimize``).
+    """
+    from optuna.artifacts.exceptions import ArtifactNotFound
+
+    from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
+    from autorl.latent._store import validate_artifact_id
+
+    store = resolve_artifact_store(artifact_store)
+    trials = fresh_trials(study)
+    reasons: dict[int, str] = {}
+    if keep.mode != "all":
+        k = keep.k if keep.mode == "top-k" else 0
+        for t in top_trials(study)[k:]:
+            reasons[t.number] = f"left the top {k}" if k else "policies are not kept (keep_policies: none)"
+    for t in trials:
+        if t.state in (TrialState.PRUNED, TrialState.FAIL):
+            reasons[t.number] = f"trial ended {t.state.name}"
+    removed: list[int] = []
+    for t in trials:
+        aid = _kept(t)
+        if t.number not in reasons or aid is None:
+            continue
+        with contextlib.suppress(ArtifactNotFound):  # removed already (another worker, a dashboard user)
+            store.remove(validate_artifact_id(aid))
+        # optuna-dashboard's own delete writes this value (the JSON text "null"); its trial page then omits it
+        write_finished_trial_attr(study, t, ARTIFACTS_ATTR_PREFIX + aid, json.dumps(None), system=True)
+        write_finished_trial_attr(study, t, POLICY_REMOVED_ATTR, reasons[t.number])
+        removed.append(t.number)
+    return removed
+
+
+class PolicyPruner:
+    """``study.optimize(..., callbacks=[PolicyPruner(store, keep)])``: :func:`prune_policies`
+    after each finished trial (a storage error is reported on ``log``, never fails the study)."""
+
+    def __init__(
+        self,
+        artifact_store: ArtifactStore | str | os.PathLike[str],
+        keep: KeepPolicies,
+        *,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.store = resolve_artifact_store(artifact_store)
+        self.keep = keep
+        self.log = log or (lambda _m: None)
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        try:
+            removed = prune_policies(study, artifact_store=self.store, keep=self.keep)
+        except Exception as exc:  # a blip must not stop the study; the next trial prunes again
+            self.log(f"keeping policies: {type(exc).__name__}: {exc}")
+            return
+        if removed:
+            self.log(f"policies removed: trials {', '.join(map(str, removed))}")
+
+
+def load_kept_policy(trial: FrozenTrial, *, artifact_store: ArtifactStore | str | os.PathLike[str]) -> PLASLearner:
+    """Download a trial's kept ``.d3`` (``optuna.artifacts.download_artifact``) and rebuild its PLAS.
+
+    Raises:
+        AutorlError: the trial kept no policy, or it was removed.
+    """
+    from optuna.artifacts import download_artifact
+
+    from autorl.latent._store import validate_artifact_id
+    from autorl.policy._d3rlpy import load_d3
+
+    aid = _kept(trial)
+    if aid is None:
+        why = trial.user_attrs.get(POLICY_REMOVED_ATTR)
+        raise AutorlError(
+            f"trial {trial.number} has no kept policy"
+            + (f" (removed: {why})" if why else " (it was not kept: keep_policies, or a PRUNED trial)")
+        )
+    store = resolve_artifact_store(artifact_store)
+    with tempfile.TemporaryDirectory(prefix="autorl-policy-") as tmp:
+        path = Path(tmp) / "policy.d3"
+        try:
+            download_artifact(artifact_store=store, file_path=str(path), artifact_id=validate_artifact_id(aid))
+        except Exception as exc:
+            raise AutorlError(f"trial {trial.number}: its policy artifact {aid} cannot be read ({exc})") from None
+        return load_d3(path)
