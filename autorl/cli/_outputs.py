@@ -3,7 +3,8 @@
 Each command opens the study, takes its spec from the study's stored ``spec`` user attr (what
 ``autorl optimize`` records; its storage URL is the ``--storage`` given here, its artifact root
 ``--artifacts`` when given) or from ``--spec FILE``, and calls one function of
-:mod:`autorl.study._outputs`.
+:mod:`autorl.study._heldout`, :mod:`autorl.study._export` or :mod:`autorl.study._retrain`
+(and :mod:`autorl.study._notes` for the dashboard note).
 """
 
 from __future__ import annotations
@@ -131,7 +132,8 @@ def held_out_test(
 
     Example: autorl test quickstart --top-k 5 --seeds 100-109 --storage sqlite:///studies/quickstart.db
     """
-    from autorl.study._outputs import annotate_study, summarize_tests, test_trials
+    from autorl.study._heldout import summarize_tests, test_trials
+    from autorl.study._notes import annotate_study
 
     s, sp = open_study(study, storage, artifacts, spec)
     results = test_trials(
@@ -192,7 +194,7 @@ def export_command(
     Example: autorl export quickstart --best --out exports/quickstart-best
     """
     from autorl.cli._data import refuse_overwrite, sqlite_path
-    from autorl.study._outputs import export_trial
+    from autorl.study._export import export_trial
 
     refuse_overwrite({"--out": out}, {"--storage": sqlite_path(storage), "--artifacts": artifacts, "--spec": spec})
     s, sp = open_study(study, storage, artifacts, spec)
@@ -234,7 +236,8 @@ def retrain_command(
     Example: autorl retrain quickstart --trial 3 --train-seeds 5 --workers 2
     """
     from autorl.report import write_retrain_figure
-    from autorl.study._outputs import annotate_study, retrain_trial
+    from autorl.study._notes import annotate_study
+    from autorl.study._retrain import retrain_trial
 
     s, sp = open_study(study, storage, artifacts, spec)
     log = None if json_out else (lambda m: typer.echo(m, err=True))

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     import optuna
     from optuna.trial import FrozenTrial
 
-    from autorl.study._outputs import RetrainResult, TestSummary
+    from autorl.study import RetrainResult, TestSummary
 
 __all__ = [
     "HeldoutInfo",
@@ -310,7 +310,7 @@ def plot_retrain(info: RetrainInfo) -> Any:
 
 def heldout_figures(study: optuna.Study) -> list[tuple[str, Any]]:
     """The held-out figures a study's trials have attrs for (none: ``[]``)."""
-    from autorl.study._outputs import fresh_trials, summarize_tests
+    from autorl.study import fresh_trials, summarize_tests
 
     out: list[tuple[str, Any]] = []
     summary = summarize_tests(study)

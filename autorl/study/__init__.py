@@ -7,6 +7,9 @@
 * :func:`compute_report` — the ledger's per-trial and total compute (``autorl compute``).
 * :func:`reap_orphans` — fail and re-queue trials whose worker died before its first heartbeat
   (database time); :func:`spec_hash` — what a study refuses to be resumed with a different one of.
+* What a study leaves behind: kept policies (:func:`keep_policy`, :func:`prune_policies`),
+  held-out test scores (:func:`test_trials`, :func:`summarize_tests`), :func:`export_trial`,
+  :func:`retrain_trial`, dashboard notes (:func:`annotate_study`, :func:`annotate_registry`).
 """
 
 from __future__ import annotations
@@ -16,11 +19,24 @@ from typing import Any
 import optuna
 
 from autorl.study._checks import MAX_WORKERS
+from autorl.study._export import export_trial, rebuild_run_spec
+from autorl.study._heldout import (
+    TestResult,
+    TestRow,
+    TestSummary,
+    default_test_seeds,
+    summarize_tests,
+    test_trials,
+    validate_test_seeds,
+)
 from autorl.study._identity import spec_hash, spec_identity
+from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, keep_policy, prune_policies, top_trials
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
+from autorl.study._notes import annotate_registry, annotate_study
 from autorl.study._objective import Objective, SearchSpace
 from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._reaper import mark_study
+from autorl.study._retrain import RetrainResult, RetrainRun, retrain_trial
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
 from autorl.study._space import CategoricalParam, FloatParam, IntParam, space_section, suggest
 from autorl.study._spec import BUDGET_PRESETS, LATENT_PARAMS, StudySpec, load_spec, parse_spec
@@ -33,28 +49,48 @@ __all__ = [
     "ComputeReport",
     "FloatParam",
     "IntParam",
+    "KeepPolicies",
     "Ledger",
     "Objective",
+    "PolicyPruner",
+    "RetrainResult",
+    "RetrainRun",
     "SearchSpace",
     "StudySpec",
     "StudySummary",
+    "TestResult",
+    "TestRow",
+    "TestSummary",
     "TrialCompute",
+    "annotate_registry",
+    "annotate_study",
     "build_pruner",
     "build_sampler",
     "compute_report",
+    "default_test_seeds",
+    "export_trial",
+    "fresh_trials",
     "join_study",
+    "keep_policy",
     "load_spec",
     "mark_study",
     "optimize",
     "parse_spec",
     "prepare_dataset",
+    "prune_policies",
     "reap_orphans",
+    "rebuild_run_spec",
+    "retrain_trial",
     "run_study",
     "space_section",
     "spec_hash",
     "spec_identity",
     "suggest",
     "summarize_study",
+    "summarize_tests",
+    "test_trials",
+    "top_trials",
+    "validate_test_seeds",
 ]
 
 

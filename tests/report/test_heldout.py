@@ -28,7 +28,7 @@ from autorl.report import (
     write_pngs,
     write_retrain_figure,
 )
-from autorl.study._outputs import RetrainResult, RetrainRun, TestRow, TestSummary
+from autorl.study import RetrainResult, RetrainRun, TestRow, TestSummary
 from tests.reproduce.reproduce_helpers import fake_result
 
 
