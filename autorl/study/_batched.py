@@ -132,6 +132,9 @@ def optimize_batched(
         log: per-trial progress lines.
         before_ask: called before each ask (the runner reaps orphaned trials there).
     """
+    import torch
+
+    torch.set_num_threads(1)  # as train_policy: one thread per training process is faster here
     say = log or (lambda _m: None)
     spec = objective.spec
     datasets = objective.datasets

@@ -6,6 +6,7 @@ settings measured in DESIGN.md §5).
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import optuna
@@ -55,7 +56,9 @@ def build_sampler(
     if worker is not None and isinstance(base, int) and not isinstance(base, bool):
         base = worker_seed(base, worker)
     seeded = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "seed": base})
-    sampler = _component(optuna.samplers, "sampler", seeded)
+    with warnings.catch_warnings():  # constant_liar is "experimental" in Optuna; batched trials rely on it knowingly
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        sampler = _component(optuna.samplers, "sampler", seeded)
     return sampler
 
 
