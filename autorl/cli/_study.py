@@ -33,6 +33,15 @@ def _print_summary(summary: dict[str, Any]) -> None:
     )
     ratio = c["cost_ratio_vs_coupled"]
     table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
+    tests = summary.get("tests") or {}
+    for row in tests.get("trials", []):
+        table.add_row(
+            f"trial {row['trial']}: tuning / held-out test",
+            f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (gap {row['gap']:+.4f}, "
+            f"success {row['test_success_rate']:.2f})",
+        )
+    if tests.get("best_on_test") is not None:
+        table.add_row("best on held-out test seeds", f"trial {tests['best_on_test']}")
     Console().print(table)
 
 
@@ -162,7 +171,13 @@ def compute(
     if not report.trials:
         raise AutorlError(f"no ledger rows for study {study!r} in {storage}")
     if json_out:
-        print_json(report.to_dict())
+        import optuna
+
+        from autorl._db import open_optuna_storage
+        from autorl.study import summarize_tests
+
+        loaded = optuna.load_study(study_name=study, storage=open_optuna_storage(storage))
+        print_json({**report.to_dict(), "tests": summarize_tests(loaded).to_dict()})
         return
     table = Table(title=f"compute of {study}")
     for col in ("trial", "state", "cvae key", "reused", "cvae s", "saved s", "policy s", "eval s"):

@@ -42,6 +42,7 @@ from optuna.trial import TrialState
 from autorl._optuna_compat import study_storage, trial_id
 from autorl.policy import PolicyEvaluator, Precision
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
+from autorl.study._keep import PolicyPruner
 from autorl.study._objective import Objective, TrialReporter
 
 __all__ = ["optimize_batched"]
@@ -145,6 +146,8 @@ def optimize_batched(
         dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
     )
     beats = _Heartbeats(study)
+    keep = spec.storage.keep
+    pruner = PolicyPruner(objective.registry.store, keep, log=say) if keep.keeps_any else None
     live: dict[int, _Asked] = {}
     waiting: list[_Asked] = []
     deadline = None if timeout is None else time.monotonic() + timeout
@@ -212,6 +215,8 @@ def optimize_batched(
                     _tell(study, beats, item.trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
                 else:
                     _tell(study, beats, item.trial, value=value, log=say)
+                if pruner is not None:
+                    pruner(study, item.trial)  # type: ignore[arg-type]
     finally:
         for item in [*live.values(), *waiting]:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):

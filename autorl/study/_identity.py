@@ -59,7 +59,7 @@ _FIX = "start a new study (--study-name) or pass --allow-spec-change"
 def spec_identity(spec: StudySpec) -> dict[str, Any]:
     """The fields of ``spec`` that decide what its trials do (see the module docstring)."""
     data = spec.model_dump(mode="json")
-    for runtime in ("name", "base_dir", "dataset"):
+    for runtime in ("name", "base_dir", "dataset", "evaluation"):  # held-out tests do not change trials
         data.pop(runtime, None)
     storage = data.pop("storage", {}) or {}
     data["budget"] = {k: spec.budget.resolved(k) for k in _TRIAL_BUDGET}

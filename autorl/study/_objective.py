@@ -24,6 +24,7 @@ import optuna
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator
 from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
+from autorl.study._keep import keep_policy
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
@@ -203,10 +204,14 @@ class Objective:
         if final is not None:
             trial.set_user_attr("success_rate", final.success_rate)
             trial.set_user_attr("reward_std", final.reward_std)
+        trial.set_user_attr("policy_config", record.spec.policy.to_dict())
         if pruned_at is not None:
             raise optuna.TrialPruned(f"pruned at step {pruned_at}")
         if final is None:
             raise RuntimeError("the run returned no final evaluation")
+        keep = self.spec.storage.keep
+        if keep.keeps_any and record.policy is not None:  # COMPLETE trials only (DESIGN.md §8)
+            keep_policy(trial, record.policy, artifact_store=self.registry.store, config=record.spec.policy)
         return final.reward_mean
 
     def _record(self, trial: optuna.Trial, record: RunRecord, state: str) -> TrialCompute:

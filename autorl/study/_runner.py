@@ -36,6 +36,7 @@ from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
 from autorl.study._batched import optimize_batched
 from autorl.study._checks import check_artifacts, check_counts, check_storage, existing_dataset, sqlite_file
+from autorl.study._heldout import summarize_tests, test_trials
 from autorl.study._identity import (
     DATASET_ATTR,
     SPEC_HASH_ATTR,
@@ -46,7 +47,9 @@ from autorl.study._identity import (
     spec_changed_message,
     spec_hash,
 )
+from autorl.study._keep import PolicyPruner
 from autorl.study._ledger import Ledger, compute_report
+from autorl.study._notes import annotate_registry, annotate_study
 from autorl.study._objective import Objective, SearchSpace
 from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._reaper import mark_study, reap_orphans
@@ -127,6 +130,10 @@ def _optimize(
         )
         return
     stop = optuna.study.MaxTrialsCallback(n_trials, states=_COUNTED)
+    callbacks: list[Any] = [stop]
+    keep = objective.spec.storage.keep
+    if keep.keeps_any:
+        callbacks.append(PolicyPruner(objective.registry.store, keep, log=objective.log))
     deadline = None if timeout is None else time.monotonic() + timeout
     while _counted(study) < n_trials:
         if deadline is not None and time.monotonic() >= deadline:
@@ -136,7 +143,7 @@ def _optimize(
             study.optimize(
                 objective,
                 n_trials=1,
-                callbacks=[stop],
+                callbacks=callbacks,
                 catch=(),
                 gc_after_trial=True,
             )
@@ -269,7 +276,29 @@ def run_study(
     reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     totals = compute_report(url, name).totals
     study.set_user_attr("compute", totals)
+    finish_study(study, spec, storage_url=url, log=log)
     return study
+
+
+def finish_study(
+    study: optuna.Study, spec: StudySpec, *, storage_url: str, log: Callable[[str], None] | None = None
+) -> None:
+    """What a finished study leaves behind (DESIGN.md §8): the top trials tested on held-out
+    seeds, then the dashboard notes of the study and of the CVAE registry."""
+    say = log or (lambda _m: None)
+    ev = spec.evaluation
+    if ev.test_top_k > 0 and spec.storage.keep.keeps_any:
+        say(f"testing the top {ev.test_top_k} trials on held-out seeds {ev.test_seeds[0]}…{ev.test_seeds[-1]}")
+        test_trials(
+            study,
+            spec,
+            top_k=ev.test_top_k,
+            seeds=ev.test_seeds,
+            n_episodes=ev.test_episodes,
+            artifact_store=spec.artifacts_dir,
+        )
+    annotate_study(study, storage_url=storage_url, top_k=max(ev.test_top_k, 1))
+    annotate_registry(storage_url, spec.artifacts_dir)
 
 
 def join_study(
@@ -327,6 +356,8 @@ class StudySummary:
     best_value: float | None
     best_params: dict[str, Any]
     compute: dict[str, Any]
+    tests: dict[str, Any] | None = None
+    """Tuning vs held-out test score of the top trials (:func:`~autorl.study.summarize_tests`)."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -349,4 +380,5 @@ def summarize_study(study: optuna.Study, storage_url: str) -> StudySummary:
         best_value=best_value,
         best_params=best_params,
         compute=compute_report(storage_url, study.study_name).totals,
+        tests=summarize_tests(study).to_dict(),
     )

@@ -30,6 +30,7 @@ __all__ = [
     "LATENT_PARAMS",
     "BudgetSpec",
     "DatasetSpec",
+    "EvaluationSpec",
     "OptunaComponentSpec",
     "StorageSpec",
     "StudySpec",
@@ -92,6 +93,18 @@ class BudgetSpec(_Spec):
         return BUDGET_PRESETS[self.preset or "smoke"].get(name)
 
 
+class EvaluationSpec(_Spec):
+    """Held-out evaluation (DESIGN.md §8): tuning and test seeds are disjoint (Eimer et al. 2023)."""
+
+    test_seeds: list[int] = Field(default_factory=lambda: list(range(100, 110)))
+    """Env seeds the top trials are re-evaluated on when the study ends (never seen by pruning
+    or the sampler); must not overlap the tuning seeds (``seed … seed + eval_seeds − 1``)."""
+    test_episodes: int = Field(default=10, ge=1)
+    """Episodes per test seed (the paper's 10 × 10 protocol)."""
+    test_top_k: int = Field(default=5, ge=0)
+    """How many of the best COMPLETE trials are tested at the end (0: none; ``autorl test`` any time)."""
+
+
 class OptunaComponentSpec(_Spec):
     """An Optuna sampler or pruner by class name with keyword arguments."""
 
@@ -110,6 +123,10 @@ class StorageSpec(_Spec):
     grace_period: int = Field(default=120, ge=1)
     max_retry: int = Field(default=2, ge=0)
     """Times a failed (e.g. killed) trial is re-queued."""
+    keep_policies: Literal["all", "top-k", "none"] = "top-k"
+    """Which COMPLETE trials keep their trained policy as an Optuna artifact (``.d3``, listed
+    and downloadable in optuna-dashboard): every one, the ``keep_top_k`` best, or none."""
+    keep_top_k: int = Field(default=5, ge=1)
 
     @property
     def heartbeat(self) -> HeartbeatSettings:
@@ -117,6 +134,13 @@ class StorageSpec(_Spec):
         return HeartbeatSettings(
             interval=self.heartbeat_interval, grace_period=self.grace_period, max_retry=self.max_retry
         )
+
+    @property
+    def keep(self) -> Any:
+        """The :class:`~autorl.study.KeepPolicies` of ``keep_policies`` / ``keep_top_k``."""
+        from autorl.study._keep import KeepPolicies
+
+        return KeepPolicies(mode=self.keep_policies, k=self.keep_top_k)
 
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
@@ -143,6 +167,7 @@ class StudySpec(_Spec):
     policy: Annotated[dict[str, ParamValue], space_section((PolicyConfig, None))] = Field(default_factory=dict)
     """:class:`~autorl.policy.PolicyConfig` fields: literals or distributions (the policy/critic search space)."""
     budget: BudgetSpec = Field(default_factory=BudgetSpec)
+    evaluation: EvaluationSpec = Field(default_factory=EvaluationSpec)
     sampler: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="TPESampler"))
     pruner: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="MedianPruner"))
     storage: StorageSpec = Field(default_factory=StorageSpec)
@@ -163,6 +188,18 @@ class StudySpec(_Spec):
             return resolve_task(v).name
         except AutorlError as exc:
             raise ValueError(str(exc)) from None
+
+    @model_validator(mode="after")
+    def _test_seeds(self) -> StudySpec:
+        from autorl.policy import EvaluationConfig
+        from autorl.study._heldout import validate_test_seeds
+
+        tuning = EvaluationConfig(n_seeds=int(self.budget.resolved("eval_seeds")), n_episodes=1, seed=self.seed)
+        try:
+            validate_test_seeds(tuning, self.evaluation.test_seeds)
+        except SpecError as exc:
+            raise ValueError(str(exc)) from None
+        return self
 
     @model_validator(mode="after")
     def _components(self) -> StudySpec:

@@ -25,20 +25,19 @@ from autorl.study import Objective, StudySpec
 from autorl.study._export import export_trial
 from autorl.study._heldout import evaluate_on_seeds, summarize_tests
 from autorl.study._heldout import test_trials as run_tests
-from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, keep_policy, top_trials
+from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, top_trials
 from autorl.study._notes import annotate_registry, annotate_study
 from autorl.study._retrain import retrain_trial
 
 
 # -- the whole path on a tiny real study ---------------------------------------------------------
 class KeepingObjective(Objective):
-    """The objective as the lead wires it: a COMPLETE trial keeps its policy (kept here too, to compare)."""
+    """The study's objective (a COMPLETE trial keeps its policy), also holding the learners to compare."""
 
     learners: dict[int, Any]
 
     def account(self, trial: optuna.Trial, record: RunRecord, *, pruned_at: int | None) -> float:
         value = super().account(trial, record, pruned_at=pruned_at)
-        keep_policy(trial, record.policy, artifact_store=self.registry.store, config=record.spec.policy)
         self.learners[trial.number] = record.policy
         return value
 
@@ -143,3 +142,34 @@ def _ids(store: Any) -> list[str]:
     root = compat.filesystem_store_root(store)
     assert root is not None
     return [p.name for p in root.iterdir()]
+
+
+@pytest.mark.slow
+def test_run_study_keeps_policies_tests_the_top_trials_and_annotates(spec_data: Any) -> None:
+    """The wiring: ``run_study`` keeps the top-k policies, tests them on held-out seeds, writes notes."""
+    import optuna_dashboard
+
+    from autorl.study import parse_spec, run_study, summarize_study
+
+    spec = parse_spec(
+        spec_data(
+            budget={"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 4},
+            evaluation={"test_seeds": [100, 101], "test_episodes": 2, "test_top_k": 2},
+            storage={**spec_data()["storage"], "keep_policies": "top-k", "keep_top_k": 2},
+        )
+    )
+    study = run_study(spec, progress=False)
+    complete = [t for t in study.get_trials() if t.state == TrialState.COMPLETE]
+    kept = [
+        t for t in complete if t.user_attrs.get("policy_artifact_id") and "policy_artifact_removed" not in t.user_attrs
+    ]
+    assert len(kept) == min(2, len(complete))
+    assert all("policy_config" in t.user_attrs for t in complete)
+    tested = [t for t in complete if "test_reward_mean" in t.user_attrs]
+    assert {t.number for t in tested} == {t.number for t in top_trials(study, 2)}
+    assert all(t.user_attrs["test_seeds"] == [100, 101] for t in tested)
+    summary = summarize_study(study, spec.storage_url).to_dict()
+    assert summary["tests"]["best_on_test"] in {t.number for t in tested}
+    assert study.metric_names == ["eval_reward"]
+    note = optuna_dashboard.get_note(study)
+    assert note.startswith(f"## autorl study {spec.name}") and "### Compute" in note
