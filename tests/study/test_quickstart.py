@@ -44,3 +44,116 @@ def test_quickstart_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
     assert res.exit_code == 0
     assert len(optuna.load_study(study_name="quickstart", storage=f"sqlite:///{db}").trials) == len(study.trials)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_quickstart_leaves_policies_the_dashboard_serves_and_export_reproduces_the_test_score(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """DESIGN.md §8: top-k policies are trial artifacts (downloaded back through optuna-dashboard's
+    HTTP API), and ``autorl export --best`` + ``autorl evaluate`` on the test seeds give the stored score."""
+    import os
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    import d3rlpy
+
+    (tmp_path / "studies").mkdir()
+    shutil.copy(ROOT / "studies" / "quickstart.yaml", tmp_path / "studies" / "quickstart.yaml")
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
+    assert res.exit_code == 0, res.output[-3000:]
+    url = f"sqlite:///{tmp_path / 'studies' / 'quickstart.db'}"
+    study = optuna.load_study(study_name="quickstart", storage=url)
+    kept = {
+        t.number: t.user_attrs["policy_artifact_id"]
+        for t in study.get_trials(states=(TrialState.COMPLETE,))
+        if "policy_artifact_id" in t.user_attrs and "policy_artifact_removed" not in t.user_attrs
+    }
+    assert 1 <= len(kept) <= 5
+    port = _free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "autorl.cli",
+            "dashboard",
+            "--storage",
+            url,
+            "--artifacts",
+            "studies/artifacts",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ},
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with urllib.request.urlopen(f"{base}/api/studies", timeout=2) as r:
+                    sid = next(
+                        s["study_id"]
+                        for s in json.loads(r.read())["study_summaries"]
+                        if s["study_name"] == "quickstart"
+                    )
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "dashboard never answered"
+                time.sleep(0.3)
+        with urllib.request.urlopen(f"{base}/api/studies/{sid}?after=0", timeout=10) as r:
+            trials = {t["number"]: t for t in json.loads(r.read())["trials"]}
+        for number, artifact_id in kept.items():
+            listed = {a["artifact_id"] for a in trials[number]["artifacts"]}
+            assert artifact_id in listed  # the trial page lists its policy
+            trial_id = trials[number]["trial_id"]
+            with urllib.request.urlopen(f"{base}/artifacts/{sid}/{trial_id}/{artifact_id}", timeout=10) as r:
+                data = r.read()
+            path = tmp_path / f"trial{number}.d3"
+            path.write_bytes(data)
+            assert d3rlpy.load_learnable(str(path)) is not None  # d3rlpy's own format, downloadable
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    best = max(
+        (t for t in study.get_trials(states=(TrialState.COMPLETE,)) if "test_reward_mean" in t.user_attrs),
+        key=lambda t: t.value,
+    )
+    out = tmp_path / "exported"
+    res = CliRunner().invoke(
+        app, ["export", "quickstart", "--best", "--out", str(out), "--storage", url, "--artifacts", "studies/artifacts"]
+    )
+    assert res.exit_code == 0, res.output[-2000:]
+    assert repr(best.user_attrs["test_reward_mean"]) in (out / "model_card.json").read_text()
+    seeds = best.user_attrs["test_seeds"]
+    assert seeds == list(range(seeds[0], seeds[0] + len(seeds)))
+    res = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            str(out / "policy.d3"),
+            "--seeds",
+            str(len(seeds)),
+            "--eval-seed",
+            str(seeds[0]),
+            "--episodes",
+            "10",
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output[-2000:]
+    ev = json.loads(res.stdout[res.stdout.index("{") :])
+    per_seed = [sum(row) / len(row) for row in ev["episode_rewards"]]
+    assert sum(per_seed) / len(per_seed) == pytest.approx(best.user_attrs["test_reward_mean"], abs=1e-9)
