@@ -32,6 +32,12 @@ Storage settings measured here (DESIGN.md §5):
   ``UnboundLocalError`` or ``AssertionError("Should not reach.")``. Creation therefore
   retries with jitter (:func:`retrying`), treats "already exists"/duplicate errors as
   success, and reports the root cause when it finally gives up.
+
+**Size.** Over the 600-line guide on purpose: the engine settings, the transient-error policy,
+the database clock and the Optuna storage built on them are one policy ("what a blip is and how
+long we wait for it"), and ~230 of the lines are ``RetryingRDBStorage``'s one-method-per-Optuna-call
+overrides, each a two-line delegation to that policy; splitting them from it would put the rule
+and its only users in different files.
 """
 
 from __future__ import annotations
