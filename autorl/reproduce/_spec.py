@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from autorl.data import resolve_task
 from autorl.distill import DistillConfig, KSweepConfig
@@ -26,7 +26,7 @@ from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig, CVAENetworkConfig
 from autorl.policy import EvaluationConfig, PolicyConfig
 from autorl.run import DatasetRef
-from autorl.run._sections import ConfigSection, DatasetSpec, format_errors, read_yaml
+from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
 
 __all__ = [
     "BASELINE",
@@ -279,12 +279,7 @@ def parse_reproduce_spec(data: Any, *, source: str = "<spec>", base_dir: str | N
     body = data["reproduce"]
     if not isinstance(body, dict):
         raise SpecError(f"{source}: reproduce: must be a mapping, got {type(body).__name__}")
-    if base_dir is not None:
-        body = {**body, "base_dir": base_dir}
-    try:
-        return ReproduceSpec.model_validate(body)
-    except ValidationError as exc:
-        raise SpecError(f"{source}: {format_errors(exc, hidden=_hidden, messages=_MESSAGES)}") from None
+    return validate_model(ReproduceSpec, body, source=source, base_dir=base_dir, hidden=_hidden, messages=_MESSAGES)
 
 
 def load_reproduce_spec(path: str | os.PathLike[str]) -> ReproduceSpec:

@@ -22,7 +22,7 @@ import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, ValidationError
@@ -31,7 +31,15 @@ from pydantic_core import PydanticCustomError, core_schema
 from autorl.errors import ConfigError, SpecError
 from autorl.run._spec import CollectConfig
 
-__all__ = ["CONFIG_FIELD", "ConfigSection", "DatasetSpec", "config_error", "format_errors", "read_yaml"]
+__all__ = [
+    "CONFIG_FIELD",
+    "ConfigSection",
+    "DatasetSpec",
+    "config_error",
+    "format_errors",
+    "read_yaml",
+    "validate_model",
+]
 
 
 CONFIG_FIELD = "config_field"
@@ -200,6 +208,27 @@ def _check_unique_keys(root: yaml.Node) -> None:
                 stack.append((value_node, child))
         elif isinstance(node, yaml.SequenceNode):
             stack.extend((item, f"{path}[{i}]") for i, item in enumerate(node.value))
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def validate_model(
+    model: type[M],
+    data: dict[str, Any],
+    *,
+    source: str,
+    base_dir: str | None,
+    hidden: Callable[[str], bool],
+    messages: Mapping[str, Callable[[dict[str, Any]], str]],
+) -> M:
+    """``model.model_validate(data)`` (with ``base_dir`` set when given), errors as one :class:`SpecError` line."""
+    if base_dir is not None:
+        data = {**data, "base_dir": base_dir}
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise SpecError(f"{source}: {format_errors(exc, hidden=hidden, messages=messages)}") from None
 
 
 def read_yaml(path: str | os.PathLike[str], *, what: str) -> tuple[Path, Any]:

@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from autorl._db import HeartbeatSettings
 from autorl.data import resolve_task
@@ -22,7 +22,7 @@ from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig
 from autorl.policy import PolicyConfig
 from autorl.run import DatasetRef
-from autorl.run._sections import ConfigSection, DatasetSpec, format_errors, read_yaml
+from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
 from autorl.study._space import ParamValue, is_searched, space_section
 
 __all__ = [
@@ -296,12 +296,7 @@ def parse_spec(data: Any, *, source: str = "<spec>", base_dir: str | None = None
     """
     if not isinstance(data, dict):
         raise SpecError(f"{source}: a study spec must be a mapping, got {type(data).__name__}")
-    if base_dir is not None:
-        data = {**data, "base_dir": base_dir}
-    try:
-        return StudySpec.model_validate(data)
-    except ValidationError as exc:
-        raise SpecError(f"{source}: {format_errors(exc, hidden=_hidden, messages=_MESSAGES)}") from None
+    return validate_model(StudySpec, data, source=source, base_dir=base_dir, hidden=_hidden, messages=_MESSAGES)
 
 
 def load_spec(path: str | os.PathLike[str]) -> StudySpec:
