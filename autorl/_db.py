@@ -62,6 +62,7 @@ import sqlalchemy as sa
 from sqlalchemy import event
 from sqlalchemy.dialects import postgresql, sqlite
 
+from autorl._redact import redact_text
 from autorl.errors import ConfigError, RegistryError
 
 if TYPE_CHECKING:  # Optuna is imported on first use: `import autorl.latent` stays light
@@ -119,7 +120,7 @@ def root_cause(exc: BaseException) -> BaseException:
 def _describe(exc: BaseException) -> str:
     cause = root_cause(exc)
     text = str(cause).strip().splitlines()
-    first = text[0] if text else ""
+    first = redact_text(text[0]) if text else ""  # a driver's message may quote the URL
     return f"{type(cause).__name__}: {first}" if first else type(cause).__name__
 
 
@@ -305,7 +306,9 @@ def check_url(url: str) -> sa.URL:
     try:
         u = sa.make_url(url)
     except (sa.exc.ArgumentError, ValueError) as exc:
-        raise RegistryError(f"storage: {url!r} is not a SQLAlchemy URL ({exc})") from None
+        raise RegistryError(
+            f"storage: {redact_text(url)!r} is not a SQLAlchemy URL ({redact_text(str(exc))})"
+        ) from None
     if u.get_backend_name() == "sqlite":
         db = u.database or ""
         if db in ("", ":memory:") or db.startswith("file::memory:"):

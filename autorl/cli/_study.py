@@ -164,12 +164,13 @@ def compute(
     from rich.console import Console
     from rich.table import Table
 
+    from autorl._redact import redact_url
     from autorl.errors import AutorlError
     from autorl.study import compute_report
 
     report = compute_report(storage, study)
     if not report.trials:
-        raise AutorlError(f"no ledger rows for study {study!r} in {storage}")
+        raise AutorlError(f"no ledger rows for study {study!r} in {redact_url(storage)}")
     if json_out:
         import optuna
 

@@ -31,6 +31,7 @@ import sqlalchemy as sa
 from optuna.trial import TrialState
 
 from autorl._db import open_optuna_storage
+from autorl._redact import redact_text
 from autorl.data import OfflineDataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
@@ -149,7 +150,8 @@ def _optimize(
             )
         except (UnboundLocalError, AssertionError) as exc:  # Optuna issue #5280: storage errors in disguise
             cause = exc.__context__ or exc
-            print(f"worker: storage error during a trial ({type(cause).__name__}: {cause}); retrying", file=sys.stderr)
+            shown = redact_text(str(cause), [objective.storage_url])
+            print(f"worker: storage error during a trial ({type(cause).__name__}: {shown}); retrying", file=sys.stderr)
             time.sleep(1.0)
 
 

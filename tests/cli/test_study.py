@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import pytest
 import yaml
 from typer.testing import CliRunner
 
@@ -85,3 +86,28 @@ def test_cli_compute_unknown_study(tiny_spec: StudySpec) -> None:
     res = CliRunner().invoke(app, ["compute", "nope", "--storage", tiny_spec.storage_url])
     assert res.exit_code == 2
     assert "no ledger rows" in res.stderr
+
+
+@pytest.mark.slow
+def test_a_clean_run_leaves_no_sqlite_wal_or_shm_files(spec_data: Any, tmp_path: Path) -> None:
+    """WAL mode keeps ``-wal``/``-shm`` beside the database while a connection is open; a finished
+    ``autorl optimize`` (its own process, as a user runs it) must close every engine it opened."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    data = spec_data(budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 2})
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(data))
+    done = subprocess.run(
+        [sys.executable, "-m", "autorl.cli", "optimize", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    db = Path(data["storage"]["url"].removeprefix("sqlite:///"))
+    assert db.is_file()
+    leftovers = sorted(p.name for p in db.parent.iterdir() if p.name.endswith(("-wal", "-shm", "-journal")))
+    assert leftovers == []
