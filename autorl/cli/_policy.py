@@ -99,8 +99,18 @@ def train(
     from autorl.errors import SpecError
     from autorl.policy import CoupledCVAEConfig, EvaluationResult, train_policy
 
+    from autorl.cli._data import refuse_overwrite, sqlite_path
+
     if (cvae is None) == (not coupled):
         raise SpecError("give exactly one of --cvae KEY (decoupled PLAS) or --coupled (the baseline)")
+    refuse_overwrite(
+        {"--out": out},
+        {
+            "--dataset": dataset,
+            "--storage": sqlite_path(storage),
+            "--artifacts": None if artifacts is None else Path(artifacts),
+        },
+    )
     config = _policy_config(param or [])
     evaluation = _evaluation(seeds, episodes, eval_seed, n_envs, vectorization)
     ds = load_dataset(dataset)

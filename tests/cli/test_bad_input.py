@@ -188,6 +188,7 @@ CASES: list[Case] = [
     ("report-onto-the-db", lambda w: ["report", "tiny", "--out", str(w.file("s.db")), "--storage", f"sqlite:///{w.root / 's.db'}"], "would overwrite the input --storage"),
     ("pretrain-db-is-the-dataset", lambda w: ["pretrain", "--dataset", str(w.copy()), "--storage", f"sqlite:///{w.root / 'reach.h5'}", "--artifacts", str(w.root / "a")], "--storage {root}/reach.h5: would overwrite the input --dataset"),
     ("pretrain-artifacts-is-the-dataset", lambda w: ["pretrain", "--dataset", str(w.copy()), "--storage", f"sqlite:///{w.root / 'r.db'}", "--artifacts", str(w.root / "reach.h5")], "--artifacts {root}/reach.h5: would overwrite the input --dataset"),
+    ("train-out-is-the-dataset", lambda w: ["train", "--dataset", str(w.copy()), "--coupled", "--steps", "2", "--out", str(w.root / "reach.h5")], "--out {root}/reach.h5: would overwrite the input --dataset"),
     ("reproduce-onto-its-spec", _reproduce_onto_its_spec, "--out {root}/repro.yaml: is a file; give the results root directory"),
 ]  # fmt: skip
 
