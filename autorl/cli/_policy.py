@@ -95,11 +95,10 @@ def train(
     Example: autorl train --dataset reach.h5 --cvae 3f2a… --storage sqlite:///studies/reach.db
     --artifacts studies/artifacts --steps 5000 --eval-every 1000 --out runs/reach --json
     """
+    from autorl.cli._data import refuse_overwrite, sqlite_path
     from autorl.data import load_dataset
     from autorl.errors import SpecError
     from autorl.policy import CoupledCVAEConfig, EvaluationResult, train_policy
-
-    from autorl.cli._data import refuse_overwrite, sqlite_path
 
     if (cvae is None) == (not coupled):
         raise SpecError("give exactly one of --cvae KEY (decoupled PLAS) or --coupled (the baseline)")
