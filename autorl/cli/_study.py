@@ -97,17 +97,10 @@ def optimize(
         print_json(summary)
     else:
         _print_summary(summary)
-        shown = _hide_password(storage or s.storage_url)
+        from autorl._redact import redact_url
+
+        shown = redact_url(storage or s.storage_url)
         typer.echo(f"inspect: autorl dashboard --storage {shown} --artifacts {s.artifacts_dir}")
-
-
-def _hide_password(url: str) -> str:
-    import sqlalchemy as sa
-
-    try:
-        return sa.make_url(url).render_as_string(hide_password=True)
-    except (sa.exc.ArgumentError, ValueError):
-        return url
 
 
 @app.command()

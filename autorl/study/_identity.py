@@ -26,9 +26,9 @@ from datetime import datetime, timezone
 from typing import Any
 
 import optuna
-import sqlalchemy as sa
 
 from autorl._fs import sha256_json
+from autorl._redact import redact_url
 from autorl.errors import SpecError
 from autorl.study._spec import StudySpec, parse_spec
 
@@ -77,10 +77,7 @@ def redacted_spec(spec: StudySpec) -> dict[str, Any]:
     data = spec.model_dump(mode="json")
     url = data.get("storage", {}).get("url")
     if isinstance(url, str):
-        try:
-            data["storage"]["url"] = sa.make_url(url).render_as_string(hide_password=True)
-        except (sa.exc.ArgumentError, ValueError):
-            data["storage"]["url"] = "<not a URL>"
+        data["storage"]["url"] = redact_url(url)
     return data
 
 

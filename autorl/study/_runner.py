@@ -31,7 +31,7 @@ import sqlalchemy as sa
 from optuna.trial import TrialState
 
 from autorl._db import open_optuna_storage
-from autorl._redact import redact_text
+from autorl._redact import redact_text, redact_url
 from autorl.data import OfflineDataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
@@ -69,13 +69,6 @@ def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset
 
 def _counted(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=_COUNTED))
-
-
-def _shown(url: str) -> str:
-    try:
-        return sa.make_url(url).render_as_string(hide_password=True)
-    except (sa.exc.ArgumentError, ValueError):
-        return "<storage>"
 
 
 def _make_study(
@@ -319,7 +312,7 @@ def join_study(
     """
     check_counts(n_trials=n_trials)
     name = study_name or spec.name
-    missing = f"no study {name!r} in {_shown(storage)}; start it with `autorl optimize` first"
+    missing = f"no study {name!r} in {redact_url(storage)}; start it with `autorl optimize` first"
     dataset = existing_dataset(spec)
     check_artifacts(spec.artifacts_dir)
     db_file = sqlite_file(storage)
