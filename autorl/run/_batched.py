@@ -239,7 +239,9 @@ class BatchedRunner:
         assert self._plas is not None
         m = self._members.pop(slot)
         policy_steps = int(self._plas.policy_steps[slot])
-        learner = self._plas.export_member(slot) if non_finite is None else None
+        # only a run that trained all its steps can be kept (a stopped/pruned one keeps nothing):
+        # exporting builds a whole d3rlpy PLAS, so it is not done for the others
+        learner = self._plas.export_member(slot) if non_finite is None and stop_reason == "steps" else None
         self._plas.clear_member(slot)
         if not self._members:
             self._schedule = None
