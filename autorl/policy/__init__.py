@@ -55,6 +55,7 @@ from autorl.policy._train import (
     TrainResult,
     evaluate_checkpoint,
     load_policy,
+    measure_policy_step_seconds,
     train_policy,
 )
 
@@ -89,6 +90,7 @@ __all__ = [
     "evaluate_policy",
     "expected_architecture",
     "load_policy",
+    "measure_policy_step_seconds",
     "to_plas_config",
     "train_policy",
 ]

@@ -67,6 +67,7 @@ __all__ = [
     "TrainedPolicy",
     "evaluate_checkpoint",
     "load_policy",
+    "measure_policy_step_seconds",
     "train_policy",
 ]
 
@@ -371,6 +372,38 @@ def train_policy(
 
 
 # -- checkpoints ---------------------------------------------------------------------------
+def measure_policy_step_seconds(
+    dataset: OfflineDataset,
+    config: PolicyConfig,
+    artifact: CVAEArtifact,
+    *,
+    steps: int = 40,
+    warmup: int = 5,
+    seed: int = 0,
+) -> float:
+    """Seconds per gradient step of stock single-trial decoupled PLAS (d3rlpy) here, now.
+
+    A batched trial's policy seconds are its share of the batch's; the study ledger prices what
+    the same trial would have cost as stock PLAS with this rate (``warmup`` untimed steps, then
+    ``steps`` timed ones on a throwaway learner: about half a second).
+    """
+    learner = build_decoupled(
+        config,
+        artifact,
+        observation_size=dataset.observations.shape[1],
+        action_size=dataset.actions.shape[1],
+        seed=seed,
+    )
+    sampler = TransitionSampler(dataset, batch_size=config.batch_size, rng=np.random.default_rng(seed))
+    for _ in range(warmup):
+        learner.update(sampler.sample())
+    batches = [sampler.sample() for _ in range(steps)]
+    t = time.perf_counter()
+    for batch in batches:
+        learner.update(batch)
+    return (time.perf_counter() - t) / steps
+
+
 def _versions() -> dict[str, str]:
     import d3rlpy
     import torch

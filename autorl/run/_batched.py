@@ -37,6 +37,7 @@ from autorl.policy import (
     Precision,
     TrainResult,
     batch_group,
+    measure_policy_step_seconds,
 )
 from autorl.run._run import CVAEUse, RunRecord
 from autorl.run._spec import RunSpec
@@ -102,6 +103,8 @@ class BatchedRunner:
         self._plas: BatchedPLAS | None = None
         self._members: dict[int, _Member] = {}
         self._schedule: tuple[Any, ...] | None = None
+        self._reference: dict[Any, float] = {}
+        """Seconds per step of stock single-trial PLAS, per batch group (measured once each)."""
 
     # -- membership ------------------------------------------------------------------------------
     @property
@@ -151,6 +154,9 @@ class BatchedRunner:
                     precision=self.precision,
                 )
         assert self._plas is not None
+        group = batch_group(spec.policy)
+        if group not in self._reference:  # what the ledger prices a coupled equivalent with
+            self._reference[group] = measure_policy_step_seconds(self.dataset, spec.policy, cvae.artifact)
         slot = self._plas.free_slots()[0]
         self._plas.set_member(slot, config=spec.policy, artifact=cvae.artifact, seed=spec.seed)
         self._members[slot] = _Member(spec=spec, cvae=cvae, distill_seconds=distill_seconds, on_eval=on_eval)
@@ -275,5 +281,6 @@ class BatchedRunner:
             train=train,
             non_finite=non_finite,
             wall_seconds=wall,
+            reference_step_seconds=self._reference.get(batch_group(m.spec.policy)),
             extra={"batched": True, "slot": slot},
         )

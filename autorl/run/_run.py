@@ -157,6 +157,9 @@ class RunRecord:
     non_finite: str | None = None
     """Why training stopped on a NaN/inf loss (``None``: it did not)."""
     wall_seconds: float = 0.0
+    reference_step_seconds: float | None = None
+    """Batched runs: seconds per step of stock single-trial PLAS on this worker
+    (:func:`~autorl.policy.measure_policy_step_seconds`); ``None``: the run was single-trial."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -184,6 +187,20 @@ class RunRecord:
     @property
     def eval_seconds(self) -> float:
         return 0.0 if self.train is None else self.train.eval_seconds
+
+    @property
+    def planned_policy_steps(self) -> int:
+        """The policy steps the run was to train (its warm-up excluded), pruned or not."""
+        if isinstance(self.spec.cvae, CoupledCVAEConfig):
+            return self.spec.steps - self.spec.cvae.resolve_warmup(self.spec.steps)
+        return self.spec.steps
+
+    @property
+    def single_trial_policy_seconds(self) -> float:
+        """Its policy steps priced at stock single-trial PLAS's rate (a batched run's share is less)."""
+        if self.reference_step_seconds is None:
+            return self.policy_seconds
+        return self.policy_steps * self.reference_step_seconds
 
 
 def prepare_cvae(

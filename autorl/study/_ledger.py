@@ -8,9 +8,19 @@ The study's compute saved is a query over the ledger:
 
 * ``cvae_seconds_trained``: CVAE seconds actually spent (trials that trained their key);
 * ``cvae_seconds_saved``: for every reuse, the artifact's recorded training cost;
-* ``coupled_equivalent_seconds``: what coupled PLAS would have cost: every trial pays its own
-  warm-up of 50% of its total steps (as many CVAE steps as policy steps), priced at the measured
-  seconds per CVAE step of the trial's artifact, plus the same policy and evaluation seconds.
+* ``coupled_equivalent_seconds``: what the same trial would have cost as stock (coupled) PLAS:
+  its own warm-up of 50% of its *planned* total steps (as many CVAE steps as planned policy
+  steps: a pruned trial has paid all of it before its first evaluation), priced at the measured
+  seconds per CVAE step of the trial's artifact, plus its policy steps at stock single-trial
+  PLAS's rate (a batched trial's own policy seconds are its share of the batch: the worker
+  measures the single-trial rate, ``reference_policy_seconds``), plus its evaluation seconds.
+  A coupled study's own rows (``cvae_key = "coupled"``) are their actual cost.
+  Checked against a measured coupled search by ``benchmarks/search.py`` (issue 14): the first
+  form of the estimate (executed policy steps, the batch's share) was 45% low there.
+
+Columns added after a table was first created (``planned_policy_steps``,
+``reference_policy_seconds``) are added to an older table when it is opened (``NULL`` in its old
+rows, which are then priced as before).
 """
 
 from __future__ import annotations
@@ -27,6 +37,9 @@ if TYPE_CHECKING:
     from autorl.run import RunRecord
 
 __all__ = ["ComputeReport", "Ledger", "TrialCompute", "compute_report", "ensure_tables"]
+
+COUPLED_KEY = "coupled"
+"""``cvae_key`` of a coupled trial's row (stock PLAS: no registry key)."""
 
 _metadata = sa.MetaData()
 
@@ -49,6 +62,8 @@ trial_compute = sa.Table(
     sa.Column("policy_steps", sa.Integer, nullable=False),
     sa.Column("policy_seconds", sa.Float, nullable=False),
     sa.Column("eval_seconds", sa.Float, nullable=False),
+    sa.Column("planned_policy_steps", sa.Integer, nullable=True),
+    sa.Column("reference_policy_seconds", sa.Float, nullable=True),
     sa.Column("recorded_at", sa.Float, nullable=False),
     sa.UniqueConstraint("study_name", "trial_number", name="uq_autorl_trial_compute"),
 )
@@ -82,6 +97,26 @@ def ensure_tables(engine: sa.Engine) -> None:
     """Create the study's tables (ledger, orphan watch, workers) if missing, retrying creation races."""
     # concurrent first-time creation on a fresh DB races (DESIGN.md §5): same retry as the registry's tables
     retrying("creating the study tables", lambda: _metadata.create_all(engine, checkfirst=True))
+    retrying("adding the ledger's new columns", lambda: _add_missing_columns(engine))
+
+
+_ADDED_COLUMNS = ("planned_policy_steps", "reference_policy_seconds")
+
+
+def _add_missing_columns(engine: sa.Engine) -> None:
+    """``ALTER TABLE … ADD COLUMN`` for the ledger columns an older table lacks (nullable, no default)."""
+    have = {c["name"] for c in sa.inspect(engine).get_columns(trial_compute.name)}
+    for name in _ADDED_COLUMNS:
+        if name in have:
+            continue
+        column = trial_compute.c[name]
+        ddl = f"ALTER TABLE {trial_compute.name} ADD COLUMN {name} {column.type.compile(engine.dialect)}"
+        try:
+            with engine.begin() as conn:
+                conn.execute(sa.text(ddl))
+        except sa.exc.SQLAlchemyError:  # another worker added it first
+            if name not in {c["name"] for c in sa.inspect(engine).get_columns(trial_compute.name)}:
+                raise
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,6 +141,10 @@ class TrialCompute:
     policy_steps: int
     policy_seconds: float
     eval_seconds: float
+    planned_policy_steps: int | None = None
+    """Policy steps the trial was to train (``None`` in rows written before this column)."""
+    reference_policy_seconds: float | None = None
+    """Its policy steps at stock single-trial PLAS's rate (batched trials; ``None``: = policy_seconds)."""
 
     @property
     def actual_seconds(self) -> float:
@@ -113,8 +152,12 @@ class TrialCompute:
 
     @property
     def coupled_equivalent_seconds(self) -> float:
+        if self.cvae_key == COUPLED_KEY:  # it was stock PLAS: its cost is the coupled cost
+            return self.actual_seconds
         per_step = self.artifact_seconds / self.artifact_steps if self.artifact_steps else 0.0
-        return self.policy_steps * per_step + self.policy_seconds + self.eval_seconds
+        warmup = self.planned_policy_steps if self.planned_policy_steps is not None else self.policy_steps
+        policy = self.reference_policy_seconds if self.reference_policy_seconds is not None else self.policy_seconds
+        return warmup * per_step + policy + self.eval_seconds
 
     @classmethod
     def from_record(cls, record: RunRecord, *, study_name: str, trial_number: int, state: str) -> TrialCompute:
@@ -124,7 +167,7 @@ class TrialCompute:
             study_name=study_name,
             trial_number=trial_number,
             state=state,
-            cvae_key=c.key or "coupled",
+            cvae_key=c.key or COUPLED_KEY,
             subset_key=c.subset_key,
             cvae_reused=c.reused,
             cvae_steps=c.steps_trained,
@@ -136,6 +179,10 @@ class TrialCompute:
             policy_steps=record.policy_steps,
             policy_seconds=record.policy_seconds,
             eval_seconds=record.eval_seconds,
+            planned_policy_steps=record.planned_policy_steps,
+            reference_policy_seconds=None
+            if record.reference_step_seconds is None
+            else record.single_trial_policy_seconds,
         )
 
     def to_dict(self) -> dict[str, Any]:

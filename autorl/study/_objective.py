@@ -22,13 +22,13 @@ from typing import Any, Literal
 import optuna
 
 from autorl.latent import CVAEConfig, CVAERegistry
-from autorl.policy import EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator
+from autorl.policy import CoupledCVAEConfig, EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator
 from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
 from autorl.study._keep import keep_policy
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
-from autorl.study._spec import StudySpec
+from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
 
 __all__ = ["Objective", "SearchSpace", "TrialReporter"]
 
@@ -132,8 +132,29 @@ class Objective:
         return latent, PolicyConfig(**params)
 
     def run_spec(self, latent: dict[str, Any], policy: PolicyConfig) -> RunSpec:
-        """The run of one trial: the spec's data, D′ with the trial's α, its CVAE and policy."""
+        """The run of one trial: the spec's data, D′ with the trial's α, its CVAE and policy.
+
+        A coupled study's run is stock PLAS: no D′, the CVAE trained in a warm-up of
+        ``warmup_fraction`` of the total steps, then ``policy_steps`` policy steps.
+        """
         spec, budget = self.spec, self.spec.budget
+        policy_steps = int(budget.resolved("policy_steps"))
+        if spec.coupled is not None:  # stock PLAS: the warm-up comes on top of the policy steps
+            network: dict[str, Any] = {
+                k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k in COUPLED_LATENT_FIELDS
+            }
+            fraction = spec.coupled.warmup_fraction
+            warmup = round(policy_steps * fraction / (1.0 - fraction))
+            return RunSpec(
+                dataset=spec.dataset_ref,
+                distill=None,
+                cvae=CoupledCVAEConfig(**network, warmup_fraction=fraction, warmup_steps=warmup),
+                policy=policy,
+                evaluation=self.evaluation,
+                steps=warmup + policy_steps,
+                eval_every=int(budget.resolved("eval_every")),
+                seed=spec.seed,
+            )
         cvae_fields: dict[str, Any] = {
             k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k != "alpha"
         }
@@ -146,7 +167,7 @@ class Objective:
             cvae=CVAEConfig(**cvae_fields),
             policy=policy,
             evaluation=self.evaluation,
-            steps=int(budget.resolved("policy_steps")),
+            steps=policy_steps,
             eval_every=int(budget.resolved("eval_every")),
             seed=spec.seed,
         )

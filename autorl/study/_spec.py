@@ -7,6 +7,7 @@ before anything touches a database.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from collections.abc import Callable, Mapping
@@ -19,7 +20,7 @@ from autorl._db import HeartbeatSettings
 from autorl.data import resolve_task
 from autorl.distill import DistillConfig
 from autorl.errors import AutorlError, SpecError
-from autorl.latent import CVAEConfig
+from autorl.latent import CVAEConfig, CVAENetworkConfig
 from autorl.policy import PolicyConfig
 from autorl.run import DatasetRef
 from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
@@ -29,6 +30,7 @@ __all__ = [
     "BUDGET_PRESETS",
     "LATENT_PARAMS",
     "BudgetSpec",
+    "CoupledSpec",
     "DatasetSpec",
     "EvaluationSpec",
     "OptunaComponentSpec",
@@ -143,6 +145,22 @@ class StorageSpec(_Spec):
         return KeepPolicies(mode=self.keep_policies, k=self.keep_top_k)
 
 
+class CoupledSpec(_Spec):
+    """Tune stock d3rlpy PLAS instead: the baseline autorl is measured against (benchmarks/search.py).
+
+    Each trial trains its own CVAE on D_full inside PLAS's warm-up (``warmup_fraction`` of its
+    steps, Appendix A.3: 50%), then ``budget.policy_steps`` policy steps; so its first evaluation,
+    and the pruner's first chance to stop it, comes after the warm-up. No distillation, no
+    registry, no plateau rule: ``latent`` may search only the network fields
+    (:data:`COUPLED_LATENT_FIELDS`), and ``budget.batch`` must be 1.
+    """
+
+    warmup_fraction: float = Field(default=0.5, ge=0, lt=1)
+
+
+COUPLED_LATENT_FIELDS = tuple(f.name for f in dataclasses.fields(CVAENetworkConfig))
+"""``latent`` keys a coupled study uses (the CVAE network both modes share); δ, W, P, α are ignored."""
+
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 
 
@@ -171,6 +189,8 @@ class StudySpec(_Spec):
     sampler: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="TPESampler"))
     pruner: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="MedianPruner"))
     storage: StorageSpec = Field(default_factory=StorageSpec)
+    coupled: CoupledSpec | None = None
+    """Set: every trial is stock (coupled) PLAS, the baseline; ``None``: autorl's decoupled trials."""
     base_dir: str = "."
     """Directory that relative paths resolve against (default: the current directory)."""
 
@@ -199,6 +219,23 @@ class StudySpec(_Spec):
             validate_test_seeds(tuning, self.evaluation.test_seeds)
         except SpecError as exc:
             raise ValueError(str(exc)) from None
+        return self
+
+    @model_validator(mode="after")
+    def _coupled(self) -> StudySpec:
+        if self.coupled is None:
+            return self
+        if self.budget.batch != 1:
+            raise ValueError(
+                f"budget.batch: a coupled study trains each trial's own CVAE, so it runs one at a time; "
+                f"set batch: 1 (got {self.budget.batch})"
+            )
+        for name in self.searched_latent():
+            if name not in COUPLED_LATENT_FIELDS:
+                raise ValueError(
+                    f"latent.{name}: a coupled study has no registry or plateau rule to search; "
+                    f"search only {', '.join(COUPLED_LATENT_FIELDS)} (or remove coupled)"
+                )
         return self
 
     @model_validator(mode="after")

@@ -51,6 +51,9 @@ def test_batch_of_four_with_pruning_refills_slots(spec_data: Any) -> None:
     assert len(trials) > 4
     rows = compute_report(spec.storage_url, spec.name).trials
     assert sorted(r.trial_number for r in rows) == sorted(t.number for t in counted)  # ledger = Optuna's trials
+    # the coupled-equivalent estimate: stock PLAS's full warm-up and single-trial rate (measured by the worker)
+    assert {r.planned_policy_steps for r in rows} == {30}
+    assert all(r.reference_policy_seconds is not None and r.reference_policy_seconds > 0 for r in rows)
     for t in counted:
         assert t.user_attrs["cvae_key"] and "cvae_reused" in t.user_attrs
         assert t.intermediate_values  # reported at each evaluation

@@ -47,3 +47,45 @@ def test_non_finite_loss_prunes(tiny_spec: StudySpec, monkeypatch: pytest.Monkey
     assert "non-finite" in t.user_attrs["pruned_reason"]
     rows = compute_report(tiny_spec.storage_url, "nan").trials
     assert [(r.trial_number, r.state, r.policy_steps) for r in rows] == [(0, "pruned", 0)]  # the CVAE is accounted
+
+
+def test_coupled_study_runs_stock_plas_with_its_warmup_before_the_first_report(spec_data: Any) -> None:
+    """``coupled:``: every trial is stock PLAS (no D′, no registry), warm-up on top of the policy steps."""
+    from autorl.policy import CoupledCVAEConfig
+
+    data = spec_data(coupled={"warmup_fraction": 0.5}, distill=None)
+    data["latent"] = {"hidden_units": [32, 32], "learning_rate": 1e-3}
+    spec = parse_spec(data)
+    objective = Objective(spec)
+    trial = optuna.create_study().ask()
+    latent, config = objective.suggest(trial)
+    run_spec = objective.run_spec(latent, config)
+    assert run_spec.mode == "coupled" and run_spec.distill is None
+    assert isinstance(run_spec.cvae, CoupledCVAEConfig)
+    assert run_spec.cvae.hidden_units == (32, 32) and run_spec.cvae.learning_rate == 1e-3
+    assert run_spec.steps == 40 and run_spec.cvae.resolve_warmup(run_spec.steps) == 20  # 20 policy steps after it
+
+    study = autorl.optimize(spec, n_trials=2, progress=False)
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
+    assert all(sorted(t.intermediate_values) == [10, 20] for t in study.trials)  # policy steps, after the warm-up
+    rows = compute_report(spec.storage_url, spec.name).trials
+    assert {r.cvae_key for r in rows} == {"coupled"}
+    assert all(r.cvae_steps == 20 and not r.cvae_reused and r.policy_steps == 20 for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"budget": {"batch": 4}}, "budget.batch: a coupled study trains each trial's own CVAE"),
+        ({"latent": {"delta": {"type": "categorical", "choices": [0.03, 0.1]}}}, "latent.delta: a coupled study"),
+        ({"coupled": {"warmup_fraction": 1.0}}, "coupled.warmup_fraction"),
+    ],
+)
+def test_coupled_study_refuses_what_stock_plas_cannot_do(spec_data: Any, change: dict[str, Any], message: str) -> None:
+    from autorl.errors import SpecError
+
+    data = spec_data(coupled={"warmup_fraction": 0.5}, distill=None)
+    for key, value in change.items():
+        data[key] = {**data[key], **value} if isinstance(data.get(key), dict) else value
+    with pytest.raises(SpecError, match=message.replace(".", r"\.", 1)):
+        parse_spec(data)

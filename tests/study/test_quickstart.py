@@ -1,4 +1,9 @@
-"""``autorl optimize studies/quickstart.yaml`` end to end on a fresh directory, then the dashboard opens it."""
+"""The shipped specs end to end on a fresh directory.
+
+``studies/smoke.yaml`` (about a minute, does not learn) carries the plumbing checks: resume, the
+dashboard, kept policies, export. ``studies/quickstart.yaml`` carries the promise: its best trial
+reaches ≥ 0.8 success on the held-out test seeds (issue 14; an assertion of quality, not of time).
+"""
 
 from __future__ import annotations
 
@@ -18,11 +23,11 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_quickstart_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_smoke_study_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (tmp_path / "studies").mkdir()
-    shutil.copy(ROOT / "studies" / "quickstart.yaml", tmp_path / "studies" / "quickstart.yaml")
+    shutil.copy(ROOT / "studies" / "smoke.yaml", tmp_path / "studies" / "smoke.yaml")
     monkeypatch.chdir(tmp_path)
-    res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
+    res = CliRunner().invoke(app, ["optimize", "studies/smoke.yaml", "--json"])
     assert res.exit_code == 0, res.output[-3000:]
     summary = json.loads(res.stdout[res.stdout.index("{") :])
     assert summary["n_complete"] + summary["n_pruned"] >= 8
@@ -32,18 +37,36 @@ def test_quickstart_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert compute["cvae_trainings"] == compute["distinct_cvae_keys"]
     assert compute["cvae_reuses"] == compute["n_trials"] - compute["cvae_trainings"]
     assert compute["cvae_seconds_saved"] > 0
-    db = tmp_path / "studies" / "quickstart.db"
+    db = tmp_path / "studies" / "smoke.db"
     assert db.exists()
-    study = optuna.load_study(study_name="quickstart", storage=f"sqlite:///{db}")
+    study = optuna.load_study(study_name="smoke", storage=f"sqlite:///{db}")
     assert not study.get_trials(states=(TrialState.RUNNING,))
     # optuna-dashboard's own app reads the file
     import optuna_dashboard
 
     assert optuna_dashboard.wsgi(f"sqlite:///{db}") is not None
     # rerunning resumes: nothing new runs
-    res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
+    res = CliRunner().invoke(app, ["optimize", "studies/smoke.yaml", "--json"])
     assert res.exit_code == 0
-    assert len(optuna.load_study(study_name="quickstart", storage=f"sqlite:///{db}").trials) == len(study.trials)
+    assert len(optuna.load_study(study_name="smoke", storage=f"sqlite:///{db}").trials) == len(study.trials)
+
+
+def test_quickstart_learns_on_the_held_out_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The main job a newcomer runs finds a policy that solves FetchReachDense on seeds it never tuned on."""
+    (tmp_path / "studies").mkdir()
+    shutil.copy(ROOT / "studies" / "quickstart.yaml", tmp_path / "studies" / "quickstart.yaml")
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
+    assert res.exit_code == 0, res.output[-3000:]
+    summary = json.loads(res.stdout[res.stdout.index("{") :])
+    assert summary["n_failed"] == 0
+    assert summary["compute"]["cvae_trainings"] == summary["compute"]["distinct_cvae_keys"] == 2
+    study = optuna.load_study(study_name="quickstart", storage=f"sqlite:///{tmp_path / 'studies' / 'quickstart.db'}")
+    tested = [t for t in study.get_trials(states=(TrialState.COMPLETE,)) if "test_success_rate" in t.user_attrs]
+    assert len(tested) == 3
+    assert tested[0].user_attrs["test_seeds"] == list(range(100, 110))
+    best = max(tested, key=lambda t: t.value)
+    assert best.user_attrs["test_success_rate"] >= 0.8, best.user_attrs
 
 
 def _free_port() -> int:
@@ -54,7 +77,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_quickstart_leaves_policies_the_dashboard_serves_and_export_reproduces_the_test_score(
+def test_smoke_study_leaves_policies_the_dashboard_serves_and_export_reproduces_the_test_score(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """DESIGN.md §8: top-k policies are trial artifacts (downloaded back through optuna-dashboard's
@@ -68,12 +91,12 @@ def test_quickstart_leaves_policies_the_dashboard_serves_and_export_reproduces_t
     import d3rlpy
 
     (tmp_path / "studies").mkdir()
-    shutil.copy(ROOT / "studies" / "quickstart.yaml", tmp_path / "studies" / "quickstart.yaml")
+    shutil.copy(ROOT / "studies" / "smoke.yaml", tmp_path / "studies" / "smoke.yaml")
     monkeypatch.chdir(tmp_path)
-    res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
+    res = CliRunner().invoke(app, ["optimize", "studies/smoke.yaml", "--json"])
     assert res.exit_code == 0, res.output[-3000:]
-    url = f"sqlite:///{tmp_path / 'studies' / 'quickstart.db'}"
-    study = optuna.load_study(study_name="quickstart", storage=url)
+    url = f"sqlite:///{tmp_path / 'studies' / 'smoke.db'}"
+    study = optuna.load_study(study_name="smoke", storage=url)
     kept = {
         t.number: t.user_attrs["policy_artifact_id"]
         for t in study.get_trials(states=(TrialState.COMPLETE,))
@@ -105,9 +128,7 @@ def test_quickstart_leaves_policies_the_dashboard_serves_and_export_reproduces_t
             try:
                 with urllib.request.urlopen(f"{base}/api/studies", timeout=2) as r:
                     sid = next(
-                        s["study_id"]
-                        for s in json.loads(r.read())["study_summaries"]
-                        if s["study_name"] == "quickstart"
+                        s["study_id"] for s in json.loads(r.read())["study_summaries"] if s["study_name"] == "smoke"
                     )
                 break
             except OSError:
@@ -133,7 +154,7 @@ def test_quickstart_leaves_policies_the_dashboard_serves_and_export_reproduces_t
     )
     out = tmp_path / "exported"
     res = CliRunner().invoke(
-        app, ["export", "quickstart", "--best", "--out", str(out), "--storage", url, "--artifacts", "studies/artifacts"]
+        app, ["export", "smoke", "--best", "--out", str(out), "--storage", url, "--artifacts", "studies/artifacts"]
     )
     assert res.exit_code == 0, res.output[-2000:]
     assert repr(best.user_attrs["test_reward_mean"]) in (out / "model_card.json").read_text()
