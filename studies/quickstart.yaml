@@ -15,6 +15,9 @@
 #   (recon. loss 0.070) and 0.95–1.0 on one of 10,000 (0.013). At the imitator learning rate
 #   1e-3 instead of d3rlpy's 1e-4 the CVAE gets there in 2,000 steps (0.013, 1.0 success), so
 #   the plateau rule (W = 1,000) stops it trained, in ~10–20 s.
+# - So does distillation: the same CVAE trained on D_full instead of D′ (top 50% of episodes)
+#   left PLAS at 0.55 success, and stock (coupled) PLAS at 0.50; tuned head to head for 15 min,
+#   autorl's best trial reached 0.99 held-out success, the coupled search's 0.49.
 # - Scripted data is no substitute: its noisy medium-expert half leaves the CVAE at a recon.
 #   loss of ~0.085 however long it trains, and PLAS at 0.15–0.6 success.
 # - With a trained decoder a good policy appears within the first 1,000 policy steps, so
