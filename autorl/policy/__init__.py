@@ -21,7 +21,14 @@ Example:
 
 from __future__ import annotations
 
-from autorl.policy._batched import GROUP_FIELDS, BatchedPLAS, MemberLosses, Precision, batch_group
+from autorl.policy._batched import (
+    GROUP_FIELDS,
+    BatchedPLAS,
+    MemberLosses,
+    Precision,
+    batch_group,
+    measure_policy_step_seconds,
+)
 from autorl.policy._config import (
     CONFIG_SCHEMA_VERSION,
     CoupledCVAEConfig,
@@ -55,7 +62,6 @@ from autorl.policy._train import (
     TrainResult,
     evaluate_checkpoint,
     load_policy,
-    measure_policy_step_seconds,
     train_policy,
 )
 

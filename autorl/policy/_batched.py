@@ -45,6 +45,7 @@ Equivalence is defined in fp32.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -71,7 +72,7 @@ if TYPE_CHECKING:
     from autorl.latent import CVAEArchitecture, CVAEArtifact
     from autorl.policy._d3rlpy import PLASLearner
 
-__all__ = ["GROUP_FIELDS", "BatchedPLAS", "MemberLosses", "Precision", "batch_group"]
+__all__ = ["GROUP_FIELDS", "BatchedPLAS", "MemberLosses", "Precision", "batch_group", "measure_policy_step_seconds"]
 
 Precision = Literal["fp32", "bf16"]
 
@@ -91,6 +92,46 @@ GROUP_FIELDS = (
 
 _ACTIVATIONS = ("relu", "tanh", "swish", "gelu", "none")
 """Activations the stacked MLPs implement (d3rlpy's ``create_activation`` names but ``geglu``)."""
+
+
+def measure_policy_step_seconds(
+    dataset: OfflineDataset,
+    config: PolicyConfig,
+    artifact: CVAEArtifact,
+    *,
+    steps: int = 100,
+    warmup: int = 5,
+    seed: int = 0,
+) -> float:
+    """Seconds per policy step of stock d3rlpy PLAS (one trial at a time) here, now.
+
+    A batched member's policy seconds are its share of the batch's; the study ledger prices what
+    the same trial would have cost as stock PLAS with this rate. It times a throwaway coupled
+    learner with no warm-up (stock PLAS's policy phase) built with ``artifact``'s network,
+    sampling included as in :func:`~autorl.policy.train_policy`'s policy seconds: ``warmup``
+    untimed steps, then ``steps`` timed ones (about a second). On FetchReach here it gives about
+    9 ms per step where a coupled study's trials measured 10.0 (the short measurement runs warm
+    in cache); see ``dashboards/results/search-FetchReachDense/``.
+    """
+    from autorl.policy._config import CoupledCVAEConfig
+    from autorl.policy._d3rlpy import TransitionSampler, build_coupled
+
+    arch = artifact.architecture
+    learner = build_coupled(
+        config,
+        CoupledCVAEConfig(hidden_units=arch.hidden_units, activation=arch.activation, warmup_steps=0),
+        observation_size=dataset.observations.shape[1],
+        action_size=dataset.actions.shape[1],
+        total_steps=warmup + steps,
+        seed=seed,
+    )
+    sampler = TransitionSampler(dataset, batch_size=config.batch_size, rng=np.random.default_rng(seed))
+    for _ in range(warmup):
+        learner.update(sampler.sample())
+    t = time.perf_counter()
+    for _ in range(steps):
+        learner.update(sampler.sample())
+    return (time.perf_counter() - t) / steps
 
 
 def batch_group(config: PolicyConfig) -> tuple[Any, ...]:

@@ -67,7 +67,6 @@ __all__ = [
     "TrainedPolicy",
     "evaluate_checkpoint",
     "load_policy",
-    "measure_policy_step_seconds",
     "train_policy",
 ]
 
@@ -372,44 +371,6 @@ def train_policy(
 
 
 # -- checkpoints ---------------------------------------------------------------------------
-def measure_policy_step_seconds(
-    dataset: OfflineDataset,
-    config: PolicyConfig,
-    artifact: CVAEArtifact,
-    *,
-    steps: int = 100,
-    warmup: int = 5,
-    seed: int = 0,
-) -> float:
-    """Seconds per policy step of stock d3rlpy PLAS (one trial at a time) here, now.
-
-    A batched trial's policy seconds are its share of the batch's; the study ledger prices what
-    the same trial would have cost as stock PLAS with this rate. It times a throwaway coupled
-    learner with no warm-up (stock PLAS's policy phase) built with ``artifact``'s network,
-    counting what :func:`train_policy`'s policy seconds count (sampling, the update, the loss
-    window): ``warmup`` untimed steps, then ``steps`` timed ones (about a second). On FetchReach
-    here it gives 9.2 ms per step where a coupled study's trials measured 10.0 (the short
-    measurement runs warm in cache); see ``benchmarks/search.py``.
-    """
-    arch = artifact.architecture
-    learner = build_coupled(
-        config,
-        CoupledCVAEConfig(hidden_units=arch.hidden_units, activation=arch.activation, warmup_steps=0),
-        observation_size=dataset.observations.shape[1],
-        action_size=dataset.actions.shape[1],
-        total_steps=warmup + steps,
-        seed=seed,
-    )
-    sampler = TransitionSampler(dataset, batch_size=config.batch_size, rng=np.random.default_rng(seed))
-    for _ in range(warmup):
-        learner.update(sampler.sample())
-    window = _LossWindow()
-    t = time.perf_counter()
-    for _ in range(steps):  # what train_policy's policy seconds count: sampling, the update, the loss window
-        window.add(learner.update(sampler.sample()))
-    return (time.perf_counter() - t) / steps
-
-
 def _versions() -> dict[str, str]:
     import d3rlpy
     import torch
