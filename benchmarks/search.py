@@ -168,7 +168,6 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
     """The best trial over wall time, its held-out test reward, trial counts and ledger figures."""
     import optuna
 
-    from autorl.policy import EvaluationResult
     from autorl.study import compute_report, load_spec
     from autorl.study._heldout import evaluate_on_seeds
     from autorl.study._keep import load_kept_policy
@@ -197,7 +196,6 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
     finished.sort(key=lambda t: t.datetime_complete)
     curve: list[dict[str, Any]] = []
     best = -np.inf
-    tests: dict[int, EvaluationResult] = {}
     for t in finished:
         if t.state != optuna.trial.TrialState.COMPLETE or t.value is None or t.value <= best:
             continue
@@ -210,7 +208,6 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
             n_episodes=spec.evaluation.test_episodes,
             vectorization="sync",
         )
-        tests[t.number] = r
         curve.append(
             {
                 "seconds": at(t.datetime_complete),
@@ -286,15 +283,16 @@ def summarize(results: dict[tuple[str, int], dict[str, Any]], seeds: list[int], 
             }
         )
 
-    def agg(key: str) -> dict[str, Any]:
-        x = [r[key] for r in per_seed if r[key] is not None]
+    def mean_ci(values: list[Any]) -> dict[str, Any]:
+        x = [v for v in values if v is not None]
         ci = t_interval(x) if len(x) >= 2 else None
         return {"mean": float(np.mean(x)) if x else None, "ci95": list(ci) if ci else None, "n": len(x)}
 
+    def agg(key: str) -> dict[str, Any]:
+        return mean_ci([r[key] for r in per_seed])
+
     def arm_agg(arm: str, key: str) -> dict[str, Any]:
-        x = [results[(arm, s)][key] for s in seeds if results[(arm, s)][key] is not None]
-        ci = t_interval(x) if len(x) >= 2 else None
-        return {"mean": float(np.mean(x)) if x else None, "ci95": list(ci) if ci else None, "n": len(x)}
+        return mean_ci([results[(arm, s)][key] for s in seeds])
 
     reached = sum(1 for r in per_seed if r["autorl_time_to_target"] is not None)
     return {
