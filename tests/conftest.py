@@ -26,6 +26,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 def _isolated_roots(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Point every default storage root at a temp dir (Minari's conftest habit)."""
     monkeypatch.setenv("AUTORL_HOME", str(tmp_path / "autorl-home"))
+    # Minari's local storage, beside the test's root (not in it: bad-input tests snapshot the root)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path.parent / f"{tmp_path.name}-minari"))
     monkeypatch.chdir(tmp_path)
 
 

@@ -75,14 +75,14 @@ def _print_summary(summary: dict[str, object]) -> None:
 def collect(
     task: Annotated[str, typer.Option(help="Task short name (FetchReachDense) or Gymnasium id.")],
     out: Annotated[Path, typer.Option(help="Output HDF5 path (written atomically).")],
-    behaviour: Annotated[str, typer.Option(help="Behaviour family: scripted | ddpg-her.")] = "scripted",
+    behaviour: Annotated[str, typer.Option(help="Behaviour family: scripted | ddpg-her (Fetch) | sac (other Gymnasium tasks).")] = "scripted",
     episodes: Annotated[int, typer.Option(help="Number of episodes (50% expert, 50% medium-expert).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed; the dataset is a pure function of it.")] = 0,
     workers: Annotated[int | None, typer.Option(help="Rollout processes (default: all cores).")] = None,
     models_dir: Annotated[
-        Path | None, typer.Option(help="ddpg-her: where agents are trained/checkpointed (resumable).")
+        Path | None, typer.Option(help="ddpg-her/sac: where agents are trained/checkpointed (resumable).")
     ] = None,
-    timesteps: Annotated[int | None, typer.Option(help="ddpg-her: cap on training timesteps.")] = None,
+    timesteps: Annotated[int | None, typer.Option(help="ddpg-her: cap on training timesteps; sac: total timesteps (default 100k).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the dataset summary as JSON.")] = False,
 ) -> None:
     """Collect an offline dataset (50/50 expert/medium-expert) and save it as HDF5.
@@ -126,6 +126,40 @@ def dataset_info(
     from autorl.data import load_dataset, summarize_dataset
 
     summary = summarize_dataset(load_dataset(path), path=str(path)).to_dict()
+    if json_out:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+
+
+@dataset_app.command("import")
+@cli_errors
+def dataset_import(
+    source: Annotated[
+        str, typer.Argument(help="minari:DATASET_ID (local Minari storage) or d3rlpy:PATH (an MDPDataset .h5).")
+    ],
+    out: Annotated[Path, typer.Option(help="Where the converted dataset is written (atomically) and cached.")],
+    task: Annotated[
+        str | None, typer.Option(help="Task to evaluate on (default: the Minari dataset's env; required for d3rlpy).")
+    ] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the dataset summary as JSON.")] = False,
+) -> None:
+    """Convert a Minari dataset or a d3rlpy file once into autorl's dataset format.
+
+    Nothing is downloaded: Minari ids are read from local storage (MINARI_DATASETS_PATH). A file
+    already at --out that came from the same source is reused as is.
+
+    Example: autorl dataset import minari:mujoco/hopper/medium-v0 --out hopper.h5
+    """
+    from autorl.data import import_to_file, parse_source, summarize_dataset
+    from autorl.errors import SpecError
+
+    src = parse_source(source)
+    if out.is_dir():
+        raise SpecError(f"--out {out}: is a directory; give the HDF5 file to write, e.g. {out / 'data.h5'}")
+    refuse_overwrite({"--out": out}, {"SOURCE": Path(src.ref) if src.kind == "d3rlpy" else None})
+    ds, converted = import_to_file(src, out, task=task)
+    summary = {**summarize_dataset(ds, path=str(out)).to_dict(), "source": str(src), "converted": converted}
     if json_out:
         print_json(summary)
     else:

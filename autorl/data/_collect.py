@@ -15,12 +15,12 @@ from autorl.data._behaviour import BehaviourPolicy
 from autorl.data._dataset import OfflineDataset, save_dataset
 from autorl.data._rollout import collect_dataset
 from autorl.data._scripted import scripted_behaviours
-from autorl.data._tasks import resolve_task
+from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError
 
 __all__ = ["BEHAVIOUR_FAMILIES", "behaviours_for", "collect_to_file"]
 
-BEHAVIOUR_FAMILIES = ("scripted", "ddpg-her")
+BEHAVIOUR_FAMILIES = ("scripted", "ddpg-her", "sac")
 SCRIPTED_NOTE = "scripted controllers: not the paper's DDPG+HER protocol (Section 4.2)"
 
 
@@ -34,9 +34,22 @@ def behaviours_for(
 ) -> tuple[Sequence[BehaviourPolicy], dict[str, Any]]:
     """The (expert, medium-expert) pair of a behaviour family, and provenance for the metadata.
 
-    ``ddpg-her`` trains (or resumes, or reuses) the two SB3 agents in ``agents_dir``.
+    ``ddpg-her`` trains (or resumes, or reuses) the two SB3 agents in ``agents_dir``; ``sac``
+    (non-Fetch tasks) trains one SAC agent there and uses a medium and its last checkpoint.
     """
     spec = resolve_task(task)
+    if behaviour == "sac":
+        from autorl.data._sac import SACConfig, sac_behaviours
+
+        if agents_dir is None:
+            raise DatasetError("sac needs a directory for its agent (--models-dir)")
+        config = SACConfig.for_dir(agents_dir, total_timesteps=timesteps)
+        return sac_behaviours(spec, config, out_dir=Path(agents_dir), progress=progress)
+    if not isinstance(spec, FetchTask):
+        raise DatasetError(
+            f"behaviour {behaviour!r} is for the Fetch tasks; collect {spec.name} with behaviour sac "
+            "(or import a dataset: autorl dataset import)"
+        )
     if behaviour == "scripted":
         return scripted_behaviours(spec.name), {"note": SCRIPTED_NOTE}
     if behaviour == "ddpg-her":

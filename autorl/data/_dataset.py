@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from autorl._fs import atomic_path, canonical_json
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._tasks import FetchTask, Task, resolve_task
 from autorl.errors import DatasetError
 
 __all__ = [
@@ -166,12 +166,28 @@ class OfflineDataset:
         return np.add.reduceat(self.rewards.astype(np.float64), self.episode_starts)
 
     @property
-    def episode_success(self) -> npt.NDArray[np.bool_]:
-        """Whether each episode ended on success (``terminal=True``)."""
-        return self.terminals[self.episode_ends - 1] > 0
+    def has_success(self) -> bool:
+        """Whether episodes can succeed: Fetch, or another task whose layout has goal slices."""
+        return isinstance(self.task, FetchTask) or {"achieved_goal", "desired_goal"} <= set(self.metadata.layout)
 
     @property
-    def task(self) -> FetchTask:
+    def episode_success(self) -> npt.NDArray[np.bool_]:
+        """Whether each episode succeeded.
+
+        Fetch: it ended ``terminal`` (the success rule). Other goal-conditioned tasks: the final
+        achieved goal lies within the task's threshold of the desired one. No goals: all false.
+        """
+        task = self.task
+        if isinstance(task, FetchTask):
+            return self.terminals[self.episode_ends - 1] > 0
+        if not self.has_success:
+            return np.zeros(self.n_episodes, dtype=np.bool_)
+        (a0, a1), (d0, d1) = self.metadata.layout["achieved_goal"], self.metadata.layout["desired_goal"]
+        fo = self.final_observations
+        return np.linalg.norm(fo[:, a0:a1] - fo[:, d0:d1], axis=1) <= task.success_threshold
+
+    @property
+    def task(self) -> Task:
         return resolve_task(self.metadata.task)
 
     # -- identity --------------------------------------------------------------------------
@@ -244,12 +260,6 @@ class OfflineDataset:
         except DatasetError as exc:
             fail(str(exc))
             raise  # unreachable; keeps type checkers happy
-        expected = task.layout.to_dict()
-        layout = self.metadata.layout
-        if set(layout) != set(expected):
-            fail(f"metadata.layout: must have the keys {', '.join(expected)}, got {', '.join(layout) or 'none'}")
-        if {k: list(v) for k, v in layout.items()} != expected:
-            fail(f"metadata.layout: must be {expected} for {task.name}, got {layout}")
         n = self.observations.shape[0]
         if n == 0:
             fail("dataset is empty (0 transitions); collect some episodes first")
@@ -258,12 +268,19 @@ class OfflineDataset:
             if m != n:
                 fail(f"array lengths differ: observations has {n} rows but {name} has {m}")
         if self.observations.ndim != 2 or self.observations.shape[1] != task.state_size:
+            width = self.observations.shape[1] if self.observations.ndim == 2 else self.observations.shape[1:]
             fail(
-                f"observation width {self.observations.shape[1:]} does not match task "
-                f"{task.name} (expected {task.state_size})"
+                f"observation width {width} does not match task {task.name} (its env observes "
+                f"{task.state_size} values); is this dataset for another task?"
             )
         if self.actions.ndim != 2 or self.actions.shape[1] != task.action_size:
             fail(f"action width {self.actions.shape[1:]} does not match task {task.name} (expected {task.action_size})")
+        expected = task.layout_dict()
+        layout = self.metadata.layout
+        if set(layout) != set(expected):
+            fail(f"metadata.layout: must have the keys {', '.join(expected)}, got {', '.join(layout) or 'none'}")
+        if {k: list(v) for k, v in layout.items()} != expected:
+            fail(f"metadata.layout: must be {expected} for {task.name}, got {layout}")
         for name in ("observations", "actions", "rewards", "final_observations"):
             arr = getattr(self, name)
             if not np.all(np.isfinite(arr)):
@@ -410,7 +427,8 @@ class DatasetSummary:
     task: str
     episodes: int
     transitions: int
-    success_rate: float
+    success_rate: float | None
+    """``None`` where the task has no success (no goals: Algorithm 1's success term is off)."""
     return_mean: float
     return_min: float
     return_max: float
@@ -431,7 +449,7 @@ def summarize_dataset(dataset: OfflineDataset, *, path: str = "<memory>") -> Dat
         task=dataset.metadata.task,
         episodes=dataset.n_episodes,
         transitions=dataset.n_transitions,
-        success_rate=float(dataset.episode_success.mean()),
+        success_rate=float(dataset.episode_success.mean()) if dataset.has_success else None,
         return_mean=float(returns.mean()),
         return_min=float(returns.min()),
         return_max=float(returns.max()),

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._tasks import FetchTask, GymTask, Task, resolve_task
 
-__all__ = ["flatten_observation", "make_env", "register_fetch_envs"]
+__all__ = ["flatten_for", "flatten_observation", "make_env", "register_fetch_envs"]
 
 
 def register_fetch_envs() -> None:
@@ -57,18 +57,22 @@ def _reset_sim_restoring_initial_state(self: Any) -> bool:
     return True
 
 
-def make_env(task: str | FetchTask, **kwargs: Any) -> Any:
-    """``gymnasium.make`` the task's env (dict observations) with the reset fix applied.
+def make_env(task: str | Task, **kwargs: Any) -> Any:
+    """``gymnasium.make`` the task's env: Fetch with the reset fix, others with [-1, 1] actions.
 
     Args:
-        task: short name, Gymnasium id, or a :class:`FetchTask`.
+        task: short name, Gymnasium id, or a resolved task.
         **kwargs: forwarded to ``gymnasium.make`` (e.g. ``max_episode_steps``).
     """
     import gymnasium as gym
 
-    spec = task if isinstance(task, FetchTask) else resolve_task(task)
+    spec = resolve_task(task)
     register_fetch_envs()
     env = gym.make(spec.env_id, **kwargs)
+    if isinstance(spec, GymTask):
+        if spec.needs_rescale:  # autorl acts in [-1, 1]; the env gets its own bounds
+            env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        return env
     base: Any = env.unwrapped
     if hasattr(base, "initial_qpos") and hasattr(base, "_mujoco"):
         base._reset_sim = types.MethodType(_reset_sim_restoring_initial_state, base)
@@ -81,3 +85,12 @@ def flatten_observation(obs: dict[str, Any]) -> np.ndarray[Any, np.dtype[np.floa
         [np.asarray(obs["observation"]), np.asarray(obs["achieved_goal"]), np.asarray(obs["desired_goal"])],
         axis=-1,
     ).astype(np.float32)
+
+
+def flatten_for(task: Task, obs: Any) -> np.ndarray[Any, np.dtype[np.float32]]:
+    """The flat state of one observation (or a batch along the first axis) of ``task``."""
+    if isinstance(task, FetchTask):
+        return flatten_observation(obs)
+    if task.dict_observation:
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k, _a, _b in task.parts], axis=-1)
+    return np.asarray(obs, dtype=np.float32).reshape(-1)

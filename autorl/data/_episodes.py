@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
-__all__ = ["MIN_SUCCESS_STEPS", "EpisodeEnd", "episode_end"]
+__all__ = ["MIN_SUCCESS_STEPS", "EpisodeEnd", "env_episode_end", "episode_end", "task_episode_end"]
 
 MIN_SUCCESS_STEPS = 2
 """Success ends an episode only after at least this many steps (Section 4.2)."""
@@ -32,6 +32,21 @@ class EpisodeEnd(NamedTuple):
     def done(self) -> bool:
         """Whether the episode ended (on success or at the step limit)."""
         return self.terminal or self.timeout
+
+
+def env_episode_end(*, terminated: bool, truncated: bool, steps: int, max_steps: int | None = None) -> EpisodeEnd:
+    """The rule of non-Fetch tasks: episodes end as the env says (``terminated`` wins over the limit)."""
+    at_limit = bool(truncated) or (max_steps is not None and int(steps) >= max_steps)
+    return EpisodeEnd(terminal=bool(terminated), timeout=at_limit and not terminated)
+
+
+def task_episode_end(
+    task: Any, info: Mapping[str, Any], *, steps: int, terminated: bool, truncated: bool
+) -> EpisodeEnd:
+    """The episode-end rule of ``task``: Fetch's success rule, or the env's own flags."""
+    if task.episode_rule == "success":
+        return episode_end(info, steps=steps, truncated=truncated, max_steps=task.max_episode_steps)
+    return env_episode_end(terminated=terminated, truncated=truncated, steps=steps, max_steps=task.max_episode_steps)
 
 
 def episode_end(info: Mapping[str, Any], *, steps: int, truncated: bool, max_steps: int | None = None) -> EpisodeEnd:

@@ -28,9 +28,9 @@ import numpy as np
 from autorl import __version__
 from autorl.data._behaviour import BehaviourPolicy
 from autorl.data._dataset import DatasetMetadata, OfflineDataset
-from autorl.data._envs import flatten_observation, make_env
-from autorl.data._episodes import episode_end
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._envs import flatten_for, make_env
+from autorl.data._episodes import task_episode_end
+from autorl.data._tasks import Task, resolve_task
 from autorl.errors import DatasetError
 
 __all__ = ["EpisodeRecord", "collect_dataset", "rollout_episode"]
@@ -55,19 +55,23 @@ def _episode_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
 
 
 def rollout_episode(
-    env: Any, policy: BehaviourPolicy, *, task: FetchTask, env_seed: int, rng: np.random.Generator, behaviour: int
+    env: Any, policy: BehaviourPolicy, *, task: Task, env_seed: int, rng: np.random.Generator, behaviour: int
 ) -> EpisodeRecord:
-    """Run one episode of ``policy`` in ``env`` with the paper's conversion rules."""
+    """Run one episode of ``policy`` in ``env`` with the task's conversion rules.
+
+    ``success`` is the dataset's ``terminal`` flag: on Fetch the success rule, elsewhere the
+    env's ``terminated``.
+    """
     obs, _ = env.reset(seed=env_seed)
     observations, actions, rewards = [], [], []
     success = False
     for t in range(task.max_episode_steps):
         action = policy.act(obs, rng)
-        observations.append(flatten_observation(obs))
+        observations.append(flatten_for(task, obs))
         actions.append(action)
-        obs, reward, _terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(action)
         rewards.append(float(reward))
-        end = episode_end(info, steps=t + 1, truncated=truncated, max_steps=task.max_episode_steps)
+        end = task_episode_end(task, info, steps=t + 1, terminated=terminated, truncated=truncated)
         if end.done:
             success = end.terminal
             break
@@ -76,7 +80,7 @@ def rollout_episode(
         actions=np.stack(actions).astype(np.float32),
         rewards=np.asarray(rewards, dtype=np.float32),
         success=success,
-        final_observation=flatten_observation(obs),
+        final_observation=flatten_for(task, obs),
         behaviour=behaviour,
     )
 
@@ -176,7 +180,7 @@ def collect_dataset(
     meta = DatasetMetadata(
         task=spec.name,
         env_id=spec.env_id,
-        layout=spec.layout.to_dict(),
+        layout=spec.layout_dict(),
         behaviours=tuple(b.name for b in behaviours),
         behaviour_policy=behaviour_policy,
         seed=seed,

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from autorl.data._behaviour import BehaviourPolicy, ObsDict
-from autorl.data._tasks import resolve_task
+from autorl.data._tasks import resolve_fetch_task
 from autorl.errors import DatasetError
 
 __all__ = ["SCRIPTED_NOISE", "ScriptedBehaviour", "ScriptedNoise", "scripted_behaviours"]
@@ -138,7 +138,7 @@ class ScriptedBehaviour(BehaviourPolicy):
 
 def scripted_behaviours(task: str) -> tuple[ScriptedBehaviour, ScriptedBehaviour]:
     """The (expert, medium-expert) scripted pair for ``task``."""
-    spec = resolve_task(task)
+    spec = resolve_fetch_task(task)
     if spec.name not in _CONTROLLERS:
         raise DatasetError(f"no scripted controller for task {spec.name}")
     return (

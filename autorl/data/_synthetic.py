@@ -11,7 +11,7 @@ import numpy as np
 
 from autorl import __version__
 from autorl.data._dataset import DatasetMetadata, OfflineDataset
-from autorl.data._tasks import resolve_task
+from autorl.data._tasks import resolve_fetch_task
 
 __all__ = ["make_synthetic_dataset"]
 
@@ -26,7 +26,7 @@ def make_synthetic_dataset(
     seed: int = 0,
 ) -> OfflineDataset:
     """Random episodes shaped like ``task``'s data; successes end ``terminal``, the rest ``timeout``."""
-    spec = resolve_task(task)
+    spec = resolve_fetch_task(task)
     rng = np.random.default_rng(seed)
     s_dim, a_dim = spec.state_size, spec.action_size
     ag0, ag1 = spec.layout.achieved_goal

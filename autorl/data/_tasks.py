@@ -1,17 +1,43 @@
-"""The Fetch task table: Gymnasium ids, flat-state layout, action size, limits.
+"""Tasks: the Fetch task table, and any other Gymnasium id with a Box action space.
 
 The flat state that every later stage sees is ``concat(observation, achieved_goal,
-desired_goal)`` (Section 4.2, "Dataset collection Process"); :class:`ObservationLayout` holds
-the slices of each part so that distillation can read goals back out of a flat state.
+desired_goal)`` for Fetch (Section 4.2, "Dataset collection Process"); :class:`ObservationLayout`
+holds the slices of each part so that distillation can read goals back out of a flat state.
+
+Any other registered Gymnasium id (``Hopper-v5``, ``InvertedPendulum-v5``, a goal-conditioned
+``PointMaze``…) resolves to a :class:`GymTask`, read from the env's own spaces once per process:
+
+* the action space must be a bounded ``Box`` (PLAS decodes actions through a tanh); actions
+  are [-1, 1] everywhere in autorl, and :func:`~autorl.data.make_env` rescales them to the
+  env's bounds with Gymnasium's ``RescaleAction`` where those differ;
+* a ``Box`` observation is flattened as is; a ``Dict`` of boxes is concatenated in a recorded
+  order (``observation, achieved_goal, desired_goal`` first when present), so goal-conditioned
+  tasks keep their goal slices and Algorithm 1's success term; without goals it is off;
+* episodes end as the env says: ``terminated`` → ``terminal``, ``truncated`` → ``timeout``
+  (Fetch's success-ends-the-episode rule is only for the Fetch table).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
 
 from autorl.errors import DatasetError
 
-__all__ = ["TASKS", "FetchTask", "ObservationLayout", "resolve_task", "task_names"]
+__all__ = [
+    "TASKS",
+    "FetchTask",
+    "GymTask",
+    "ObservationLayout",
+    "Task",
+    "fetch_task",
+    "resolve_fetch_task",
+    "resolve_task",
+    "task_names",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,6 +102,78 @@ class FetchTask:
         """Width of the flat state."""
         return self.layout.size
 
+    @property
+    def goal_layout(self) -> ObservationLayout:
+        """The goal slices (Fetch tasks always have them)."""
+        return self.layout
+
+    @property
+    def episode_rule(self) -> Literal["success", "env"]:
+        """``success``: success (after 2 steps) ends an episode as ``terminal`` (Section 4.2)."""
+        return "success"
+
+    def layout_dict(self) -> dict[str, list[int]]:
+        """The flat-state layout a dataset of this task records."""
+        return self.layout.to_dict()
+
+    @property
+    def family(self) -> str:
+        return "fetch"
+
+
+@dataclass(frozen=True, kw_only=True)
+class GymTask:
+    """Any other Gymnasium task with a bounded Box action space, read from the env's spaces."""
+
+    name: str
+    """The Gymnasium id itself (``Hopper-v5``)."""
+    env_id: str
+    parts: tuple[tuple[str, int, int], ...]
+    """Flat-state layout: (dict key or ``observation``, start, stop), in concatenation order."""
+    dict_observation: bool
+    """The env returns a ``Dict`` observation (flattened in :attr:`parts` order)."""
+    action_size: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    """The env's own action bounds (autorl acts in [-1, 1] and rescales)."""
+    max_episode_steps: int
+    """The env's TimeLimit (``truncated`` then ends the episode)."""
+    success_threshold: float = 0.05
+    """Goal distance for Algorithm 1's success term (goal-conditioned tasks only)."""
+
+    @property
+    def state_size(self) -> int:
+        return self.parts[-1][2]
+
+    @property
+    def goal_layout(self) -> ObservationLayout | None:
+        """The goal slices when the observation has ``achieved_goal`` and ``desired_goal``."""
+        d = {k: (a, b) for k, a, b in self.parts}
+        if {"observation", "achieved_goal", "desired_goal"} <= set(d):
+            return ObservationLayout(
+                observation=d["observation"], achieved_goal=d["achieved_goal"], desired_goal=d["desired_goal"]
+            )
+        return None
+
+    @property
+    def episode_rule(self) -> Literal["success", "env"]:
+        return "env"
+
+    @property
+    def needs_rescale(self) -> bool:
+        return any(lo != -1.0 for lo in self.action_low) or any(hi != 1.0 for hi in self.action_high)
+
+    def layout_dict(self) -> dict[str, list[int]]:
+        return {k: [a, b] for k, a, b in self.parts}
+
+    @property
+    def family(self) -> str:
+        return "gymnasium"
+
+
+Task = FetchTask | GymTask
+"""What :func:`resolve_task` returns."""
+
 
 TASKS: dict[str, FetchTask] = {
     t.name: t
@@ -121,16 +219,107 @@ def task_names() -> list[str]:
     return list(TASKS)
 
 
-def resolve_task(name: str) -> FetchTask:
-    """Look a task up by short name (``FetchReachDense``) or Gymnasium id (``FetchReachDense-v3``).
-
-    Raises:
-        DatasetError: the name is not in the task table.
-    """
+def fetch_task(name: str) -> FetchTask | None:
+    """The Fetch table's row for a short name or Gymnasium id, else ``None``."""
     if name in TASKS:
         return TASKS[name]
     for task in TASKS.values():
         if task.env_id == name:
             return task
-    known = ", ".join(f"{t.name} ({t.env_id})" for t in TASKS.values())
-    raise DatasetError(f"unknown task {name!r}; known tasks: {known}")
+    return None
+
+
+def resolve_fetch_task(name: str | Task) -> FetchTask:
+    """A row of the Fetch table (for what only Fetch has: scripted controllers, DDPG+HER, goal presets).
+
+    Raises:
+        DatasetError: ``name`` is not a Fetch task.
+    """
+    if isinstance(name, FetchTask):
+        return name
+    task = fetch_task(str(getattr(name, "name", name)))
+    if task is None:
+        known = ", ".join(f"{t.name} ({t.env_id})" for t in TASKS.values())
+        raise DatasetError(f"unknown task {str(getattr(name, 'name', name))!r} for a Fetch-only step; Fetch tasks: {known}")
+    return task
+
+
+def resolve_task(name: str | Task) -> Task:
+    """Look a task up: a Fetch short name or id, or any registered Gymnasium id with Box actions.
+
+    Raises:
+        DatasetError: the id is not registered, or its action space is not a bounded Box, or
+            its observation space is neither a Box nor a Dict of Boxes (one line, naming the fix).
+    """
+    if isinstance(name, (FetchTask, GymTask)):
+        return name
+    task = fetch_task(name)
+    if task is not None:
+        return task
+    return _gym_task(str(name))
+
+
+def _space_text(space: Any) -> str:
+    return type(space).__name__ + (f"{tuple(space.shape)}" if getattr(space, "shape", None) else "")
+
+
+@functools.lru_cache(maxsize=64)
+def _gym_task(env_id: str) -> GymTask:
+    import gymnasium as gym
+
+    from autorl.data._envs import register_fetch_envs
+
+    register_fetch_envs()
+    try:
+        gym.spec(env_id)
+    except Exception:
+        known = ", ".join(t.name for t in TASKS.values())
+        raise DatasetError(
+            f"unknown task {env_id!r}: not a Fetch task ({known}) and not a registered Gymnasium id "
+            "(e.g. Hopper-v5; check the spelling and the version suffix)"
+        ) from None
+    try:
+        env = gym.make(env_id)
+    except Exception as exc:
+        raise DatasetError(f"task {env_id}: gymnasium.make failed ({type(exc).__name__}: {exc})") from None
+    try:
+        act, obs = env.action_space, env.observation_space
+        limit = env.spec.max_episode_steps if env.spec is not None else None
+    finally:
+        env.close()
+    if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1:
+        raise DatasetError(
+            f"task {env_id}: action space {_space_text(act)} is not a 1-D Box; PLAS needs continuous actions "
+            "(pick a continuous-control task)"
+        )
+    low, high = np.asarray(act.low, np.float64), np.asarray(act.high, np.float64)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise DatasetError(f"task {env_id}: action space {act} is unbounded; PLAS needs bounded actions")
+    parts: list[tuple[str, int, int]] = []
+    if isinstance(obs, gym.spaces.Box):
+        parts.append(("observation", 0, int(np.prod(obs.shape))))
+        is_dict = False
+    elif isinstance(obs, gym.spaces.Dict) and all(isinstance(s, gym.spaces.Box) for s in obs.spaces.values()):
+        first = [k for k in ("observation", "achieved_goal", "desired_goal") if k in obs.spaces]
+        start = 0
+        for key in first + [k for k in obs.spaces if k not in first]:
+            size = int(np.prod(obs.spaces[key].shape))
+            parts.append((key, start, start + size))
+            start += size
+        is_dict = True
+    else:
+        raise DatasetError(
+            f"task {env_id}: observation space {_space_text(obs)} is neither a Box nor a Dict of Boxes"
+        )
+    if limit is None:
+        raise DatasetError(f"task {env_id}: the env has no max_episode_steps (register it with a TimeLimit)")
+    return GymTask(
+        name=env_id,
+        env_id=env_id,
+        parts=tuple(parts),
+        dict_observation=is_dict,
+        action_size=int(act.shape[0]),
+        action_low=tuple(float(x) for x in low),
+        action_high=tuple(float(x) for x in high),
+        max_episode_steps=int(limit),
+    )

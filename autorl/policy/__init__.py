@@ -7,6 +7,8 @@
   :class:`CoupledCVAEConfig`), with periodic evaluation, a stop callback and checkpoints.
 * :class:`PolicyEvaluator` / :func:`evaluate_policy` — Appendix A.3's 10 seeds × 10 episodes
   in one vector env, episodes ending as in the dataset (success after ≥ 2 steps, or the limit).
+* :class:`OfflineEvaluator` / :func:`fqe_score` — d3rlpy FQE on held-out episodes (off-policy
+  selection without a simulator), with the env evaluation beside it when there is one.
 * :func:`load_policy` / :func:`evaluate_checkpoint` — read a checkpoint back.
 
 Example:
@@ -53,6 +55,7 @@ from autorl.policy._evaluate import (
     episode_reset_seed,
     evaluate_policy,
 )
+from autorl.policy._ope import OfflineEvaluator, OPEConfig, OPEResult, fqe_score
 from autorl.policy._train import (
     CHECKPOINT_NAME,
     CheckpointInfo,
@@ -81,6 +84,9 @@ __all__ = [
     "EvaluationResult",
     "MemberActFn",
     "MemberLosses",
+    "OPEConfig",
+    "OPEResult",
+    "OfflineEvaluator",
     "PLASLearner",
     "PolicyConfig",
     "PolicyEvaluator",
@@ -95,6 +101,7 @@ __all__ = [
     "evaluate_checkpoint",
     "evaluate_policy",
     "expected_architecture",
+    "fqe_score",
     "load_policy",
     "measure_policy_step_seconds",
     "to_plas_config",

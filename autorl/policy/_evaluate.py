@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from autorl.data import FetchTask, episode_end, flatten_observation, make_env, resolve_task
+from autorl.data import Task, flatten_for, make_env, resolve_task, task_episode_end
 from autorl.policy._config import EvaluationConfig
 
 __all__ = [
@@ -119,6 +119,14 @@ class EvaluationResult:
     """Sub-envs (worker processes when async) of the vector env."""
     vectorization: str = "sync"
     """``sync`` or ``async``."""
+    ope: Any = None
+    """The off-policy estimate of the same policy (an :class:`~autorl.policy.OPEResult`) when the
+    run scores with FQE; ``None`` otherwise. With ``evaluation: none`` the episode arrays are empty."""
+
+    @property
+    def has_episodes(self) -> bool:
+        """Whether the policy ran in the env (``False``: off-policy evaluation only)."""
+        return self.episode_rewards.size > 0
 
     @property
     def n_seeds(self) -> int:
@@ -127,44 +135,53 @@ class EvaluationResult:
     @property
     def n_episodes(self) -> int:
         """Episodes per seed."""
-        return int(self.episode_rewards.shape[1])
+        return int(self.episode_rewards.shape[1]) if self.episode_rewards.ndim == 2 else 0
 
     @property
     def per_seed(self) -> npt.NDArray[np.float64]:
         """Mean episode reward of each seed."""
+        if not self.has_episodes:
+            return np.zeros(0, dtype=np.float64)
         return np.asarray(self.episode_rewards.mean(axis=1), dtype=np.float64)
 
     @property
     def reward_mean(self) -> float:
-        """Mean of the per-seed means (Appendix A.3)."""
-        return float(self.per_seed.mean())
+        """Mean of the per-seed means (Appendix A.3); NaN without env episodes."""
+        return float(self.per_seed.mean()) if self.has_episodes else float("nan")
 
     @property
     def reward_std(self) -> float:
         """Standard deviation (``ddof=0``) of the per-seed means (Appendix A.3)."""
-        return float(self.per_seed.std())
+        return float(self.per_seed.std()) if self.has_episodes else float("nan")
 
     @property
     def success_rate(self) -> float:
-        return float(self.episode_success.mean())
+        return float(self.episode_success.mean()) if self.has_episodes else float("nan")
 
     @property
     def length_mean(self) -> float:
-        return float(self.episode_lengths.mean())
+        return float(self.episode_lengths.mean()) if self.has_episodes else float("nan")
 
     @property
     def env_steps(self) -> int:
         return int(self.episode_lengths.sum())
 
     def metrics(self) -> dict[str, float]:
-        """Namespaced scalars (``eval/…``) for ledgers, loggers and reports."""
-        return {
-            "eval/reward_mean": self.reward_mean,
-            "eval/reward_std": self.reward_std,
-            "eval/success_rate": self.success_rate,
-            "eval/length_mean": self.length_mean,
-            "eval/seconds": self.seconds,
-        }
+        """Namespaced scalars (``eval/…``, ``ope/…``) for ledgers, loggers and reports."""
+        out: dict[str, float] = {}
+        if self.has_episodes:
+            out.update(
+                {
+                    "eval/reward_mean": self.reward_mean,
+                    "eval/reward_std": self.reward_std,
+                    "eval/success_rate": self.success_rate,
+                    "eval/length_mean": self.length_mean,
+                    "eval/seconds": self.seconds,
+                }
+            )
+        if self.ope is not None:
+            out.update(self.ope.metrics())
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able: the summary keys plus every episode (inverse: :meth:`from_dict`)."""
@@ -186,21 +203,32 @@ class EvaluationResult:
             "n_envs": self.n_envs,
             "n_workers": self.n_workers,
             "vectorization": self.vectorization,
+            "ope": None if self.ope is None else self.ope.to_dict(),
         }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EvaluationResult:
+        from autorl.policy._ope import OPEResult
+
+        ope = data.get("ope")
         return cls(
+            ope=None if ope is None else OPEResult.from_dict(ope),
             task=str(data["task"]),
             seeds=tuple(int(s) for s in data["seeds"]),
-            episode_rewards=np.asarray(data["episode_rewards"], dtype=np.float64),
-            episode_lengths=np.asarray(data["episode_lengths"], dtype=np.int64),
-            episode_success=np.asarray(data["episode_success"], dtype=np.bool_),
+            episode_rewards=_rows(data["episode_rewards"], np.float64, len(data["seeds"])),
+            episode_lengths=_rows(data["episode_lengths"], np.int64, len(data["seeds"])),
+            episode_success=_rows(data["episode_success"], np.bool_, len(data["seeds"])),
             seconds=float(data.get("seconds", 0.0)),
             n_envs=int(data.get("n_envs", 1)),
             n_workers=int(data.get("n_workers", 1)),
             vectorization=str(data.get("vectorization", "sync")),
         )
+
+
+def _rows(values: Any, dtype: Any, n_seeds: int) -> npt.NDArray[Any]:
+    """A per-seed array back from JSON; ``(0, 0)`` when the evaluation ran no env episodes."""
+    arr = np.asarray(values, dtype=dtype)
+    return arr.reshape(0, 0) if n_seeds == 0 else arr.reshape(n_seeds, -1)
 
 
 def _episode_batch_env_class() -> type:
@@ -222,7 +250,7 @@ def _episode_batch_env_class() -> type:
         """
 
         def __init__(self, task: str, n_envs: int, worker: int, n_workers: int) -> None:
-            spec = resolve_task(task)
+            spec = self._task = resolve_task(task)
             self._envs = [make_env(spec) for _ in range(n_envs)]
             self._worker, self._n_workers = worker, n_workers
             self._max_steps = spec.max_episode_steps
@@ -242,7 +270,7 @@ def _episode_batch_env_class() -> type:
                 return
             index, seed = self._queue.pop()
             obs, _ = self._envs[i].reset(seed=seed)
-            self._obs[i] = flatten_observation(obs)
+            self._obs[i] = flatten_for(self._task, obs)
             self._episode[i], self._t[i], self._return[i] = index, 0, 0.0
 
         def reset(
@@ -259,13 +287,17 @@ def _episode_batch_env_class() -> type:
             self, action: npt.NDArray[np.float32]
         ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
             for i in np.flatnonzero(self._episode >= 0):
-                obs, reward, _terminated, truncated, info = self._envs[i].step(action[i])
+                obs, reward, terminated, truncated, info = self._envs[i].step(action[i])
                 self._t[i] += 1
                 self._return[i] += float(reward)
-                self._obs[i] = flatten_observation(obs)
-                end = episode_end(info, steps=int(self._t[i]), truncated=truncated, max_steps=self._max_steps)
+                self._obs[i] = flatten_for(self._task, obs)
+                end = task_episode_end(
+                    self._task, info, steps=int(self._t[i]), terminated=terminated, truncated=truncated
+                )
                 if end.done:
-                    self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), end.terminal)
+                    # Fetch: success ends the episode (terminal); elsewhere the env's own is_success, if any
+                    success = end.terminal if self._task.episode_rule == "success" else bool(info.get("is_success", 0))
+                    self._results[int(self._episode[i])] = (float(self._return[i]), int(self._t[i]), success)
                     self._start(int(i))
             info = {"idle": bool((self._episode < 0).all()), "episode": self._episode.copy()}
             return self._obs.copy(), 0.0, False, False, info
@@ -311,7 +343,7 @@ class PolicyEvaluator:
 
     def __init__(
         self,
-        task: str | FetchTask,
+        task: str | Task,
         config: EvaluationConfig | None = None,
         *,
         context: str | None = None,
@@ -329,7 +361,7 @@ class PolicyEvaluator:
         members: policies evaluated together by :meth:`evaluate_members` (sizes the envs for
             ``members × n_total`` episodes).
         """
-        self.task = task if isinstance(task, FetchTask) else resolve_task(task)
+        self.task = resolve_task(task)
         self.config = config or EvaluationConfig()
         total = self.config.n_total * max(1, int(members))
         mode = self.config.vectorization
@@ -441,7 +473,7 @@ class PolicyEvaluator:
 def evaluate_policy(
     policy: ActFn,
     *,
-    task: str | FetchTask,
+    task: str | Task,
     config: EvaluationConfig | None = None,
 ) -> EvaluationResult:
     """One-shot :class:`PolicyEvaluator` run: build the vector env, evaluate, close it.

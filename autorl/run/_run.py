@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from autorl.data import OfflineDataset, collect_to_file, load_dataset
+from autorl.data import OfflineDataset, collect_to_file, import_to_file, load_dataset, split_episodes
 from autorl.distill import distill_dataset
 from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
 from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
@@ -62,6 +62,8 @@ def ensure_dataset(
         DatasetError: the file is missing and ``ref.collect`` is None, or it is not a dataset.
     """
     path = Path(ref.path)
+    if ref.source is not None:  # converted once, cached at path
+        return import_to_file(ref.source, path, task=ref.task)[0]
     if path.exists():
         return load_dataset(path)
     c = ref.collect
@@ -83,23 +85,34 @@ def ensure_dataset(
 class DatasetCache:
     """D_full loaded once per process and path (a worker runs many trials on one dataset).
 
-    A missing file is collected first when its :class:`~autorl.run.DatasetRef` says how
-    (:func:`ensure_dataset`).
+    A missing file is collected (or imported) first when its :class:`~autorl.run.DatasetRef`
+    says how (:func:`ensure_dataset`). With a ``holdout`` split, :meth:`get` is the training
+    part (all a run trains on) and :meth:`heldout` the episodes kept for off-policy evaluation.
     """
 
     def __init__(self) -> None:
-        self._loaded: dict[str, tuple[OfflineDataset, str]] = {}
+        self._loaded: dict[tuple[str, Any], tuple[OfflineDataset, str]] = {}
+        self._heldout: dict[tuple[str, Any], OfflineDataset] = {}
 
     def _entry(self, ref: DatasetRef) -> tuple[OfflineDataset, str]:
-        key = str(Path(ref.path).resolve())
+        key = (str(Path(ref.path).resolve()), ref.holdout)
         if key not in self._loaded:
             ds = ensure_dataset(ref, progress=False)
+            if ref.holdout is not None:
+                ds, self._heldout[key] = split_episodes(ds, ref.holdout, source=ref.path)
             self._loaded[key] = (ds, ds.fingerprint())
         return self._loaded[key]
 
     def get(self, ref: DatasetRef) -> OfflineDataset:
-        """The loaded dataset of ``ref``."""
+        """The loaded dataset of ``ref`` (its training part when it has a holdout split)."""
         return self._entry(ref)[0]
+
+    def heldout(self, ref: DatasetRef) -> OfflineDataset:
+        """The held-out episodes of ``ref`` (it must have a holdout split)."""
+        if ref.holdout is None:
+            raise DatasetError(f"{ref.path}: no holdout split was asked for")
+        self._entry(ref)
+        return self._heldout[(str(Path(ref.path).resolve()), ref.holdout)]
 
     def fingerprint(self, ref: DatasetRef) -> str:
         """Its fingerprint (hashed once)."""
@@ -187,6 +200,13 @@ class RunRecord:
     @property
     def eval_seconds(self) -> float:
         return 0.0 if self.train is None else self.train.eval_seconds
+
+    @property
+    def ope_seconds(self) -> float:
+        """Seconds of off-policy evaluation (FQE fits) among the evaluations."""
+        if self.train is None:
+            return 0.0
+        return float(sum(r.result.ope.seconds for r in self.train.evaluations if r.result.ope is not None))
 
     @property
     def planned_policy_steps(self) -> int:

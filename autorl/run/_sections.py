@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, ValidationError
+from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, ValidationError, model_validator
 from pydantic_core import PydanticCustomError, core_schema
 
+from autorl.data import DataSource
 from autorl.errors import ConfigError, SpecError
 from autorl.run._spec import CollectConfig
 
@@ -263,11 +264,31 @@ def read_yaml(path: str | os.PathLike[str], *, what: str) -> tuple[Path, Any]:
 
 
 class DatasetSpec(BaseModel):
-    """A spec's D_full: a path, collected there first (``collect``) when the file is missing."""
+    """A spec's D_full: a path, collected there first (``collect``) when the file is missing, or
+    converted there once from a local Minari dataset (``minari: ID``) or a d3rlpy file (``d3rlpy: PATH``)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     path: str | None = None
-    """HDF5 file (each spec has its own default)."""
+    """HDF5 file (each spec has its own default); for ``minari``/``d3rlpy``, where the conversion is cached."""
     collect: Annotated[CollectConfig | None, ConfigSection(CollectConfig, nullable=True)] = None
     """How to collect it if the file is missing (:class:`~autorl.run.CollectConfig`; omit to require the file)."""
+    minari: str | None = None
+    """A Minari dataset id in local storage (``MINARI_DATASETS_PATH``); never downloaded."""
+    d3rlpy: str | None = None
+    """A d3rlpy MDPDataset file (``dataset.dump(path)``)."""
+
+    @model_validator(mode="after")
+    def _one_source(self) -> DatasetSpec:
+        given = [k for k in ("collect", "minari", "d3rlpy") if getattr(self, k) is not None]
+        if len(given) > 1:
+            raise ValueError(f"dataset: give one of collect, minari, d3rlpy (got {', '.join(given)})")
+        return self
+
+    @property
+    def source(self) -> DataSource | None:
+        if self.minari is not None:
+            return DataSource(kind="minari", ref=self.minari)
+        if self.d3rlpy is not None:
+            return DataSource(kind="d3rlpy", ref=self.d3rlpy)
+        return None

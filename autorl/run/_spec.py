@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from autorl._validate import choice, number, optional_number
+from autorl.data import DataSource, HoldoutSplit
 from autorl.distill import DistillConfig
 from autorl.errors import ConfigError
 from autorl.latent import CVAEConfig
@@ -27,8 +28,9 @@ __all__ = ["CollectConfig", "DatasetRef", "RunSpec"]
 class CollectConfig:
     """How to generate D_full when its file does not exist yet (``autorl collect``'s settings)."""
 
-    behaviour: Literal["scripted", "ddpg-her"] = "scripted"
-    """``scripted`` controllers (fast, not the paper's) or DDPG+HER expert/medium-expert (Section 4.2)."""
+    behaviour: Literal["scripted", "ddpg-her", "sac"] = "scripted"
+    """``scripted`` controllers (fast, not the paper's) or DDPG+HER expert/medium-expert (Section 4.2);
+    ``sac``: an SB3 SAC agent's medium and last checkpoints (non-Fetch tasks, :mod:`autorl.data._sac`)."""
     episodes: int = 300
     """Episodes to collect, half expert and half medium-expert."""
     seed: int = 0
@@ -36,11 +38,11 @@ class CollectConfig:
     workers: int | None = None
     """Rollout processes (``None``: the caller's default)."""
     timesteps: int | None = None
-    """``ddpg-her`` only: cap on the behaviour agents' training timesteps."""
+    """``ddpg-her``: cap on the behaviour agents' training timesteps; ``sac``: its total timesteps."""
 
     def __post_init__(self) -> None:
         c = "CollectConfig"
-        choice(c, "behaviour", self.behaviour, ("scripted", "ddpg-her"))
+        choice(c, "behaviour", self.behaviour, ("scripted", "ddpg-her", "sac"))
         number(c, "episodes", self.episodes, integer=True, ge=1)
         number(c, "seed", self.seed, integer=True, ge=0)
         optional_number(c, "workers", self.workers, integer=True, ge=1)
@@ -52,14 +54,18 @@ class CollectConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class DatasetRef:
-    """D_full: an HDF5 file, collected there first (with ``collect``) when it is missing."""
+    """D_full: an HDF5 file, collected (``collect``) or imported (``source``) there first when missing."""
 
     path: str
-    """The dataset file."""
+    """The dataset file (for an imported source: where its conversion is cached)."""
     task: str
     """Short task name (what ``collect`` collects, and what the evaluation runs)."""
     collect: CollectConfig | None = None
-    """How to create the file if it is missing (``None``: it must exist)."""
+    """How to create the file if it is missing (``None``: it must exist, or come from ``source``)."""
+    source: DataSource | None = None
+    """A local Minari dataset or a d3rlpy file, converted once into ``path``."""
+    holdout: HoldoutSplit | None = None
+    """Episodes kept out of training for off-policy evaluation (``None``: train on all of D_full)."""
 
     def __post_init__(self) -> None:
         c = "DatasetRef"
@@ -69,6 +75,8 @@ class DatasetRef:
             raise ConfigError(c, "task", "must be a task name such as FetchReachDense", self.task)
         if self.collect is not None and not isinstance(self.collect, CollectConfig):
             raise ConfigError(c, "collect", "must be a CollectConfig or None", self.collect)
+        if self.collect is not None and self.source is not None:
+            raise ConfigError(c, "source", "a dataset is either collected or imported; give collect or source")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -128,6 +136,8 @@ class RunSpec:
                 "path": self.dataset.path,
                 "task": self.dataset.task,
                 "collect": None if self.dataset.collect is None else self.dataset.collect.to_dict(),
+                "source": None if self.dataset.source is None else self.dataset.source.to_dict(),
+                "holdout": None if self.dataset.holdout is None else self.dataset.holdout.to_dict(),
             },
             "distill": None if self.distill is None else self.distill.to_dict(),
             "cvae": self.cvae.to_dict(),

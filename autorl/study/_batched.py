@@ -141,7 +141,7 @@ def optimize_batched(
     datasets = objective.datasets
     ref = spec.dataset_ref
     dataset, fingerprint = datasets.get(ref), datasets.fingerprint(ref)
-    evaluator = PolicyEvaluator(spec.task, objective.evaluation, members=batch)
+    evaluator = objective.make_evaluator(members=batch)
     runner = BatchedRunner(
         dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
     )

@@ -24,11 +24,19 @@ from pathlib import Path
 import sqlalchemy as sa
 
 from autorl._db import check_url, create_engine, root_cause
-from autorl.data import OfflineDataset, load_dataset
+from autorl.data import OfflineDataset, check_split, import_source, load_dataset
 from autorl.errors import DatasetError, RegistryError, SpecError
 from autorl.study._spec import StudySpec
 
-__all__ = ["MAX_WORKERS", "check_artifacts", "check_counts", "check_storage", "existing_dataset", "sqlite_file"]
+__all__ = [
+    "MAX_WORKERS",
+    "check_artifacts",
+    "check_counts",
+    "check_dataset",
+    "check_storage",
+    "existing_dataset",
+    "sqlite_file",
+]
 
 MAX_WORKERS = 64
 """Most local worker processes ``autorl optimize --workers`` starts (more is a typo; use ``autorl worker``
@@ -55,18 +63,42 @@ def check_counts(*, n_trials: int | None = None, workers: int | None = None) -> 
 
 
 def existing_dataset(spec: StudySpec) -> OfflineDataset | None:
-    """D_full loaded and validated when its file exists; None when it is missing but collectable.
+    """D_full loaded and checked when its file exists (or converted in memory from its source, not yet
+    written); None when it is missing but collectable.
 
     Raises:
-        DatasetError: the file is not a valid dataset, or it is missing and the spec has no
-            ``dataset.collect`` settings.
+        DatasetError: the file is not a valid dataset, is for another task or another source,
+            its holdout split would leave a side empty; or it is missing and the spec has no
+            ``dataset.collect`` settings, or its Minari id / d3rlpy file is not there.
     """
     path = spec.dataset_path
     if path.exists():
-        return load_dataset(path)
+        dataset = load_dataset(path)
+        check_dataset(spec, dataset)
+        return dataset
+    if spec.dataset.source is not None:  # converted in memory (nothing written) so every width is checked now
+        dataset = import_source(spec.dataset.source, task=spec.task)
+        check_dataset(spec, dataset)
+        return dataset
     if spec.dataset.collect is None:
         raise DatasetError(f"{path}: no such dataset, and no collect settings to create it (add dataset.collect)")
     return None
+
+
+def check_dataset(spec: StudySpec, dataset: OfflineDataset) -> None:
+    """Refuse D_full for another task or source, or one the spec's holdout split cannot divide."""
+    path = spec.dataset_path
+    if dataset.metadata.task != spec.task:
+        raise DatasetError(
+            f"{path}: holds {dataset.metadata.task} data but the spec's task is {spec.task}; "
+            "set dataset.path to a dataset of this task"
+        )
+    source = spec.dataset.source
+    if source is not None and dataset.metadata.extra.get("source") != source.to_dict():
+        raise DatasetError(f"{path}: was not imported from {source}; delete it or set dataset.path elsewhere")
+    split = spec.objective.split
+    if split is not None:
+        check_split(dataset.n_episodes, split, source=str(path))
 
 
 def check_artifacts(root: str | os.PathLike[str]) -> None:

@@ -18,8 +18,11 @@ The study's compute saved is a query over the ledger:
   Checked against a measured coupled search by ``benchmarks/search.py`` (issue 14): the first
   form of the estimate (executed policy steps, the batch's share) was 45% low there.
 
+An ``fqe`` objective's FQE fits are part of the evaluation seconds and also shown apart
+(``ope_seconds``).
+
 Columns added after a table was first created (``planned_policy_steps``,
-``reference_policy_seconds``) are added to an older table when it is opened (``NULL`` in its old
+``reference_policy_seconds``, ``ope_seconds``) are added to an older table when it is opened (``NULL`` in its old
 rows, which are then priced as before).
 """
 
@@ -64,6 +67,7 @@ trial_compute = sa.Table(
     sa.Column("eval_seconds", sa.Float, nullable=False),
     sa.Column("planned_policy_steps", sa.Integer, nullable=True),
     sa.Column("reference_policy_seconds", sa.Float, nullable=True),
+    sa.Column("ope_seconds", sa.Float, nullable=True),
     sa.Column("recorded_at", sa.Float, nullable=False),
     sa.UniqueConstraint("study_name", "trial_number", name="uq_autorl_trial_compute"),
 )
@@ -100,7 +104,7 @@ def ensure_tables(engine: sa.Engine) -> None:
     retrying("adding the ledger's new columns", lambda: _add_missing_columns(engine))
 
 
-_ADDED_COLUMNS = ("planned_policy_steps", "reference_policy_seconds")
+_ADDED_COLUMNS = ("planned_policy_steps", "reference_policy_seconds", "ope_seconds")
 
 
 def _add_missing_columns(engine: sa.Engine) -> None:
@@ -145,6 +149,8 @@ class TrialCompute:
     """Policy steps the trial was to train (``None`` in rows written before this column)."""
     reference_policy_seconds: float | None = None
     """Its policy steps at stock single-trial PLAS's rate (batched trials; ``None``: = policy_seconds)."""
+    ope_seconds: float | None = None
+    """Of ``eval_seconds``, the FQE fits of an ``fqe`` objective (``None``: none, or an older row)."""
 
     @property
     def actual_seconds(self) -> float:
@@ -183,6 +189,7 @@ class TrialCompute:
             reference_policy_seconds=None
             if record.reference_step_seconds is None
             else record.single_trial_policy_seconds,
+            ope_seconds=record.ope_seconds or None,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -251,6 +258,7 @@ class ComputeReport:
             "cvae_seconds_saved": sum(r.cvae_seconds_saved for r in t),
             "policy_seconds": sum(r.policy_seconds for r in t),
             "eval_seconds": sum(r.eval_seconds for r in t),
+            "ope_seconds": sum(r.ope_seconds or 0.0 for r in t),
             "actual_seconds": actual,
             "coupled_equivalent_seconds": coupled,
             "cost_ratio_vs_coupled": actual / coupled if coupled else None,

@@ -22,7 +22,14 @@ from typing import Any, Literal
 import optuna
 
 from autorl.latent import CVAEConfig, CVAERegistry
-from autorl.policy import CoupledCVAEConfig, EvaluationConfig, EvaluationResult, PolicyConfig, PolicyEvaluator
+from autorl.policy import (
+    CoupledCVAEConfig,
+    EvaluationConfig,
+    EvaluationResult,
+    OfflineEvaluator,
+    PolicyConfig,
+    PolicyEvaluator,
+)
 from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
 from autorl.study._keep import keep_policy
 from autorl.study._ledger import Ledger, TrialCompute
@@ -103,11 +110,21 @@ class Objective:
         )
 
     @property
-    def evaluator(self) -> PolicyEvaluator:
+    def evaluator(self) -> PolicyEvaluator | OfflineEvaluator:
         """One vector env per worker, reused by every trial (building it costs seconds)."""
         if self._evaluator is None:
-            self._evaluator = PolicyEvaluator(self.spec.task, self.evaluation)
+            self._evaluator = self.make_evaluator()
         return self._evaluator
+
+    def make_evaluator(self, *, members: int = 1) -> PolicyEvaluator | OfflineEvaluator:
+        """What scores a trial: the env protocol, or FQE on the held-out split (with the env beside it
+        unless ``evaluation: none``)."""
+        env = PolicyEvaluator(self.spec.task, self.evaluation, members=members) if self.spec.evaluation.env else None
+        if self.spec.objective.kind != "fqe":
+            assert env is not None
+            return env
+        heldout = self._datasets.heldout(self.spec.dataset_ref)
+        return OfflineEvaluator(heldout, self.spec.objective.fqe, env=env)
 
     def close(self) -> None:
         """Release the evaluator's env workers and the database engines."""
@@ -203,7 +220,13 @@ class Objective:
 
     def reporter(self, trial: optuna.Trial, run_spec: RunSpec) -> TrialReporter:
         """The trial's ``on_eval``: report each evaluation to Optuna and ask whether to prune."""
-        return TrialReporter(trial, steps=run_spec.steps, wilcoxon=uses_wilcoxon(self.spec.pruner), log=self._log)
+        return TrialReporter(
+            trial,
+            steps=run_spec.steps,
+            wilcoxon=uses_wilcoxon(self.spec.pruner),
+            log=self._log,
+            objective=self.spec.objective.kind,
+        )
 
     def account(self, trial: optuna.Trial, record: RunRecord, *, pruned_at: int | None) -> float:
         """User attrs and the ledger row of a finished run; its value, or :class:`optuna.TrialPruned`.
@@ -222,9 +245,14 @@ class Objective:
         trial.set_user_attr("cvae_seconds_saved", compute.cvae_seconds_saved)
         trial.set_user_attr("coupled_equivalent_seconds", compute.coupled_equivalent_seconds)
         final = record.final_eval
-        if final is not None:
+        if final is not None and final.has_episodes:
             trial.set_user_attr("success_rate", final.success_rate)
             trial.set_user_attr("reward_std", final.reward_std)
+            trial.set_user_attr("env_reward", final.reward_mean)
+        if final is not None and final.ope is not None:
+            trial.set_user_attr("fqe_value", final.ope.value)
+            trial.set_user_attr("soft_opc", final.ope.soft_opc)
+            trial.set_user_attr("ope_seconds", record.ope_seconds)
         trial.set_user_attr("policy_config", record.spec.policy.to_dict())
         if pruned_at is not None:
             raise optuna.TrialPruned(f"pruned at step {pruned_at}")
@@ -233,7 +261,7 @@ class Objective:
         keep = self.spec.storage.keep
         if keep.keeps_any and record.policy is not None:  # COMPLETE trials only (DESIGN.md §8)
             keep_policy(trial, record.policy, artifact_store=self.registry.store, config=record.spec.policy)
-        return final.reward_mean
+        return objective_value(final, self.spec.objective.kind)
 
     def _record(self, trial: optuna.Trial, record: RunRecord, state: str) -> TrialCompute:
         row = TrialCompute.from_record(
@@ -243,6 +271,15 @@ class Objective:
         return row
 
 
+def objective_value(result: EvaluationResult, kind: str) -> float:
+    """A trial's value from one evaluation: FQE's estimate (``fqe``) or the mean env reward (``env``)."""
+    if kind == "fqe":
+        if result.ope is None:
+            raise RuntimeError("an fqe objective got an evaluation without an FQE estimate")
+        return float(result.ope.value)
+    return result.reward_mean
+
+
 class TrialReporter:
     """``on_eval`` of one trial: ``trial.report`` then ``trial.should_prune`` at every evaluation.
 
@@ -250,8 +287,17 @@ class TrialReporter:
     so with it every episode's reward is reported (step = evaluation index × episodes + episode).
     """
 
-    def __init__(self, trial: optuna.Trial, *, steps: int, wilcoxon: bool, log: Callable[[str], None]) -> None:
+    def __init__(
+        self,
+        trial: optuna.Trial,
+        *,
+        steps: int,
+        wilcoxon: bool,
+        log: Callable[[str], None],
+        objective: str = "env",
+    ) -> None:
         self.trial = trial
+        self.objective = objective
         self.steps = steps
         self.wilcoxon = wilcoxon
         self.log = log
@@ -265,12 +311,14 @@ class TrialReporter:
             for i, value in enumerate(flat):
                 trial.report(float(value), self.n_evals * flat.size + i)
         else:
-            trial.report(result.reward_mean, step)
+            trial.report(objective_value(result, self.objective), step)
         self.n_evals += 1
-        self.log(
-            f"trial {trial.number}: step {step}/{self.steps} reward {result.reward_mean:.3f} "
-            f"± {result.reward_std:.3f} success {result.success_rate:.2f}"
-        )
+        parts = []
+        if result.ope is not None:
+            parts.append(f"fqe {result.ope.value:.3f}")
+        if result.has_episodes:
+            parts.append(f"reward {result.reward_mean:.3f} ± {result.reward_std:.3f} success {result.success_rate:.2f}")
+        self.log(f"trial {trial.number}: step {step}/{self.steps} {' '.join(parts)}")
         if trial.should_prune():
             self.pruned_at = step
             return True

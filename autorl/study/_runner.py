@@ -36,7 +36,14 @@ from autorl.data import OfflineDataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
 from autorl.study._batched import optimize_batched
-from autorl.study._checks import check_artifacts, check_counts, check_storage, existing_dataset, sqlite_file
+from autorl.study._checks import (
+    check_artifacts,
+    check_counts,
+    check_dataset,
+    check_storage,
+    existing_dataset,
+    sqlite_file,
+)
 from autorl.study._heldout import summarize_tests, test_trials
 from autorl.study._identity import (
     DATASET_ATTR,
@@ -63,8 +70,11 @@ _COUNTED = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
 def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset:
-    """Load D_full from ``dataset.path``, collecting it there first if it is missing."""
-    return ensure_dataset(spec.dataset_ref, progress=progress, extra={"study": spec.name})
+    """Load D_full from ``dataset.path``, collecting (or importing) it there first if it is missing;
+    checked against the spec (:func:`~autorl.study.check_dataset`) before anything else is written."""
+    dataset = ensure_dataset(spec.dataset_ref, progress=progress, extra={"study": spec.name})
+    check_dataset(spec, dataset)
+    return dataset
 
 
 def _counted(study: optuna.Study) -> int:

@@ -17,11 +17,11 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from autorl._db import HeartbeatSettings
-from autorl.data import resolve_task
+from autorl.data import HoldoutSplit, resolve_task
 from autorl.distill import DistillConfig
 from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig, CVAENetworkConfig
-from autorl.policy import PolicyConfig
+from autorl.policy import OPEConfig, PolicyConfig
 from autorl.run import DatasetRef
 from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
 from autorl.study._space import ParamValue, is_searched, space_section
@@ -33,6 +33,7 @@ __all__ = [
     "CoupledSpec",
     "DatasetSpec",
     "EvaluationSpec",
+    "ObjectiveSpec",
     "OptunaComponentSpec",
     "StorageSpec",
     "StudySpec",
@@ -95,9 +96,21 @@ class BudgetSpec(_Spec):
         return BUDGET_PRESETS[self.preset or "smoke"].get(name)
 
 
-class EvaluationSpec(_Spec):
-    """Held-out evaluation (DESIGN.md §8): tuning and test seeds are disjoint (Eimer et al. 2023)."""
+def _evaluation_none(value: Any) -> Any:
+    if value is None or (isinstance(value, str) and value.lower() == "none"):
+        return {"env": False, "test_top_k": 0}
+    return value
 
+
+class EvaluationSpec(_Spec):
+    """Held-out evaluation (DESIGN.md §8): tuning and test seeds are disjoint (Eimer et al. 2023).
+
+    ``evaluation: none`` in the YAML: no simulator; trials are scored off-policy only
+    (``objective: {kind: fqe}``) and nothing is tested on env seeds.
+    """
+
+    env: bool = True
+    """Whether trials run in the environment (``false``: ``evaluation: none``)."""
     test_seeds: list[int] = Field(default_factory=lambda: list(range(100, 110)))
     """Env seeds the top trials are re-evaluated on when the study ends (never seen by pruning
     or the sampler); must not overlap the tuning seeds (``seed … seed + eval_seeds − 1``)."""
@@ -105,6 +118,23 @@ class EvaluationSpec(_Spec):
     """Episodes per test seed (the paper's 10 × 10 protocol)."""
     test_top_k: int = Field(default=5, ge=0)
     """How many of the best COMPLETE trials are tested at the end (0: none; ``autorl test`` any time)."""
+
+
+class ObjectiveSpec(_Spec):
+    """What a trial's value is: the env's mean evaluation reward, or d3rlpy FQE on held-out episodes."""
+
+    kind: Literal["env", "fqe"] = "env"
+    """``env``: the mean reward over the tuning seeds; ``fqe``: FQE's initial-state value on the held-out split."""
+    holdout: float = Field(default=0.2, gt=0, lt=1)
+    """``fqe``: fraction of D_full's episodes held out (by a seeded split) and never trained on."""
+    split_seed: int = Field(default=0, ge=0)
+    """``fqe``: seed of the held-out split."""
+    fqe: Annotated[OPEConfig, ConfigSection(OPEConfig)] = Field(default_factory=OPEConfig)
+    """``fqe``: d3rlpy FQE's settings (:class:`~autorl.policy.OPEConfig`: steps, learning_rate, n_critics, …)."""
+
+    @property
+    def split(self) -> HoldoutSplit | None:
+        return HoldoutSplit(fraction=self.holdout, seed=self.split_seed) if self.kind == "fqe" else None
 
 
 class OptunaComponentSpec(_Spec):
@@ -185,7 +215,8 @@ class StudySpec(_Spec):
     policy: Annotated[dict[str, ParamValue], space_section((PolicyConfig, None))] = Field(default_factory=dict)
     """:class:`~autorl.policy.PolicyConfig` fields: literals or distributions (the policy/critic search space)."""
     budget: BudgetSpec = Field(default_factory=BudgetSpec)
-    evaluation: EvaluationSpec = Field(default_factory=EvaluationSpec)
+    evaluation: Annotated[EvaluationSpec, BeforeValidator(_evaluation_none)] = Field(default_factory=EvaluationSpec)
+    objective: ObjectiveSpec = Field(default_factory=ObjectiveSpec)
     sampler: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="TPESampler"))
     pruner: OptunaComponentSpec = Field(default_factory=lambda: OptunaComponentSpec(name="MedianPruner"))
     storage: StorageSpec = Field(default_factory=StorageSpec)
@@ -219,6 +250,21 @@ class StudySpec(_Spec):
             validate_test_seeds(tuning, self.evaluation.test_seeds)
         except SpecError as exc:
             raise ValueError(str(exc)) from None
+        return self
+
+    @model_validator(mode="after")
+    def _objective(self) -> StudySpec:
+        if not self.evaluation.env and self.objective.kind != "fqe":
+            raise ValueError(
+                "evaluation: none leaves nothing to score a trial with; add objective: {kind: fqe} "
+                "(off-policy evaluation on held-out episodes)"
+            )
+        if not self.evaluation.env and self.evaluation.test_top_k:
+            raise ValueError("evaluation.test_top_k: needs a simulator; set 0 with evaluation env: false")
+        if self.objective.kind == "fqe" and self.pruner.name == "WilcoxonPruner":
+            raise ValueError("pruner: WilcoxonPruner pairs env episodes; an fqe objective reports one value, use MedianPruner")
+        if self.objective.kind == "fqe" and self.coupled is not None:
+            raise ValueError("objective.kind: fqe is for autorl's decoupled trials; remove coupled or use kind: env")
         return self
 
     @model_validator(mode="after")
@@ -282,7 +328,13 @@ class StudySpec(_Spec):
     @property
     def dataset_ref(self) -> DatasetRef:
         """D_full as the run layer takes it."""
-        return DatasetRef(path=str(self.dataset_path), task=self.task, collect=self.dataset.collect)
+        return DatasetRef(
+            path=str(self.dataset_path),
+            task=self.task,
+            collect=self.dataset.collect,
+            source=self.dataset.source,
+            holdout=self.objective.split,
+        )
 
     def with_compute(
         self, *, batch: int | None = None, precision: str | None = None, device: str | None = None

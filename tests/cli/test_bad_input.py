@@ -129,6 +129,19 @@ def _reproduce_onto_its_spec(w: World) -> list[str]:
     return ["reproduce", spec, "--out", spec]
 
 
+def _d3rlpy_file(w: World) -> str:
+    """The valid FetchReach data as a d3rlpy MDPDataset file inside the root (an input, written before the snapshot)."""
+    from autorl.data import load_dataset
+
+    path = w.root / "reach-d3rlpy.h5"
+    load_dataset(w.reach).to_d3rlpy().dump(str(path))
+    return str(path)
+
+
+def _fqe(w: World, holdout: float) -> str:
+    return w.spec(objective={"kind": "fqe", "holdout": holdout}, evaluation=None)
+
+
 Case = tuple[str, Callable[[World], list[str]], str]
 
 CASES: list[Case] = [
@@ -180,6 +193,17 @@ CASES: list[Case] = [
     ("dataset-not-hdf5", _not_hdf5, "notes.h5: not a readable HDF5 file"),
     ("dataset-missing-array", lambda w: ["optimize", w.with_dataset(lambda h5: h5.__delitem__("timeouts"))], "bad.h5: missing array(s) timeouts"),
     ("info-0d", lambda w: ["dataset", "info", str(w.dataset(_replace("observations", np.float32(0.0))))], "bad.h5: observations: must be an array"),
+    # -- data and tasks from elsewhere, offline selection (issue 15) -------------------------
+    ("minari-not-local", lambda w: ["optimize", w.spec(dataset={"path": str(w.root / "data" / "m.h5"), "minari": "nope/none-v0"})], "minari dataset 'nope/none-v0' is not in local Minari storage"),
+    ("import-minari-not-local", lambda w: ["dataset", "import", "minari:nope/none-v0", "--out", str(w.root / "m.h5")], "autorl never downloads"),
+    ("discrete-task", lambda w: ["optimize", w.spec(task="CartPole-v1")], "task: task CartPole-v1: action space Discrete is not a 1-D Box; PLAS needs continuous actions"),
+    ("unregistered-task", lambda w: ["optimize", w.spec(task="Hoper-v5")], "not a registered Gymnasium id"),
+    ("dataset-for-another-task", lambda w: ["optimize", w.spec(task="InvertedPendulum-v5")], "holds FetchReachDense data but the spec's task is InvertedPendulum-v5"),
+    ("d3rlpy-width-mismatch", lambda w: ["optimize", w.spec(task="Hopper-v5", dataset={"path": str(w.root / "data" / "h.h5"), "d3rlpy": _d3rlpy_file(w)})], "observation width 16 does not match task Hopper-v5 (its env observes 11 values)"),
+    ("import-width-mismatch", lambda w: ["dataset", "import", f"d3rlpy:{_d3rlpy_file(w)}", "--task", "Hopper-v5", "--out", str(w.root / "h.h5")], "observation width 16 does not match task Hopper-v5"),
+    ("fqe-split-no-heldout", lambda w: ["optimize", _fqe(w, 0.001)], "objective.holdout 0.001 of 40 episodes leaves no held-out episodes; set it to at least 0.025"),
+    ("fqe-split-no-training", lambda w: ["optimize", _fqe(w, 0.999)], "leaves no training episodes"),
+    ("evaluation-none-env-objective", lambda w: ["optimize", w.spec(evaluation=None)], "evaluation: none leaves nothing to score a trial with; add objective: {{kind: fqe}}"),
     # -- an output that would overwrite an input -------------------------------------------
     ("distill-onto-input", lambda w: _distill(w, "{src}"), "--out {root}/reach.h5: would overwrite the input DATASET {root}/reach.h5"),
     ("distill-onto-input-alias", lambda w: _distill(w, "{root}/sub/../reach.h5"), "would overwrite the input DATASET"),

@@ -331,7 +331,7 @@ def test_dataset_spec_defaults_and_collect() -> None:
     ("data", "message"),
     [
         ({"collect": {"episodes": 0}}, "collect.episodes: must be an integer ≥ 1, got 0"),
-        ({"collect": {"behaviour": "human"}}, "collect.behaviour: must be one of scripted, ddpg-her, got 'human'"),
+        ({"collect": {"behaviour": "human"}}, "collect.behaviour: must be one of scripted, ddpg-her, sac, got 'human'"),
         ({"collect": {"workers": 0}}, "collect.workers: must be an integer ≥ 1 or None, got 0"),
         (
             {"collect": {"epsiodes": 4}},
@@ -363,6 +363,8 @@ def test_dataset_spec_is_frozen_and_round_trips() -> None:
     assert dumped == {
         "path": "d.h5",
         "collect": {"behaviour": "ddpg-her", "episodes": 300, "seed": 0, "workers": None, "timesteps": 100},
+        "minari": None,
+        "d3rlpy": None,
     }
     assert DatasetSpec.model_validate(dumped) == spec
     assert DatasetSpec.model_validate(DatasetSpec().model_dump(mode="json")) == DatasetSpec()

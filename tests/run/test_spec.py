@@ -41,8 +41,8 @@ def test_collect_config_defaults_and_to_dict() -> None:
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("behaviour", "human", "CollectConfig.behaviour: must be one of scripted, ddpg-her, got 'human'"),
-        ("behaviour", True, "CollectConfig.behaviour: must be one of scripted, ddpg-her, got True"),
+        ("behaviour", "human", "CollectConfig.behaviour: must be one of scripted, ddpg-her, sac, got 'human'"),
+        ("behaviour", True, "CollectConfig.behaviour: must be one of scripted, ddpg-her, sac, got True"),
         ("episodes", 0, "CollectConfig.episodes: must be an integer ≥ 1, got 0"),
         ("episodes", 2.0, "CollectConfig.episodes: must be an integer ≥ 1, got 2.0"),
         ("episodes", "4", "CollectConfig.episodes: must be an integer ≥ 1, got '4'"),

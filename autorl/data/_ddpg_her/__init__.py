@@ -80,7 +80,7 @@ from autorl.data._ddpg_her._selection import CheckpointRecord, MediumChoice, sel
 from autorl.data._ddpg_her._trainer import _sigint_flag as _sigint_flag
 from autorl.data._ddpg_her._trainer import _Trainer as _Trainer
 from autorl.data._ddpg_her._trainer import train_ddpg_her
-from autorl.data._tasks import resolve_task as resolve_task
+from autorl.data._tasks import resolve_fetch_task as resolve_task
 
 __all__ = [
     "MANIFEST_NAME",

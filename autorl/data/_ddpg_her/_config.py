@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from autorl._validate import choice, from_dict, number, optional_number
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._tasks import FetchTask, resolve_fetch_task
 from autorl.errors import ConfigError
 
 __all__ = ["CONFIG_SCHEMA", "DDPGHERConfig"]
@@ -175,7 +175,7 @@ class DDPGHERConfig:
                 filled-in cadences are inconsistent.
             DatasetError: ``task`` is not in the task table.
         """
-        spec = task if isinstance(task, FetchTask) else resolve_task(task)
+        spec = task if isinstance(task, FetchTask) else resolve_fetch_task(task)
         preset = _PRESETS[spec.name]
         eval_every = self.eval_every if self.eval_every is not None else preset.eval_every
         checkpoint_every = self.checkpoint_every if self.checkpoint_every is not None else preset.checkpoint_every

@@ -23,7 +23,7 @@ import numpy.typing as npt
 from autorl.data._behaviour import ObsDict
 from autorl.data._ddpg_her._config import DDPGHERConfig
 from autorl.data._ddpg_her._manifest import MANIFEST_NAME, _inside
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._tasks import FetchTask, resolve_fetch_task
 from autorl.errors import DatasetError, TrainingError
 
 __all__ = ["evaluate_success"]
@@ -167,7 +167,7 @@ def evaluate_success(
     """
     from autorl.data._envs import make_env
 
-    spec = task if isinstance(task, FetchTask) else resolve_task(task)
+    spec = task if isinstance(task, FetchTask) else resolve_fetch_task(task)
     if n_episodes < 1:
         raise TrainingError(f"n_episodes must be ≥ 1, got {n_episodes}")
     if envs is None:

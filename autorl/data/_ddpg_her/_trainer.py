@@ -41,7 +41,7 @@ from autorl.data._ddpg_her._sb3 import (
     evaluate_success,
 )
 from autorl.data._ddpg_her._selection import CheckpointRecord, select_medium_checkpoint
-from autorl.data._tasks import FetchTask, resolve_task
+from autorl.data._tasks import FetchTask, resolve_fetch_task
 from autorl.errors import TrainingError
 
 __all__ = ["train_ddpg_her"]
@@ -313,7 +313,7 @@ def train_ddpg_her(
     import torch
     from tqdm.auto import tqdm
 
-    spec = task if isinstance(task, FetchTask) else resolve_task(task)
+    spec = task if isinstance(task, FetchTask) else resolve_fetch_task(task)
     cfg = (config or DDPGHERConfig()).resolve(spec)
     assert cfg.total_timesteps is not None
     out = Path(out_dir)
