@@ -75,14 +75,18 @@ def _print_summary(summary: dict[str, object]) -> None:
 def collect(
     task: Annotated[str, typer.Option(help="Task short name (FetchReachDense) or Gymnasium id.")],
     out: Annotated[Path, typer.Option(help="Output HDF5 path (written atomically).")],
-    behaviour: Annotated[str, typer.Option(help="Behaviour family: scripted | ddpg-her (Fetch) | sac (other Gymnasium tasks).")] = "scripted",
+    behaviour: Annotated[
+        str, typer.Option(help="Behaviour family: scripted | ddpg-her (Fetch) | sac (other Gymnasium tasks).")
+    ] = "scripted",
     episodes: Annotated[int, typer.Option(help="Number of episodes (50% expert, 50% medium-expert).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed; the dataset is a pure function of it.")] = 0,
     workers: Annotated[int | None, typer.Option(help="Rollout processes (default: all cores).")] = None,
     models_dir: Annotated[
         Path | None, typer.Option(help="ddpg-her/sac: where agents are trained/checkpointed (resumable).")
     ] = None,
-    timesteps: Annotated[int | None, typer.Option(help="ddpg-her: cap on training timesteps; sac: total timesteps (default 100k).")] = None,
+    timesteps: Annotated[
+        int | None, typer.Option(help="ddpg-her: cap on training timesteps; sac: total timesteps (default 100k).")
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the dataset summary as JSON.")] = False,
 ) -> None:
     """Collect an offline dataset (50/50 expert/medium-expert) and save it as HDF5.

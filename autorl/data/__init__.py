@@ -20,10 +20,18 @@ from autorl.data._dataset import (
 from autorl.data._ddpg_her import DDPGHERConfig, DDPGHERResult, SB3Behaviour, ddpg_her_behaviours, train_ddpg_her
 from autorl.data._envs import flatten_for, flatten_observation, make_env, register_fetch_envs
 from autorl.data._episodes import MIN_SUCCESS_STEPS, EpisodeEnd, env_episode_end, episode_end, task_episode_end
-from autorl.data._import import DataSource, check_source, import_d3rlpy, import_minari, import_source, import_to_file, parse_source
-from autorl.data._split import HoldoutSplit, check_split, split_episodes
+from autorl.data._import import (
+    DataSource,
+    check_source,
+    import_d3rlpy,
+    import_minari,
+    import_source,
+    import_to_file,
+    parse_source,
+)
 from autorl.data._rollout import collect_dataset, rollout_episode
 from autorl.data._scripted import SCRIPTED_NOISE, ScriptedBehaviour, ScriptedNoise, scripted_behaviours
+from autorl.data._split import HoldoutSplit, check_split, split_episodes
 from autorl.data._synthetic import make_synthetic_dataset
 from autorl.data._tasks import TASKS, FetchTask, GymTask, ObservationLayout, Task, resolve_task, task_names
 
@@ -41,8 +49,8 @@ __all__ = [
     "DatasetSummary",
     "EpisodeEnd",
     "FetchTask",
-    "HoldoutSplit",
     "GymTask",
+    "HoldoutSplit",
     "ObsDict",
     "ObservationLayout",
     "OfflineDataset",

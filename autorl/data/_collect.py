@@ -43,8 +43,8 @@ def behaviours_for(
 
         if agents_dir is None:
             raise DatasetError("sac needs a directory for its agent (--models-dir)")
-        config = SACConfig.for_dir(agents_dir, total_timesteps=timesteps)
-        return sac_behaviours(spec, config, out_dir=Path(agents_dir), progress=progress)
+        sac = SACConfig.for_dir(Path(agents_dir), total_timesteps=timesteps)
+        return sac_behaviours(spec, sac, out_dir=Path(agents_dir), progress=progress)
     if not isinstance(spec, FetchTask):
         raise DatasetError(
             f"behaviour {behaviour!r} is for the Fetch tasks; collect {spec.name} with behaviour sac "

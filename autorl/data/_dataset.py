@@ -184,7 +184,8 @@ class OfflineDataset:
             return np.zeros(self.n_episodes, dtype=np.bool_)
         (a0, a1), (d0, d1) = self.metadata.layout["achieved_goal"], self.metadata.layout["desired_goal"]
         fo = self.final_observations
-        return np.linalg.norm(fo[:, a0:a1] - fo[:, d0:d1], axis=1) <= task.success_threshold
+        near: npt.NDArray[np.bool_] = np.linalg.norm(fo[:, a0:a1] - fo[:, d0:d1], axis=1) <= task.success_threshold
+        return near
 
     @property
     def task(self) -> Task:

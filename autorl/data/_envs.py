@@ -71,7 +71,7 @@ def make_env(task: str | Task, **kwargs: Any) -> Any:
     env = gym.make(spec.env_id, **kwargs)
     if isinstance(spec, GymTask):
         if spec.needs_rescale:  # autorl acts in [-1, 1]; the env gets its own bounds
-            env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+            env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
         return env
     base: Any = env.unwrapped
     if hasattr(base, "initial_qpos") and hasattr(base, "_mujoco"):

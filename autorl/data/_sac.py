@@ -123,7 +123,9 @@ def train_sac(
     cfg = config or SACConfig()
     out = Path(out_dir)
     manifest = _manifest(out)
-    if manifest is not None and (manifest.get("task") != spec.name or _training(manifest.get("config")) != _training(asdict(cfg))):
+    if manifest is not None and (
+        manifest.get("task") != spec.name or _training(manifest.get("config")) != _training(asdict(cfg))
+    ):
         raise DatasetError(
             f"{out / MANIFEST}: trained for {manifest.get('task')} with other settings; "
             "use another --models-dir or delete this one"

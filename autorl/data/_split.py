@@ -40,7 +40,7 @@ class HoldoutSplit:
 
     def counts(self, n_episodes: int) -> tuple[int, int]:
         """(training, held-out) episode counts for a dataset of ``n_episodes``."""
-        held = int(math.floor(self.fraction * n_episodes + 0.5))
+        held = math.floor(self.fraction * n_episodes + 0.5)
         return n_episodes - held, held
 
 

@@ -240,7 +240,9 @@ def resolve_fetch_task(name: str | Task) -> FetchTask:
     task = fetch_task(str(getattr(name, "name", name)))
     if task is None:
         known = ", ".join(f"{t.name} ({t.env_id})" for t in TASKS.values())
-        raise DatasetError(f"unknown task {str(getattr(name, 'name', name))!r} for a Fetch-only step; Fetch tasks: {known}")
+        raise DatasetError(
+            f"unknown task {str(getattr(name, 'name', name))!r} for a Fetch-only step; Fetch tasks: {known}"
+        )
     return task
 
 
@@ -286,7 +288,7 @@ def _gym_task(env_id: str) -> GymTask:
         act, obs = env.action_space, env.observation_space
         limit = env.spec.max_episode_steps if env.spec is not None else None
     finally:
-        env.close()
+        env.close()  # type: ignore[no-untyped-call]
     if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1:
         raise DatasetError(
             f"task {env_id}: action space {_space_text(act)} is not a 1-D Box; PLAS needs continuous actions "
@@ -297,20 +299,18 @@ def _gym_task(env_id: str) -> GymTask:
         raise DatasetError(f"task {env_id}: action space {act} is unbounded; PLAS needs bounded actions")
     parts: list[tuple[str, int, int]] = []
     if isinstance(obs, gym.spaces.Box):
-        parts.append(("observation", 0, int(np.prod(obs.shape))))
+        parts.append(("observation", 0, int(np.prod(obs.shape or (0,)))))
         is_dict = False
     elif isinstance(obs, gym.spaces.Dict) and all(isinstance(s, gym.spaces.Box) for s in obs.spaces.values()):
         first = [k for k in ("observation", "achieved_goal", "desired_goal") if k in obs.spaces]
         start = 0
         for key in first + [k for k in obs.spaces if k not in first]:
-            size = int(np.prod(obs.spaces[key].shape))
+            size = int(np.prod(obs.spaces[key].shape or (0,)))
             parts.append((key, start, start + size))
             start += size
         is_dict = True
     else:
-        raise DatasetError(
-            f"task {env_id}: observation space {_space_text(obs)} is neither a Box nor a Dict of Boxes"
-        )
+        raise DatasetError(f"task {env_id}: observation space {_space_text(obs)} is neither a Box nor a Dict of Boxes")
     if limit is None:
         raise DatasetError(f"task {env_id}: the env has no max_episode_steps (register it with a TimeLimit)")
     return GymTask(

@@ -49,6 +49,7 @@ from autorl.policy._d3rlpy import (
 from autorl.policy._evaluate import (
     ActFn,
     EvaluationResult,
+    Evaluator,
     MemberActFn,
     PolicyEvaluator,
     default_n_envs,
@@ -82,6 +83,7 @@ __all__ = [
     "EvaluationConfig",
     "EvaluationRecord",
     "EvaluationResult",
+    "Evaluator",
     "MemberActFn",
     "MemberLosses",
     "OPEConfig",

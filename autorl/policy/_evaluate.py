@@ -40,7 +40,7 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -52,6 +52,7 @@ __all__ = [
     "EVAL_SEED_TAG",
     "ActFn",
     "EvaluationResult",
+    "Evaluator",
     "MemberActFn",
     "PolicyEvaluator",
     "default_n_envs",
@@ -68,6 +69,19 @@ ActFn = Callable[[npt.NDArray[np.float32]], npt.NDArray[Any]]
 
 MemberActFn = Callable[[npt.NDArray[np.float32], npt.NDArray[np.int64]], npt.NDArray[Any]]
 """Several policies at once: ``(states (n, state_size), member of each row (n,)) → actions (n, action_size)``."""
+
+
+class Evaluator(Protocol):
+    """What training calls to score a policy: :class:`PolicyEvaluator` (the env) or
+    :class:`~autorl.policy.OfflineEvaluator` (FQE on held-out episodes, with the env beside it or not)."""
+
+    task: Any
+
+    def evaluate(self, policy: ActFn) -> EvaluationResult: ...
+
+    def evaluate_members(self, policy: MemberActFn, n_members: int) -> list[EvaluationResult]: ...
+
+    def close(self) -> None: ...
 
 
 def episode_reset_seed(seed: int, episode: int) -> int:

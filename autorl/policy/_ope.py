@@ -143,13 +143,13 @@ def fqe_score(act: ActFn, heldout: OfflineDataset, config: OPEConfig, *, replay:
 
     quiet()
     t0 = time.perf_counter()
-    np_state = np.random.get_state()  # d3rlpy samples minibatches from numpy's global generator
+    np_state = np.random.get_state()  # noqa: NPY002 - d3rlpy samples minibatches from numpy's global generator
     data = replay if replay is not None else heldout.to_d3rlpy()
     clipped = lambda x: np.clip(np.asarray(act(x), dtype=np.float32), -1.0, 1.0)  # noqa: E731
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
-            np.random.seed(config.seed)
+            np.random.seed(config.seed)  # noqa: NPY002
             fqe = d3rlpy.ope.FQE(
                 algo=_ActAlgo(clipped),  # type: ignore[arg-type]
                 config=d3rlpy.ope.FQEConfig(
@@ -167,7 +167,7 @@ def fqe_score(act: ActFn, heldout: OfflineDataset, config: OPEConfig, *, replay:
                 fqe.update(data.sample_transition_batch(config.batch_size))
             value, soft = _estimates(fqe, data, heldout)
     finally:
-        np.random.set_state(np_state)
+        np.random.set_state(np_state)  # noqa: NPY002
     return OPEResult(
         value=value, soft_opc=soft, steps=config.steps, seconds=time.perf_counter() - t0, n_episodes=heldout.n_episodes
     )

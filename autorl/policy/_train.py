@@ -50,7 +50,7 @@ from autorl.errors import ConfigError, TrainingError
 from autorl.latent._artifact import CVAEArchitecture, CVAEArtifact
 from autorl.policy._config import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
 from autorl.policy._d3rlpy import PLASLearner, TransitionSampler, build_coupled, build_decoupled, build_plas, load_d3
-from autorl.policy._evaluate import EvaluationResult, PolicyEvaluator
+from autorl.policy._evaluate import EvaluationResult, Evaluator, PolicyEvaluator
 
 if TYPE_CHECKING:
     from autorl.data import OfflineDataset
@@ -192,7 +192,7 @@ def train_policy(
     seed: int = 0,
     expected_architecture: CVAEArchitecture | None = None,
     final_eval: bool = True,
-    evaluator: PolicyEvaluator | None = None,
+    evaluator: Evaluator | None = None,
     num_threads: int | None = 1,
     device: str = "cpu:0",
 ) -> TrainResult:

@@ -33,7 +33,7 @@ from autorl.policy import (
     EvalCallback,
     EvaluationRecord,
     EvaluationResult,
-    PolicyEvaluator,
+    Evaluator,
     Precision,
     TrainResult,
     batch_group,
@@ -90,7 +90,7 @@ class BatchedRunner:
         *,
         fingerprint: str,
         slots: int,
-        evaluator: PolicyEvaluator,
+        evaluator: Evaluator,
         device: str = "cpu",
         precision: Precision = "fp32",
     ) -> None:

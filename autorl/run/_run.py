@@ -29,7 +29,14 @@ from autorl.data import OfflineDataset, collect_to_file, import_to_file, load_da
 from autorl.distill import distill_dataset
 from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
 from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
-from autorl.policy import CoupledCVAEConfig, EvalCallback, EvaluationResult, PolicyEvaluator, TrainResult, train_policy
+from autorl.policy import (
+    CoupledCVAEConfig,
+    EvalCallback,
+    EvaluationResult,
+    Evaluator,
+    TrainResult,
+    train_policy,
+)
 from autorl.run._spec import DatasetRef, RunSpec
 
 if TYPE_CHECKING:
@@ -284,7 +291,7 @@ def run(
     spec: RunSpec,
     *,
     registry: CVAERegistry | None,
-    evaluator: PolicyEvaluator | None = None,
+    evaluator: Evaluator | None = None,
     on_eval: EvalCallback | None = None,
     consumer: str | None = None,
     datasets: DatasetCache | None = None,

@@ -40,7 +40,7 @@ import optuna
 from optuna.trial import TrialState
 
 from autorl._optuna_compat import study_storage, trial_id
-from autorl.policy import PolicyEvaluator, Precision
+from autorl.policy import Precision
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
 from autorl.study._keep import PolicyPruner
 from autorl.study._objective import Objective, TrialReporter

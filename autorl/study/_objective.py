@@ -74,7 +74,7 @@ class Objective:
         self._datasets = DatasetCache()
         self._registry: CVAERegistry | None = None
         self._ledger: Ledger | None = None
-        self._evaluator: PolicyEvaluator | None = None
+        self._evaluator: PolicyEvaluator | OfflineEvaluator | None = None
 
     # -- lazily opened resources (one per worker process) ---------------------------------
     @property

@@ -262,7 +262,9 @@ class StudySpec(_Spec):
         if not self.evaluation.env and self.evaluation.test_top_k:
             raise ValueError("evaluation.test_top_k: needs a simulator; set 0 with evaluation env: false")
         if self.objective.kind == "fqe" and self.pruner.name == "WilcoxonPruner":
-            raise ValueError("pruner: WilcoxonPruner pairs env episodes; an fqe objective reports one value, use MedianPruner")
+            raise ValueError(
+                "pruner: WilcoxonPruner pairs env episodes; an fqe objective reports one value, use MedianPruner"
+            )
         if self.objective.kind == "fqe" and self.coupled is not None:
             raise ValueError("objective.kind: fqe is for autorl's decoupled trials; remove coupled or use kind: env")
         return self

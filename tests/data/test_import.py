@@ -93,7 +93,7 @@ def test_a_minari_fetch_dataset_keeps_goals_and_the_success_rule(fetch_id: str) 
 
 
 def test_a_missing_minari_id_is_refused_without_downloading() -> None:
-    with pytest.raises(DatasetError, match="not in local Minari storage .*autorl never downloads"):
+    with pytest.raises(DatasetError, match=r"not in local Minari storage .*autorl never downloads"):
         import_minari("nowhere/none-v0")
 
 

@@ -23,7 +23,9 @@ def test_training_checkpoints_resumes_and_extends(tmp_path: Path) -> None:
     assert again["checkpoints"] == first["checkpoints"]  # nothing trained twice
     longer = train_sac("Hopper-v5", SACConfig(total_timesteps=600, **TINY), out_dir=out, progress=False)
     assert [c["timesteps"] for c in longer["checkpoints"]] == [300, 600]
-    assert json.loads((out / "manifest.json").read_text())["checkpoints"][-1]["path"] == "checkpoints/sac_0000000600.zip"
+    assert (
+        json.loads((out / "manifest.json").read_text())["checkpoints"][-1]["path"] == "checkpoints/sac_0000000600.zip"
+    )
     with pytest.raises(DatasetError, match="other settings"):
         train_sac("Hopper-v5", SACConfig(total_timesteps=600, **{**TINY, "learning_starts": 50}), out_dir=out)
     with pytest.raises(DatasetError, match="sac is for non-Fetch tasks"):

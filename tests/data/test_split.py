@@ -14,7 +14,9 @@ def test_split_is_seeded_disjoint_and_complete(reach_dataset: OfflineDataset) ->
     assert (train.n_episodes, held.n_episodes) == (6, 2)
     assert train.n_transitions + held.n_transitions == reach_dataset.n_transitions
     rows = {tuple(r) for r in np.round(reach_dataset.observations, 6)}
-    assert {tuple(r) for r in np.round(train.observations, 6)} | {tuple(r) for r in np.round(held.observations, 6)} == rows
+    assert {tuple(r) for r in np.round(train.observations, 6)} | {
+        tuple(r) for r in np.round(held.observations, 6)
+    } == rows
     again = split_episodes(reach_dataset, HoldoutSplit(fraction=0.25, seed=3))[1]
     np.testing.assert_array_equal(again.observations, held.observations)
     other = split_episodes(reach_dataset, HoldoutSplit(fraction=0.25, seed=4))[1]

@@ -40,15 +40,16 @@ def test_fqe_ranks_a_goal_seeking_policy_above_one_that_runs_away(heldout: Offli
     assert good.soft_opc is not None  # the data has success
 
 
+# d3rlpy samples from numpy's legacy global generator: that is the stream this test guards
 def test_fqe_is_seeded_and_leaves_the_callers_random_streams_alone(heldout: OfflineDataset) -> None:
     cfg = OPEConfig(steps=50)
     torch.manual_seed(7)
-    np.random.seed(7)
-    expected_t, expected_n = torch.rand(1).item(), np.random.rand()
+    np.random.seed(7)  # noqa: NPY002
+    expected_t, expected_n = torch.rand(1).item(), np.random.rand()  # noqa: NPY002
     torch.manual_seed(7)
-    np.random.seed(7)
+    np.random.seed(7)  # noqa: NPY002
     a = fqe_score(_toward_goal, heldout, cfg)
-    assert torch.rand(1).item() == expected_t and np.random.rand() == expected_n
+    assert torch.rand(1).item() == expected_t and np.random.rand() == expected_n  # noqa: NPY002
     b = fqe_score(_toward_goal, heldout, cfg)
     assert a.value == b.value
 

@@ -80,7 +80,7 @@ from autorl.data._ddpg_her._selection import CheckpointRecord, MediumChoice, sel
 from autorl.data._ddpg_her._trainer import _sigint_flag as _sigint_flag
 from autorl.data._ddpg_her._trainer import _Trainer as _Trainer
 from autorl.data._ddpg_her._trainer import train_ddpg_her
-from autorl.data._tasks import resolve_fetch_task as resolve_task
+from autorl.data._tasks import resolve_fetch_task
 
 __all__ = [
     "MANIFEST_NAME",
@@ -94,3 +94,6 @@ __all__ = [
     "select_medium_checkpoint",
     "train_ddpg_her",
 ]
+
+resolve_task = resolve_fetch_task
+"""The Fetch-only resolver, under the name this package's callers use."""
