@@ -287,16 +287,16 @@ def _compute(
     # all episodes tile the file in order, so TQ needs no gather; dropped ones are masked below
     tq_u = trajectory_quality(dataset.rewards, starts, ends, gamma=config.gamma)[unique_idx]
     layout = dataset.metadata.layout
-    try:
+    if "achieved_goal" in layout and "desired_goal" in layout:
         ag, dg = layout["achieved_goal"], layout["desired_goal"]
-    except KeyError as exc:
-        raise DatasetError(f"dataset metadata.layout lacks {exc.args[0]!r}; cannot read success (line 8)") from None
-    success = episode_success(
-        dataset.final_observations,
-        achieved_goal=(int(ag[0]), int(ag[1])),
-        desired_goal=(int(dg[0]), int(dg[1])),
-        tau=config.tau,
-    )
+        success = episode_success(
+            dataset.final_observations,
+            achieved_goal=(int(ag[0]), int(ag[1])),
+            desired_goal=(int(dg[0]), int(dg[1])),
+            tau=config.tau,
+        )
+    else:  # no goals (e.g. Hopper): the success term of line 8 is off; TQ and SACo rank alone
+        success = np.zeros(n_input, dtype=np.bool_)
 
     # Lines 10–12.
     score_u = combined_score(
@@ -330,6 +330,7 @@ def _compute(
         "n_input": n_input,
         "n_unique": n_unique,
         "n_selected": n_keep,
+        "success_term": "achieved_goal" in layout and "desired_goal" in layout,
     }
     meta = DatasetMetadata.from_dict({**dataset.metadata.to_dict(), "extra": extra})
     subset = dataset.select_episodes(selected, metadata=meta)
