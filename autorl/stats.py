@@ -3,7 +3,8 @@
 Low in the house (imports nothing from autorl) so that nothing needs to import upwards:
 mean ± std over seeds (the paper's statistic, Appendix A.3), the interquartile mean, stratified
 bootstrap confidence intervals over training seeds (rliable's recommendation), t-intervals,
-two-sample significance tests (Welch's t, Mann–Whitney U) and Spearman's rank correlation via SciPy.
+two-sample significance tests (Welch's t, Mann–Whitney U), Spearman's rank correlation via SciPy, and
+DOPE's off-policy selection metrics (regret@k, top-k hits).
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ import numpy.typing as npt
 __all__ = [
     "Correlation",
     "MeanStd",
+    "SelectionQuality",
     "TestResult",
     "bootstrap_ci",
     "iqm",
     "mann_whitney",
     "mean_std",
     "percent_change",
+    "regret_at_k",
+    "selection_quality",
     "spearman",
     "t_interval",
     "welch_t",
@@ -154,3 +158,46 @@ def spearman(x: ArrayLike, y: ArrayLike) -> Correlation:
 
     res = stats.spearmanr(np.asarray(x, float), np.asarray(y, float))
     return Correlation(rho=float(res.statistic), p_value=float(res.pvalue))
+
+
+@dataclass(frozen=True, kw_only=True)
+class SelectionQuality:
+    """How well ``scores`` pick policies whose true values are ``truth`` (DOPE, Fu et al. 2021)."""
+
+    n: int
+    spearman: Correlation
+    regret_at_1: float
+    """Best true value overall minus the best true value among the top 1 by score."""
+    regret_at_3: float
+    normalized_regret_at_1: float
+    """Regret divided by the spread of true values (max − min): 0 is perfect, 1 picked the worst."""
+    normalized_regret_at_3: float
+    top1_in_true_top3: bool
+    """Whether the policy the scores rank first is among the three truly best."""
+
+
+def regret_at_k(scores: ArrayLike, truth: ArrayLike, k: int) -> float:
+    """max(truth) − max(truth over the k highest ``scores``) (ties in score: the first listed wins)."""
+    s, t = np.asarray(scores, float), np.asarray(truth, float)
+    if s.shape != t.shape or s.size == 0:
+        raise ValueError(f"scores and truth must be non-empty and of one length, got {s.size} and {t.size}")
+    top = np.argsort(-s, kind="stable")[: max(1, int(k))]
+    return float(t.max() - t[top].max())
+
+
+def selection_quality(scores: ArrayLike, truth: ArrayLike) -> SelectionQuality:
+    """Spearman ρ, regret@1/@3 (raw and normalised by the truth's range) and the top-1-in-top-3 hit."""
+    s, t = np.asarray(scores, float), np.asarray(truth, float)
+    spread = float(t.max() - t.min()) if t.size else 0.0
+    r1, r3 = regret_at_k(s, t, 1), regret_at_k(s, t, 3)
+    best = int(np.argsort(-s, kind="stable")[0])
+    true_top3 = set(np.argsort(-t, kind="stable")[:3].tolist())
+    return SelectionQuality(
+        n=int(s.size),
+        spearman=spearman(s, t),
+        regret_at_1=r1,
+        regret_at_3=r3,
+        normalized_regret_at_1=r1 / spread if spread else 0.0,
+        normalized_regret_at_3=r3 / spread if spread else 0.0,
+        top1_in_true_top3=best in true_top3,
+    )

@@ -36,3 +36,17 @@ def test_tests_detect_a_clear_difference() -> None:
     assert welch_t(x, y).p_value < 1e-6
     assert mann_whitney(x, y).p_value < 1e-6
     assert welch_t(x, x + 1e-9 * rng.normal(size=30)).p_value > 0.5
+
+
+def test_regret_and_selection_quality_follow_dope() -> None:
+    from autorl.stats import regret_at_k, selection_quality
+
+    truth = [10.0, 8.0, 6.0, 4.0, 0.0]
+    assert regret_at_k([5, 4, 3, 2, 1], truth, 1) == 0.0  # a perfect ranking
+    assert regret_at_k([1, 2, 3, 4, 5], truth, 1) == 10.0  # picks the worst
+    assert regret_at_k([1, 2, 3, 4, 5], truth, 3) == 4.0  # best of its top 3 is truth 6
+    q = selection_quality([0, 5, 4, 1, 2], truth)
+    assert q.regret_at_1 == 2.0 and q.normalized_regret_at_1 == 0.2 and q.top1_in_true_top3
+    assert q.regret_at_3 == 2.0 and q.n == 5
+    assert selection_quality([1, 2, 3, 4, 5], truth).spearman.rho == pytest.approx(-1.0)
+    assert not selection_quality([1, 2, 3, 5, 4], truth).top1_in_true_top3

@@ -7,8 +7,9 @@ with the policy's actions as targets, and reports
 
 * **value**: d3rlpy's ``InitialStateValueEstimationEvaluator`` on that FQE, i.e. the mean over
   held-out episodes of Q̂(s₀, π(s₀)) (the estimate of the policy's discounted return);
-* **soft-OPC** (Irpan et al., 2019) where the data has success: the mean Q̂(s, a) over the
-  transitions of successful held-out episodes minus the mean over all held-out transitions.
+* **soft-OPC** (Irpan et al., 2019) where the held-out episodes have both successes and
+  failures: the mean Q̂(s, a) over the transitions of successful held-out episodes minus the
+  mean over all held-out transitions (``None`` otherwise).
   d3rlpy's ``SoftOPCEvaluator`` takes a return threshold instead of success flags, so this is
   computed here from ``FQE.predict_value``.
 
@@ -180,7 +181,7 @@ def _estimates(fqe: Any, data: Any, heldout: OfflineDataset) -> tuple[float, flo
     soft: float | None = None
     if heldout.has_success:
         success = heldout.episode_success
-        if success.any():
+        if success.any() and not success.all():  # it contrasts successes with the rest
             q = np.asarray(fqe.predict_value(heldout.observations, heldout.actions), dtype=np.float64)
             per_row = np.repeat(success, heldout.episode_lengths)
             soft = float(q[per_row].mean() - q.mean())

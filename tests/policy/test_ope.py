@@ -37,7 +37,19 @@ def test_fqe_ranks_a_goal_seeking_policy_above_one_that_runs_away(heldout: Offli
     good, bad = fqe_score(_toward_goal, heldout, cfg), fqe_score(_away, heldout, cfg)
     assert good.value > bad.value + 0.1, (good, bad)
     assert good.n_episodes == heldout.n_episodes == 10 and good.steps == 400
-    assert good.soft_opc is not None  # the data has success
+    assert heldout.episode_success.all() and good.soft_opc is None  # soft-OPC needs successes and failures
+
+
+def test_soft_opc_contrasts_successful_episodes_with_the_rest(heldout: OfflineDataset) -> None:
+    import dataclasses
+
+    ends = heldout.episode_ends[::2] - 1  # every other episode relabelled a failure (timeout)
+    terminals, timeouts = heldout.terminals.copy(), heldout.timeouts.copy()
+    terminals[ends], timeouts[ends] = 0.0, 1.0
+    mixed = dataclasses.replace(heldout, terminals=terminals, timeouts=timeouts)
+    assert 0 < mixed.episode_success.sum() < mixed.n_episodes
+    r = fqe_score(_toward_goal, mixed, OPEConfig(steps=50))
+    assert r.soft_opc is not None and np.isfinite(r.soft_opc)
 
 
 # d3rlpy samples from numpy's legacy global generator: that is the stream this test guards
@@ -59,7 +71,7 @@ def test_offline_evaluator_scores_with_and_without_the_env(heldout: OfflineDatas
     offline = OfflineEvaluator(heldout, cfg)
     r = offline.evaluate(_toward_goal)
     assert not r.has_episodes and np.isnan(r.reward_mean) and r.ope is not None
-    assert set(r.metrics()) == {"ope/fqe_value", "ope/seconds", "ope/soft_opc"}
+    assert set(r.metrics()) == {"ope/fqe_value", "ope/seconds"}
     env = PolicyEvaluator("FetchReachDense", EvaluationConfig(n_seeds=1, n_episodes=2, vectorization="sync"), members=2)
     with OfflineEvaluator(heldout, cfg, env=env) as both:
         members = both.evaluate_members(lambda x, m: np.where((m == 0)[:, None], _toward_goal(x), _away(x)), 2)

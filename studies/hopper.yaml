@@ -1,0 +1,45 @@
+# autorl on a MuJoCo locomotion task: Hopper-v5 (gymnasium[mujoco]), not a Fetch task.
+#
+#   autorl optimize studies/hopper.yaml
+#
+# The data is collected here by an SB3 SAC agent that autorl trains first (behaviour: sac;
+# resumable, in studies/data/hopper-sac-agents/): 200 episodes, half from its last checkpoint
+# ("expert") and half from the checkpoint nearest 30% of its training ("medium"), each acting
+# deterministically plus N(0, 0.1²) noise. Episodes end as Hopper says: terminated when it falls
+# (terminal), truncated at 1,000 steps (timeout). Hopper has no goal, so Algorithm 1's success
+# term is off: D′ is ranked by trajectory quality and state-action coverage alone.
+#
+# SAC_RESULTS (filled in from the run that made the committed results)
+name: hopper
+task: Hopper-v5
+seed: 0
+
+dataset:
+  path: studies/data/hopper-sac.h5
+  collect: {behaviour: sac, episodes: 200, timesteps: 200000, seed: 0}
+
+distill: {k: 200, w_tq: 1.0, w_saco: 1.0, min_length: 2}
+
+latent:
+  delta: {type: categorical, choices: [0.03, 0.10]}
+  window: 1000
+  patience: 2
+  alpha: {type: categorical, choices: [0.5, 1.0]}
+  learning_rate: 1.0e-3
+  max_steps: 10000
+
+policy:
+  actor_learning_rate: {type: float, low: 1.0e-5, high: 1.0e-3, log: true}
+  critic_learning_rate: {type: float, low: 1.0e-4, high: 3.0e-3, log: true}
+  lam: {type: float, low: 0.5, high: 1.0}
+
+budget: {policy_steps: 5000, eval_every: 1000, eval_seeds: 5, eval_episodes: 2, n_trials: 16, batch: 8}
+
+evaluation: {test_top_k: 3, test_episodes: 5}
+
+sampler: {name: TPESampler, kwargs: {n_startup_trials: 8}}
+pruner: {name: MedianPruner, kwargs: {n_startup_trials: 4, n_warmup_steps: 1000}}
+
+storage:
+  url: sqlite:///studies/hopper.db
+  artifacts: studies/artifacts
