@@ -3,8 +3,8 @@
 #   autorl optimize studies/hopper.yaml
 #
 # The data is collected here by an SB3 SAC agent that autorl trains first (behaviour: sac;
-# resumable, in studies/data/hopper-sac-agents/): 200 episodes, half from its last checkpoint
-# ("expert") and half from the checkpoint nearest 30% of its training ("medium"), each acting
+# resumable, in studies/data/hopper-sac-agents/): 200 episodes, half from its best-evaluated
+# checkpoint ("expert") and half from the checkpoint nearest 30% of its training ("medium"), each acting
 # deterministically plus N(0, 0.1²) noise. Episodes end as Hopper says: terminated when it falls
 # (terminal), truncated at 1,000 steps (timeout). Hopper has no goal, so Algorithm 1's success
 # term is off: D′ is ranked by trajectory quality and state-action coverage alone.

@@ -19,6 +19,12 @@ def _print_summary(summary: dict[str, Any]) -> None:
     table.add_row(
         "trials complete / pruned / failed", f"{summary['n_complete']} / {summary['n_pruned']} / {summary['n_failed']}"
     )
+    data = summary.get("data") or {}
+    if data.get("objective") == "fqe":
+        where = "no simulator" if not data.get("simulator", True) else "env evaluated beside it"
+        table.add_row("objective", f"FQE estimate on held-out episodes ({where})")
+    if data.get("success_term") is False:
+        table.add_row("distillation success term", "off (the task has no goal)")
     table.add_row("best value", "-" if summary["best_value"] is None else f"{summary['best_value']:.4f}")
     table.add_row(
         "best params",
@@ -35,6 +41,12 @@ def _print_summary(summary: dict[str, Any]) -> None:
     table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
     tests = summary.get("tests") or {}
     for row in tests.get("trials", []):
+        if data.get("objective") == "fqe":  # an estimate and a return: no gap to speak of
+            table.add_row(
+                f"trial {row['trial']}: FQE estimate / held-out test",
+                f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (success {row['test_success_rate']:.2f})",
+            )
+            continue
         table.add_row(
             f"trial {row['trial']}: tuning / held-out test",
             f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (gap {row['gap']:+.4f}, "

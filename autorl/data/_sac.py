@@ -3,8 +3,9 @@
 D4RL's MuJoCo protocol in small: train Soft Actor-Critic (SB3's defaults: MLPs [256, 256],
 lr 3e-4, batch 256, auto entropy) on the task, keep a checkpoint every
 :attr:`SACConfig.checkpoint_every` timesteps with its evaluated return, and roll out two
-behaviours: **expert** = the last checkpoint, **medium** = the checkpoint nearest
-:attr:`SACConfig.medium_fraction` of the timesteps. Both act deterministically plus Gaussian
+behaviours: **expert** = the checkpoint with the best evaluated return (SB3's ``EvalCallback``
+keeps that "best model" too: SAC's returns swing by 2× between neighbouring checkpoints on
+Hopper), **medium** = the checkpoint nearest :attr:`SACConfig.medium_fraction` of the timesteps. Both act deterministically plus Gaussian
 noise (σ = :attr:`SACConfig.action_noise`) drawn from the rollout's per-episode generator, so a
 dataset is a pure function of its seed.
 
@@ -216,7 +217,7 @@ def sac_behaviours(
     cfg = config or SACConfig()
     manifest = train_sac(task, cfg, out_dir=out_dir, progress=progress)
     ckpts = manifest["checkpoints"]
-    expert = ckpts[-1]
+    expert = max(ckpts, key=lambda c: (c["eval_return"], c["timesteps"]))  # SB3 EvalCallback's best model
     target = cfg.medium_fraction * cfg.total_timesteps
     medium = min(ckpts, key=lambda c: (abs(c["timesteps"] - target), c["timesteps"]))
     out = Path(out_dir)

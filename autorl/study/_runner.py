@@ -77,6 +77,20 @@ def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset
     return dataset
 
 
+DATA_ATTR = "data"
+"""Study user attr: the data's task family, whether Algorithm 1's success term applies, its source, the objective."""
+
+
+def _data_attrs(spec: StudySpec, dataset: OfflineDataset) -> dict[str, Any]:
+    return {
+        "task": spec.task,
+        "success_term": bool(dataset.has_success),
+        "source": dataset.metadata.extra.get("source") or dataset.metadata.behaviour_policy,
+        "objective": spec.objective.kind,
+        "simulator": spec.evaluation.env,
+    }
+
+
 def _counted(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=_COUNTED))
 
@@ -239,8 +253,9 @@ def run_study(
     diff = spec_change(attrs, spec) if existing is not None else None
     if diff and not allow_spec_change:
         raise SpecError(spec_changed_message(diff))
-    fingerprint = (dataset if dataset is not None else prepare_dataset(spec, progress=progress)).fingerprint()
-    del dataset  # the objective loads its own copy
+    full = dataset if dataset is not None else prepare_dataset(spec, progress=progress)
+    fingerprint, data_attrs = full.fingerprint(), _data_attrs(spec, full)
+    del dataset, full  # the objective loads its own copy
     data_change = dataset_change(attrs, fingerprint)
     if data_change and not allow_spec_change:
         raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
@@ -249,6 +264,7 @@ def run_study(
     record_identity(
         study, spec, fingerprint, diff=diff, data_change=data_change, previous_hash=attrs.get(SPEC_HASH_ATTR)
     )
+    study.set_user_attr(DATA_ATTR, data_attrs)
     mark_study(study, spec.storage.heartbeat)
     reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     if workers == 1:
@@ -363,6 +379,8 @@ class StudySummary:
     compute: dict[str, Any]
     tests: dict[str, Any] | None = None
     """Tuning vs held-out test score of the top trials (:func:`~autorl.study.summarize_tests`)."""
+    data: dict[str, Any] | None = None
+    """The study's data attrs: objective, whether the success term applies, the source."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -386,4 +404,5 @@ def summarize_study(study: optuna.Study, storage_url: str) -> StudySummary:
         best_params=best_params,
         compute=compute_report(storage_url, study.study_name).totals,
         tests=summarize_tests(study).to_dict(),
+        data=study.user_attrs.get(DATA_ATTR),
     )

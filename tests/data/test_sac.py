@@ -35,8 +35,10 @@ def test_training_checkpoints_resumes_and_extends(tmp_path: Path) -> None:
 def test_collect_rolls_out_medium_and_expert_with_env_episode_ends(tmp_path: Path) -> None:
     cfg = SACConfig(total_timesteps=600, medium_fraction=0.5, **TINY)
     (expert, medium), provenance = sac_behaviours("Hopper-v5", cfg, out_dir=tmp_path / "agents", progress=False)
-    assert expert.checkpoint.endswith("sac_0000000600.zip") and medium.checkpoint.endswith("sac_0000000300.zip")
-    assert provenance["sac"]["expert"]["timesteps"] == 600
+    manifest = json.loads((tmp_path / "agents" / "manifest.json").read_text())
+    best = max(manifest["checkpoints"], key=lambda c: (c["eval_return"], c["timesteps"]))
+    assert expert.checkpoint.endswith(best["path"]) and medium.checkpoint.endswith("sac_0000000300.zip")
+    assert provenance["sac"]["expert"]["timesteps"] == best["timesteps"]
     ds = collect_to_file(
         tmp_path / "hopper.h5",
         task="Hopper-v5",

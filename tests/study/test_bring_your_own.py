@@ -91,6 +91,7 @@ def test_a_hopper_study_with_sac_data_runs_end_to_end(tmp_path: Path) -> None:
     ds = load_dataset(tmp_path / "data" / "hopper.h5")
     assert ds.metadata.behaviour_policy == "sac" and ds.metadata.behaviours == ("expert", "medium")
     assert ds.terminals.sum() > 0  # an untrained hopper falls: terminated, as the env says
+    assert study.user_attrs["data"]["success_term"] is False  # no goal: Algorithm 1's success term is off
     totals = compute_report(spec.storage_url, "byo").totals
     assert totals["cvae_trainings"] == 1 and totals["cvae_reuses"] == 2
 
@@ -125,5 +126,12 @@ def test_an_fqe_study_without_a_simulator_prunes(tmp_path: Path, reach_h5: Path)
         assert "env_reward" not in t.user_attrs and "test_reward_mean" not in t.user_attrs  # no simulator
         assert t.user_attrs["ope_seconds"] > 0
         assert len(t.intermediate_values) == 4  # one FQE estimate per evaluation
+    assert summary["data"] == {
+        "task": "FetchReachDense",
+        "success_term": True,
+        "source": "scripted",
+        "objective": "fqe",
+        "simulator": False,
+    }
     totals = compute_report(f"sqlite:///{tmp_path / 'study.db'}", "fqe").totals
     assert totals["ope_seconds"] > 0 and totals["ope_seconds"] <= totals["eval_seconds"]
