@@ -9,7 +9,13 @@
 # (terminal), truncated at 1,000 steps (timeout). Hopper has no goal, so Algorithm 1's success
 # term is off: D′ is ranked by trajectory quality and state-action coverage alone.
 #
-# SAC_RESULTS (filled in from the run that made the committed results)
+# Measured here (2-core CPU, SAC on one core beside other work, ~77 env+gradient steps/s):
+# 200,000 SAC timesteps took 2,555 s (43 min) of training; deterministic evaluation returns
+# (5 episodes) by checkpoint: 60k: 419 (the medium), 100k: 585, 160k: 1,103, 170k: 2,103,
+# 190k: 3,252 (the best: the expert), 200k: 2,071. Collecting the 200 episodes then took 21 s:
+# 49,806 transitions; with the N(0, 0.1²) collection noise the expert's episodes return
+# 1,181 ± 215 (350 steps on average, all end by falling) and the medium's 415 ± 4 (148 steps).
+# A random policy returns ~18. So this is a medium + medium-expert mix, not D4RL's 1M-step expert.
 name: hopper
 task: Hopper-v5
 seed: 0
