@@ -15,7 +15,7 @@
 # 190k: 3,252 (the best: the expert), 200k: 2,071. Collecting the 200 episodes then took 21 s:
 # 49,806 transitions; with the N(0, 0.1²) collection noise the expert's episodes return
 # 1,181 ± 215 (350 steps on average, all end by falling) and the medium's 415 ± 4 (148 steps).
-# A random policy returns ~18. So this is a medium + medium-expert mix, not D4RL's 1M-step expert.
+# A uniform-random policy returns 17 ± 13 (20 episodes). So this is a medium + medium-expert mix, not D4RL's 1M-step expert.
 name: hopper
 task: Hopper-v5
 seed: 0
