@@ -12,6 +12,8 @@ from autorl.data import collect_to_file, load_dataset
 from autorl.data._sac import SACConfig, sac_behaviours, train_sac
 from autorl.errors import DatasetError
 
+pytestmark = pytest.mark.slow  # SB3 training: ~40 s
+
 TINY = {"checkpoint_every": 300, "learning_starts": 100, "eval_episodes": 1}
 
 
