@@ -226,7 +226,15 @@ class Objective:
             wilcoxon=uses_wilcoxon(self.spec.pruner),
             log=self._log,
             objective=self.spec.objective.kind,
+            success=self.has_success,
         )
+
+    @property
+    def has_success(self) -> bool:
+        """Whether the task has a success signal (Fetch, or goals in the observation); Hopper has none."""
+        from autorl.data import resolve_task
+
+        return resolve_task(self.spec.task).goal_layout is not None
 
     def account(self, trial: optuna.Trial, record: RunRecord, *, pruned_at: int | None) -> float:
         """User attrs and the ledger row of a finished run; its value, or :class:`optuna.TrialPruned`.
@@ -246,7 +254,8 @@ class Objective:
         trial.set_user_attr("coupled_equivalent_seconds", compute.coupled_equivalent_seconds)
         final = record.final_eval
         if final is not None and final.has_episodes:
-            trial.set_user_attr("success_rate", final.success_rate)
+            if self.has_success:
+                trial.set_user_attr("success_rate", final.success_rate)
             trial.set_user_attr("reward_std", final.reward_std)
             trial.set_user_attr("env_reward", final.reward_mean)
         if final is not None and final.ope is not None:
@@ -295,9 +304,11 @@ class TrialReporter:
         wilcoxon: bool,
         log: Callable[[str], None],
         objective: str = "env",
+        success: bool = True,
     ) -> None:
         self.trial = trial
         self.objective = objective
+        self.success = success
         self.steps = steps
         self.wilcoxon = wilcoxon
         self.log = log
@@ -317,7 +328,9 @@ class TrialReporter:
         if result.ope is not None:
             parts.append(f"fqe {result.ope.value:.3f}")
         if result.has_episodes:
-            parts.append(f"reward {result.reward_mean:.3f} ± {result.reward_std:.3f} success {result.success_rate:.2f}")
+            parts.append(f"reward {result.reward_mean:.3f} ± {result.reward_std:.3f}")
+            if self.success:
+                parts.append(f"success {result.success_rate:.2f}")
         self.log(f"trial {trial.number}: step {step}/{self.steps} {' '.join(parts)}")
         if trial.should_prune():
             self.pruned_at = step
