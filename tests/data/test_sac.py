@@ -58,3 +58,13 @@ def test_collect_rolls_out_medium_and_expert_with_env_episode_ends(tmp_path: Pat
     assert (ds.terminals[ends] + ds.timeouts[ends] == 1).all() and ds.terminals[ends].any()
     assert (ds.episode_lengths < 1000).all() and not ds.has_success
     assert np.abs(ds.actions).max() <= 1.0
+    # the README's recipe, verbatim in form: the CLI reuses the trained agent folder
+    from typer.testing import CliRunner
+
+    from autorl.cli import app
+
+    args = ["collect", "--task", "Hopper-v5", "--behaviour", "sac", "--episodes", "4", "--timesteps", "600"]
+    args += ["--out", str(tmp_path / "cli.h5"), "--models-dir", str(tmp_path / "agents"), "--workers", "1", "--json"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert load_dataset(tmp_path / "cli.h5").fingerprint() == ds.fingerprint()
