@@ -88,7 +88,7 @@ def flatten_observation(obs: dict[str, Any]) -> np.ndarray[Any, np.dtype[np.floa
 
 
 def flatten_for(task: Task, obs: Any) -> np.ndarray[Any, np.dtype[np.float32]]:
-    """The flat state of one observation (or a batch along the first axis) of ``task``."""
+    """The flat state of one observation of ``task`` (Fetch: its concatenation rule; others: their recorded layout)."""
     if isinstance(task, FetchTask):
         return flatten_observation(obs)
     if task.dict_observation:

@@ -6,7 +6,8 @@ the episode with ``terminal=True, timeout=False``; otherwise reaching the step l
 with ``terminal=False, timeout=True``; never both. Data collection
 (:func:`~autorl.data.rollout_episode`) and policy evaluation (:mod:`autorl.policy._evaluate`)
 call :func:`episode_end` after every env step, so a dataset episode and an evaluation episode
-end on the same step with the same flags.
+end on the same step with the same flags. Tasks outside the Fetch table end as the env says
+(:func:`env_episode_end`); :func:`task_episode_end` picks the task's rule.
 """
 
 from __future__ import annotations
