@@ -14,6 +14,11 @@ policy at the same step:
 * its **true held-out return**: the kept policy re-evaluated on the test seeds (never seen by the
   sampler), for every COMPLETE trial.
 
+``--rescore STEPS:LR:CRITICS …`` then re-fits FQE with other settings on the *same* kept
+policies and the same held-out split (no retraining), so the FQE settings themselves can be
+compared (d3rlpy's tutorial: ranking continuous-action policies with FQE "requires some
+hyperparameter tuning"); each setting adds a row ``fqe[steps, lr, critics]`` to the tables.
+
 Pruning is off (``NopPruner``) unless ``--keep-pruner``, so the ranking is over trials trained
 for the same budget. Reports DOPE's metrics (Fu et al., ICLR 2021) of each score against the
 true held-out return: Spearman ρ, regret@1 and regret@3 (raw and normalised by the spread of
@@ -62,6 +67,7 @@ def _collect(study: Any) -> list[dict[str, Any]]:
     from optuna.trial import TrialState
 
     rows = []
+    success = (study.user_attrs.get("data") or {}).get("success_term", True)  # Hopper has no success
     for t in study.get_trials(states=(TrialState.COMPLETE,)):
         a = t.user_attrs
         if not isinstance(a.get("test_reward_mean"), (int, float)):
@@ -73,12 +79,38 @@ def _collect(study: Any) -> list[dict[str, Any]]:
                 "soft_opc": None if a.get("soft_opc") is None else float(a["soft_opc"]),
                 "env_reward": float(a["env_reward"]),
                 "test_reward": float(a["test_reward_mean"]),
-                "test_success": a.get("test_success_rate"),
+                "test_success": a.get("test_success_rate") if success else None,
                 "ope_seconds": float(a.get("ope_seconds") or 0.0),
                 "params": t.params,
             }
         )
     return rows
+
+
+def _rescore(study: Any, spec: Any, rows: list[dict[str, Any]], settings: list[str]) -> dict[str, str]:
+    """Re-fit FQE with each ``STEPS:LR:CRITICS`` on every row's kept policy; adds ``rows[i][key]``."""
+    from autorl.policy import OPEConfig, fqe_score
+    from autorl.run import DatasetCache
+    from autorl.study._keep import load_kept_policy
+
+    heldout = DatasetCache().heldout(spec.dataset_ref)
+    replay = heldout.to_d3rlpy()
+    trials = {t.number: t for t in study.get_trials()}
+    labels = {}
+    for setting in settings:
+        steps, lr, critics = setting.split(":")
+        cfg = OPEConfig(steps=int(steps), learning_rate=float(lr), n_critics=int(critics))
+        key = f"fqe[{cfg.steps}, {cfg.learning_rate:g}, {cfg.n_critics}]"
+        labels[key] = f"FQE refitted: {cfg.steps} steps, lr {cfg.learning_rate:g}, {cfg.n_critics} critic(s)"
+        for r in rows:
+            if key in r:
+                continue
+            learner = load_kept_policy(trials[r["trial"]], artifact_store=spec.artifacts_dir)
+            est = fqe_score(learner.predict, heldout, cfg, replay=replay)
+            r[key] = est.value
+            r[f"{key} seconds"] = est.seconds
+            print(f"trial {r['trial']}: {key} = {est.value:.4f} ({est.seconds:.1f}s)", flush=True)
+    return labels
 
 
 def _quality(rows: list[dict[str, Any]], key: str) -> dict[str, Any] | None:
@@ -120,12 +152,13 @@ def _markdown(result: dict[str, Any]) -> str:
         "| score | n | Spearman ρ (p) | regret@1 | regret@3 | norm. regret@1 | norm. regret@3 | pick in true top 3 |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    labels = {**LABELS, **result.get("rescore_labels", {})}
     for key, q in result["quality"].items():
         if q is None:
-            lines.append(f"| {LABELS[key]} | – | not available | | | | | |")
+            lines.append(f"| {labels[key]} | – | not available | | | | | |")
             continue
         lines.append(
-            f"| {LABELS[key]} | {q['n']} | {q['spearman_rho']:+.2f} ({q['spearman_p']:.2g}) | {q['regret_at_1']:.3f} | "
+            f"| {labels[key]} | {q['n']} | {q['spearman_rho']:+.2f} ({q['spearman_p']:.2g}) | {q['regret_at_1']:.3f} | "
             f"{q['regret_at_3']:.3f} | {q['normalized_regret_at_1']:.2f} | {q['normalized_regret_at_3']:.2f} | "
             f"{'yes' if q['top1_in_true_top3'] else 'no'} |"
         )
@@ -160,6 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test-seeds", type=int, default=10)
     p.add_argument("--test-episodes", type=int, default=10)
     p.add_argument("--keep-pruner", action="store_true", help="keep the spec's pruner (default: NopPruner)")
+    p.add_argument(
+        "--rescore", nargs="*", default=[], metavar="STEPS:LR:CRITICS", help="re-fit FQE on the kept policies"
+    )
     args = p.parse_args(argv)
 
     from autorl.run._sections import read_yaml
@@ -169,13 +205,21 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     _path, data = read_yaml(args.spec, what="study spec")
     spec = parse_spec(_overrides(data, args, work), source=str(args.spec), base_dir=".")
-    t0 = time.perf_counter()
-    study = run_study(spec, progress=True, log=lambda m: print(m, flush=True))
-    wall = time.perf_counter() - t0
+    previous = args.out / "ope.json"
+    if args.rescore and previous.is_file() and (work / "ope.db").is_file():  # the trials exist: only re-fit FQE
+        import optuna
+
+        study = optuna.load_study(study_name=spec.name, storage=spec.storage_url)
+        wall = float(json.loads(previous.read_text())["wall_seconds"])
+    else:
+        t0 = time.perf_counter()
+        study = run_study(spec, progress=True, log=lambda m: print(m, flush=True))
+        wall = time.perf_counter() - t0
     rows = _collect(study)
     if len(rows) < 3:
         print(f"only {len(rows)} tested COMPLETE trials: nothing to rank", file=sys.stderr)
         return 1
+    labels = _rescore(study, spec, rows, args.rescore)
     truth = np.asarray([r["test_reward"] for r in rows])
     ope = [r["ope_seconds"] for r in rows]
     evals = max(1, int(spec.budget.resolved("policy_steps")) // int(spec.budget.resolved("eval_every")))
@@ -192,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         "truth_max": float(truth.max()),
         "wall_seconds": wall,
         "ope_seconds_per_estimate": float(np.mean(ope)) / evals,
-        "quality": {k: _quality(rows, k) for k in ("fqe_value", "soft_opc", "env_reward")},
+        "quality": {k: _quality(rows, k) for k in ("fqe_value", "soft_opc", *labels, "env_reward")},
+        "rescore_labels": labels,
         "trials": rows,
     }
     args.out.mkdir(parents=True, exist_ok=True)

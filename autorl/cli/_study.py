@@ -40,17 +40,19 @@ def _print_summary(summary: dict[str, Any]) -> None:
     ratio = c["cost_ratio_vs_coupled"]
     table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
     tests = summary.get("tests") or {}
+    show_success = data.get("success_term", True)  # Hopper has no success to report
     for row in tests.get("trials", []):
+        success = f"success {row['test_success_rate']:.2f}" if show_success else ""
         if data.get("objective") == "fqe":  # an estimate and a return: no gap to speak of
             table.add_row(
                 f"trial {row['trial']}: FQE estimate / held-out test",
-                f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (success {row['test_success_rate']:.2f})",
+                f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f}" + (f" ({success})" if success else ""),
             )
             continue
         table.add_row(
             f"trial {row['trial']}: tuning / held-out test",
-            f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (gap {row['gap']:+.4f}, "
-            f"success {row['test_success_rate']:.2f})",
+            f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (gap {row['gap']:+.4f}"
+            + (f", {success})" if success else ")"),
         )
     if tests.get("best_on_test") is not None:
         table.add_row("best on held-out test seeds", f"trial {tests['best_on_test']}")
