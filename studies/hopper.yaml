@@ -15,7 +15,10 @@
 # 190k: 3,252 (the best: the expert), 200k: 2,071. Collecting the 200 episodes then took 21 s:
 # 49,806 transitions; with the N(0, 0.1²) collection noise the expert's episodes return
 # 1,181 ± 215 (350 steps on average, all end by falling) and the medium's 415 ± 4 (148 steps).
-# A uniform-random policy returns 17 ± 13 (20 episodes). So this is a medium + medium-expert mix, not D4RL's 1M-step expert.
+# A uniform-random policy returns 17 ± 13 (20 episodes). So this is a medium + medium-expert mix, not
+# D4RL's 1M-step expert. The same search space, 16 trials × 5,000 policy steps (benchmarks/ope.py,
+# pruning off, 19.7 min on one core): held-out returns 402 … 3,102, the best above the data's best
+# episode (2,403); see dashboards/results/ope-Hopper/.
 name: hopper
 task: Hopper-v5
 seed: 0
