@@ -254,6 +254,9 @@ def test_trials(
             f"{fix}, or keep more policies (keep_policies)"
         )
     store = _store(artifact_store, spec)
+    from autorl.data import resolve_task
+
+    has_success = resolve_task(spec.task).goal_layout is not None
     results: list[TestResult] = []
     bar: Any = None
     if progress:
@@ -267,6 +270,8 @@ def test_trials(
                 result = evaluate(learner.predict)
                 tested = TestResult(trial=t.number, tuning_value=float(t.value), result=result)  # type: ignore[arg-type]
                 d = tested.to_dict()
+                if not has_success:  # e.g. Hopper: no success to report, not a success rate of 0
+                    d["test_success_rate"] = None
                 _write(study, t, {k: d[k] for k in TEST_ATTRS})
                 results.append(tested)
                 if bar is not None:

@@ -92,6 +92,9 @@ def test_a_hopper_study_with_sac_data_runs_end_to_end(tmp_path: Path) -> None:
     assert ds.metadata.behaviour_policy == "sac" and ds.metadata.behaviours == ("expert", "medium")
     assert ds.terminals.sum() > 0  # an untrained hopper falls: terminated, as the env says
     assert study.user_attrs["data"]["success_term"] is False  # no goal: Algorithm 1's success term is off
+    best = study.best_trial.user_attrs
+    assert isinstance(best["test_reward_mean"], float) and best["test_success_rate"] is None  # nothing to succeed at
+    assert "success_rate" not in best
     totals = compute_report(spec.storage_url, "byo").totals
     assert totals["cvae_trainings"] == 1 and totals["cvae_reuses"] == 2
 
