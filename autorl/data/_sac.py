@@ -29,8 +29,9 @@ import numpy as np
 import numpy.typing as npt
 
 from autorl._fs import atomic_path, atomic_write_text
+from autorl._validate import number
 from autorl.data._tasks import GymTask, Task, resolve_task
-from autorl.errors import DatasetError, TrainingError
+from autorl.errors import DatasetError
 
 __all__ = ["SACBehaviour", "SACConfig", "sac_behaviours", "train_sac"]
 
@@ -60,10 +61,13 @@ class SACConfig:
         return base if total_timesteps is None else replace(base, total_timesteps=total_timesteps)
 
     def __post_init__(self) -> None:
-        if self.total_timesteps < 1 or self.checkpoint_every < 1:
-            raise TrainingError("SACConfig: total_timesteps and checkpoint_every must be ≥ 1")
-        if not 0.0 < self.medium_fraction <= 1.0:
-            raise TrainingError(f"SACConfig.medium_fraction: must be in (0, 1], got {self.medium_fraction}")
+        c = "SACConfig"
+        for name in ("total_timesteps", "checkpoint_every", "eval_episodes", "torch_threads"):
+            number(c, name, getattr(self, name), integer=True, ge=1)
+        number(c, "learning_starts", self.learning_starts, integer=True, ge=0)
+        number(c, "seed", self.seed, integer=True, ge=0)
+        number(c, "medium_fraction", self.medium_fraction, gt=0, le=1)
+        number(c, "action_noise", self.action_noise, ge=0)
 
 
 def _manifest(out_dir: Path) -> dict[str, Any] | None:

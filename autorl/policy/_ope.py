@@ -125,7 +125,7 @@ class _ActAlgo:
         self.impl = _ActImpl(act)
 
     def predict(self, x: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
-        return np.clip(np.asarray(self._act(np.asarray(x, dtype=np.float32)), dtype=np.float32), -1.0, 1.0)
+        return np.asarray(self._act(np.asarray(x, dtype=np.float32)), dtype=np.float32)
 
 
 def fqe_score(act: ActFn, heldout: OfflineDataset, config: OPEConfig, *, replay: Any = None) -> OPEResult:

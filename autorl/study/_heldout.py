@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import optuna
 
+from autorl.data import resolve_task
 from autorl.errors import AutorlError, SpecError
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator
 from autorl.study._keep import POLICY_REMOVED_ATTR, _kept, _store, _write, load_kept_policy, top_trials
@@ -254,8 +255,6 @@ def test_trials(
             f"{fix}, or keep more policies (keep_policies)"
         )
     store = _store(artifact_store, spec)
-    from autorl.data import resolve_task
-
     has_success = resolve_task(spec.task).goal_layout is not None
     results: list[TestResult] = []
     bar: Any = None

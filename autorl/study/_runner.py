@@ -32,7 +32,7 @@ from optuna.trial import TrialState
 
 from autorl._db import open_optuna_storage
 from autorl._redact import redact_text, redact_url
-from autorl.data import OfflineDataset
+from autorl.data import OfflineDataset, save_dataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
 from autorl.study._batched import optimize_batched
@@ -74,6 +74,15 @@ def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset
     checked against the spec (:func:`~autorl.study.check_dataset`) before anything else is written."""
     dataset = ensure_dataset(spec.dataset_ref, progress=progress, extra={"study": spec.name})
     check_dataset(spec, dataset)
+    return dataset
+
+
+def _keep_conversion(spec: StudySpec, dataset: OfflineDataset) -> OfflineDataset:
+    """Write the preflight's in-memory import to ``dataset.path`` (once every check has passed), so
+    the objective loads it instead of converting the source again."""
+    if spec.dataset.source is not None and not spec.dataset_path.exists():
+        spec.dataset_path.parent.mkdir(parents=True, exist_ok=True)
+        save_dataset(dataset, spec.dataset_path)
     return dataset
 
 
@@ -253,7 +262,7 @@ def run_study(
     diff = spec_change(attrs, spec) if existing is not None else None
     if diff and not allow_spec_change:
         raise SpecError(spec_changed_message(diff))
-    full = dataset if dataset is not None else prepare_dataset(spec, progress=progress)
+    full = _keep_conversion(spec, dataset) if dataset is not None else prepare_dataset(spec, progress=progress)
     fingerprint, data_attrs = full.fingerprint(), _data_attrs(spec, full)
     del dataset, full  # the objective loads its own copy
     data_change = dataset_change(attrs, fingerprint)
@@ -352,7 +361,9 @@ def join_study(
     diff = spec_change(attrs, spec)
     if diff and not allow_spec_change:
         raise SpecError(spec_changed_message(diff))
-    fingerprint = (dataset if dataset is not None else prepare_dataset(spec, progress=False)).fingerprint()
+    fingerprint = (
+        _keep_conversion(spec, dataset) if dataset is not None else prepare_dataset(spec, progress=False)
+    ).fingerprint()
     del dataset  # the objective loads its own copy
     data_change = dataset_change(attrs, fingerprint)
     if data_change and not allow_spec_change:
