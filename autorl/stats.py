@@ -3,7 +3,8 @@
 Low in the house (imports nothing from autorl) so that nothing needs to import upwards:
 mean ± std over seeds (the paper's statistic, Appendix A.3), the interquartile mean, stratified
 bootstrap confidence intervals over training seeds (rliable's recommendation), t-intervals,
-two-sample significance tests (Welch's t, Mann–Whitney U), Spearman's rank correlation via SciPy, and
+two-sample significance tests (Welch's t, Mann–Whitney U) and Welch's detectable difference at a
+given power, Spearman's rank correlation via SciPy, and
 DOPE's off-policy selection metrics (regret@k, top-k hits).
 """
 
@@ -29,6 +30,7 @@ __all__ = [
     "selection_quality",
     "spearman",
     "t_interval",
+    "welch_detectable_difference",
     "welch_t",
 ]
 
@@ -116,6 +118,58 @@ def welch_t(a: ArrayLike, b: ArrayLike) -> TestResult:
 
     res = stats.ttest_ind(np.asarray(a, float), np.asarray(b, float), equal_var=False)
     return TestResult(test="welch_t", statistic=float(res.statistic), p_value=float(res.pvalue))
+
+
+def welch_detectable_difference(
+    std_a: float,
+    std_b: float,
+    n_a: int,
+    n_b: int,
+    *,
+    alpha: float = 0.05,
+    power: float = 0.8,
+) -> float | None:
+    """Smallest true difference of means that Welch's two-sided test detects with probability ``power``.
+
+    The design's sensitivity, from the observed spreads: with standard error
+    ``se = sqrt(std_a²/n_a + std_b²/n_b)`` and Welch–Satterthwaite degrees of freedom ``df``, the
+    test statistic at a true difference ``d`` is noncentral t with noncentrality ``d / se``; the
+    answer solves ``P(|T| > t_{1-α/2, df}) = power`` for ``d`` (exact, not the normal
+    approximation). This is the usual plug-in calculation (statsmodels' ``TTestIndPower`` for
+    equal spreads): the observed spreads stand in for the true ones, and the test's own df
+    estimate is not modelled, so at n = 5 a simulated Welch test rejects in ~78 % rather than
+    80 % of cases at the returned difference. A "not significant" result leaves differences of
+    about this size or more unlikely, and says nothing about smaller ones. ``None`` for fewer
+    than 2 values in either sample.
+
+    Example:
+        >>> round(welch_detectable_difference(1.0, 1.0, 5, 5), 3)  # Cohen's d ≈ 2.0 at n = 5 per arm
+        2.024
+        >>> welch_detectable_difference(1.0, 1.0, 1, 5) is None
+        True
+    """
+    from scipy import optimize, stats
+
+    if n_a < 2 or n_b < 2:
+        return None
+    if not (0 < alpha < 1 and 0 < power < 1):
+        raise ValueError(f"alpha and power must lie in (0, 1), got {alpha}, {power}")
+    va, vb = float(std_a) ** 2 / n_a, float(std_b) ** 2 / n_b
+    se = float(np.sqrt(va + vb))
+    if se == 0.0:
+        return 0.0
+    df = (va + vb) ** 2 / (va**2 / (n_a - 1) + vb**2 / (n_b - 1))
+    crit = float(stats.t.ppf(1.0 - alpha / 2.0, df))
+
+    def shortfall(d: float) -> float:
+        nc = d / se
+        p = float(stats.nct.sf(crit, df, nc) + stats.nct.cdf(-crit, df, nc))
+        return (1.0 if np.isnan(p) else p) - power  # SciPy's nct returns NaN far in the tail
+
+    hi = se * (crit + 3.0)
+    while shortfall(hi) < 0:
+        hi *= 1.5
+    return float(optimize.brentq(shortfall, 0.0, hi, xtol=1e-10 * se))
 
 
 def mann_whitney(a: ArrayLike, b: ArrayLike) -> TestResult:

@@ -50,3 +50,43 @@ def test_regret_and_selection_quality_follow_dope() -> None:
     assert q.regret_at_3 == 2.0 and q.n == 5
     assert selection_quality([1, 2, 3, 4, 5], truth).spearman.rho == pytest.approx(-1.0)
     assert not selection_quality([1, 2, 3, 5, 4], truth).top1_in_true_top3
+
+
+def test_welch_detectable_difference_has_the_power_it_claims() -> None:
+    """Simulated tests at the returned difference reject at the stated rate.
+
+    Equal spreads: the pooled t-test has exactly 80 % power there. Welch's test estimates its df
+    from the samples, which costs a little power at n = 5 (simulated 0.78-0.79): the plug-in
+    calculation is slightly optimistic, by a known and small amount.
+    """
+    from scipy import stats as sps
+
+    from autorl.stats import welch_detectable_difference
+
+    rng = np.random.default_rng(0)
+    for std_a, std_b, n in ((1.0, 1.0, 5), (0.3, 1.4, 5), (1.0, 1.0, 3)):
+        d = welch_detectable_difference(std_a, std_b, n, n, alpha=0.05, power=0.8)
+        assert d is not None and d > 0
+        a = rng.normal(d, std_a, size=(20_000, n))
+        b = rng.normal(0.0, std_b, size=(20_000, n))
+        welch = (sps.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
+        if std_a == std_b:
+            pooled = (sps.ttest_ind(a, b, axis=1, equal_var=True).pvalue < 0.05).mean()
+            assert abs(pooled - 0.8) < 0.01, (n, pooled)
+        if n == 5:
+            assert 0.76 < welch < 0.81, (std_a, std_b, welch)
+        # more power needs a larger difference; a larger design detects a smaller one
+        assert welch_detectable_difference(std_a, std_b, n, n, power=0.9) > d
+        assert welch_detectable_difference(std_a, std_b, 4 * n, 4 * n) < d
+
+
+def test_welch_detectable_difference_matches_the_pooled_t_power_of_statsmodels() -> None:
+    """Equal spreads and sizes: Welch's df is 2n − 2, so the answer is statsmodels' Cohen's d × std."""
+    power = pytest.importorskip("statsmodels.stats.power")
+    from autorl.stats import welch_detectable_difference
+
+    for n in (2, 3, 5, 10, 50):
+        ref = power.TTestIndPower().solve_power(nobs1=n, alpha=0.05, power=0.8, ratio=1.0)
+        assert welch_detectable_difference(0.7, 0.7, n, n) == pytest.approx(0.7 * ref, rel=1e-5)
+    assert welch_detectable_difference(1.0, 1.0, 1, 5) is None
+    assert welch_detectable_difference(0.0, 0.0, 5, 5) == 0.0

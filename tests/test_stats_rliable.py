@@ -39,12 +39,19 @@ def test_stratified_bootstrap_ci_agrees_with_rliable(scores: np.ndarray, which: 
 
     ref_stat = metrics.aggregate_iqm if which == "iqm" else metrics.aggregate_mean
     ours_stat = iqm if which == "iqm" else (lambda x: float(np.mean(x)))
-    _, intervals = library.get_interval_estimates(
-        {"x": scores},
-        lambda s: np.array([ref_stat(s)]),
-        reps=20_000,
-        random_state=np.random.RandomState(0),
-    )
+    # rliable's StratifiedBootstrap.update_indices draws from the *global* np.random and ignores
+    # random_state (its arch parent only seeds its own generator), so seed and restore the global one
+    state = np.random.get_state()  # noqa: NPY002 (the global RNG rliable draws from)
+    np.random.seed(0)  # noqa: NPY002
+    try:
+        _, intervals = library.get_interval_estimates(
+            {"x": scores},
+            lambda s: np.array([ref_stat(s)]),
+            reps=20_000,
+            random_state=np.random.RandomState(0),
+        )
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
     ref_lo, ref_hi = (float(v) for v in intervals["x"][:, 0])
     lo, hi = bootstrap_ci(
         [scores[:, j] for j in range(scores.shape[1])],

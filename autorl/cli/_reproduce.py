@@ -17,9 +17,13 @@ from autorl.cli._app import app, cli_errors, fail, print_json
 from autorl.cli._data import refuse_overwrite
 
 
-def _command(spec: Path, scale: str, train_seeds: int, workers: int, out: Path | None) -> str:
+def _command(
+    spec: Path, scale: str, train_seeds: int, workers: int, out: Path | None, window_scale: str | None = None
+) -> str:
     parts = ["autorl", "reproduce", str(spec), "--scale", scale, "--train-seeds", str(train_seeds)]
     parts += ["--workers", str(workers)]
+    if window_scale is not None:
+        parts += ["--window-scale", window_scale]
     if out is not None:
         parts += ["--out", str(out)]
     return shlex.join(parts)
@@ -35,18 +39,27 @@ def reproduce(
     train_seeds: Annotated[int, typer.Option(help="Independent policies and CVAEs per configuration.")] = 1,
     workers: Annotated[int, typer.Option(help="Processes running (configuration, seed) jobs in parallel.")] = 1,
     out: Annotated[Path | None, typer.Option(help="Results root overriding the spec's output.")] = None,
+    window_scale: Annotated[
+        str | None,
+        typer.Option(
+            help="Override the scale's W rule: a factor in (0, 1] or 'proportional' (W·T/1M, the paper's W/T); "
+            "the results directory gets -<rule> appended."
+        ),
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print results.json (plus figure paths) on stdout.")] = False,
 ) -> None:
     """Run the five configurations of Section 4.3 (resuming finished runs), then write the table and figures.
 
     Writes results.{json,csv,md}, runs/*.json and Figures 2–5 (HTML; PNG when kaleido is
-    installed) into <output>/<task>-<scale>/.
+    installed) into <output>/<results>/ (the spec's results name, by default <task>-<scale>).
 
     Example: autorl reproduce studies/reproduce-reach.yaml --scale cpu --train-seeds 3 --workers 2
     """
     from autorl.report import write_paper_figures, write_results_tables
+    from autorl.reproduce import parse_window_scale
     from autorl.reproduce import reproduce as run_reproduction
 
+    rule = None if window_scale is None else parse_window_scale(window_scale)
     if scale not in ("smoke", "cpu", "paper"):
         raise fail(f"--scale: must be smoke, cpu or paper, got {scale!r}")
     if out is not None:
@@ -62,7 +75,8 @@ def reproduce(
         out_root=out,
         log=log,
         progress=not json_out,
-        command=_command(spec, scale, train_seeds, workers, out),
+        command=_command(spec, scale, train_seeds, workers, out, window_scale),
+        window_scale=rule,
     )
     write_results_tables(result)
     figures = write_paper_figures(result)

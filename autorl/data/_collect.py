@@ -6,10 +6,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from autorl.data._behaviour import BehaviourPolicy
 from autorl.data._dataset import OfflineDataset, save_dataset
@@ -17,6 +18,9 @@ from autorl.data._rollout import collect_dataset
 from autorl.data._scripted import scripted_behaviours
 from autorl.data._tasks import FetchTask, resolve_task
 from autorl.errors import DatasetError
+
+if TYPE_CHECKING:
+    from autorl.data._ddpg_her import DDPGHERConfig
 
 __all__ = ["BEHAVIOUR_FAMILIES", "behaviours_for", "collect_to_file"]
 
@@ -30,12 +34,14 @@ def behaviours_for(
     *,
     agents_dir: str | os.PathLike[str] | None = None,
     timesteps: int | None = None,
+    ddpg_her: DDPGHERConfig | None = None,
     progress: bool = True,
 ) -> tuple[Sequence[BehaviourPolicy], dict[str, Any]]:
     """The (expert, medium-expert) pair of a behaviour family, and provenance for the metadata.
 
     ``ddpg-her`` trains (or resumes, or reuses) the two SB3 agents in ``agents_dir``; ``sac``
     (non-Fetch tasks) trains one SAC agent there and uses a medium and its last checkpoint.
+    ``ddpg_her``: that family's training settings (default: the paper's); ``timesteps`` caps them.
     """
     spec = resolve_task(task)
     if behaviour == "sac":
@@ -57,7 +63,9 @@ def behaviours_for(
 
         if agents_dir is None:
             raise DatasetError("ddpg-her needs a directory for its agents (--models-dir)")
-        config = DDPGHERConfig() if timesteps is None else DDPGHERConfig(total_timesteps=timesteps)
+        config = ddpg_her or DDPGHERConfig()
+        if timesteps is not None:
+            config = dataclasses.replace(config, total_timesteps=timesteps)
         pair = ddpg_her_behaviours(spec.name, config, out_dir=Path(agents_dir), progress=progress)
         return pair, {"agents_dir": str(agents_dir)}
     raise DatasetError(f"behaviour must be one of {', '.join(BEHAVIOUR_FAMILIES)}, got {behaviour!r}")
@@ -73,6 +81,7 @@ def collect_to_file(
     workers: int | None = None,
     timesteps: int | None = None,
     agents_dir: str | os.PathLike[str] | None = None,
+    ddpg_her: DDPGHERConfig | None = None,
     progress: bool = True,
     extra: dict[str, Any] | None = None,
 ) -> OfflineDataset:
@@ -82,7 +91,9 @@ def collect_to_file(
     """
     out = Path(path)
     agents = agents_dir if agents_dir is not None else out.with_name(out.stem + "-agents")
-    behaviours, provenance = behaviours_for(task, behaviour, agents_dir=agents, timesteps=timesteps, progress=progress)
+    behaviours, provenance = behaviours_for(
+        task, behaviour, agents_dir=agents, timesteps=timesteps, ddpg_her=ddpg_her, progress=progress
+    )
     ds = collect_dataset(
         task=task,
         behaviours=behaviours,

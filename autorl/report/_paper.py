@@ -192,6 +192,13 @@ def plot_rewards(info: RewardInfo) -> Any:
 
 
 # -- Figure 3 ------------------------------------------------------------------------------
+def _recon_loss(c: Any) -> float | None:
+    """A configuration's comparable final loss (same last updates for every run), else the registry's."""
+    tail = getattr(c, "recon_tail_loss", None)
+    value = c.final_recon_loss if tail is None else tail
+    return None if value is None else float(value)
+
+
 def cvae_loss_info(result: ReproduceResult) -> LossCurvesInfo:
     """Figure 3's curves: every decoupled run's stored reconstruction loss (Section 5.2).
 
@@ -199,7 +206,7 @@ def cvae_loss_info(result: ReproduceResult) -> LossCurvesInfo:
     and 4, the legend giving the configuration's mean final loss; drawn by
     :func:`~autorl.report.plot_loss_curves` with stop marks and a log axis.
     """
-    final = {c.name: c.final_recon_loss for c in result.configurations if c.name != "baseline"}
+    final = {c.name: _recon_loss(c) for c in result.configurations if c.name != "baseline"}
     curves = []
     for run in result.runs:
         if run.cvae_key is None or not run.loss_curve:
@@ -417,7 +424,7 @@ def plot_results_table(result: ReproduceResult) -> Any:
         [f(c.success_rate, ".2f") for c in rows],
         [f"{c.cvae_steps:.0f}" for c in rows],
         [f(c.cvae_seconds, ".1f") for c in rows],
-        [f(c.final_recon_loss, ".4f") for c in rows],
+        [f(_recon_loss(c), ".4f") for c in rows],
         [f(c.iqm) for c in rows],
         [f"[{c.ci95[0]:.3f}, {c.ci95[1]:.3f}]" for c in rows],
         ["–" if c.test is None else f"{escape_text(c.test['name'])} {f(c.test.get('p_value'), '.3g')}" for c in rows],

@@ -15,13 +15,14 @@ Tables (CSV, Markdown) and Figures 2–5 are rendered by :mod:`autorl.report`.
 from __future__ import annotations
 
 from autorl.reproduce._plan import ConfigurationPlan, ReproducePlan, plan_reproduction
-from autorl.reproduce._reproduce import reproduce, with_runs
+from autorl.reproduce._reproduce import reproduce, results_dir_name, with_runs
 from autorl.reproduce._results import (
     MANN_WHITNEY_SCOPE,
     RESULTS_SCHEMA,
     WELCH_SCOPE,
     ConfigurationSummary,
     ReproduceResult,
+    recon_tail_steps,
     run_correlations,
     summarize_runs,
     write_results_json,
@@ -32,12 +33,17 @@ from autorl.reproduce._spec import (
     CONFIGURATION_NAMES,
     CONSERVATIVE,
     FIXED,
+    PAPER_TOTAL_STEPS,
+    PROPORTIONAL,
     SCALES,
     ReproduceSpec,
     adaptive_name,
     load_reproduce_spec,
     parse_reproduce_spec,
+    parse_window_scale,
     scaled_window,
+    window_factor,
+    window_label,
 )
 
 __all__ = [
@@ -46,6 +52,8 @@ __all__ = [
     "CONSERVATIVE",
     "FIXED",
     "MANN_WHITNEY_SCOPE",
+    "PAPER_TOTAL_STEPS",
+    "PROPORTIONAL",
     "RESULTS_SCHEMA",
     "SCALES",
     "WELCH_SCOPE",
@@ -58,15 +66,20 @@ __all__ = [
     "adaptive_name",
     "load_reproduce_spec",
     "parse_reproduce_spec",
+    "parse_window_scale",
     "pending_runs",
     "plan_reproduction",
     "read_run",
+    "recon_tail_steps",
     "reproduce",
+    "results_dir_name",
     "run_correlations",
     "run_key",
     "run_path",
     "scaled_window",
     "summarize_runs",
+    "window_factor",
+    "window_label",
     "with_runs",
     "write_results_json",
     "write_run",

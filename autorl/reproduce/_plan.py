@@ -15,9 +15,18 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 from autorl.distill import DistillConfig, KSweepConfig
+from autorl.errors import SpecError
 from autorl.latent import CVAEConfig
 from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
-from autorl.reproduce._spec import BASELINE, FIXED, ReproduceSpec, adaptive_name, scaled_window
+from autorl.reproduce._spec import (
+    BASELINE,
+    FIXED,
+    ReproduceSpec,
+    adaptive_name,
+    scaled_window,
+    window_factor,
+    window_label,
+)
 from autorl.run import DatasetRef, RunSpec
 
 __all__ = ["ConfigurationPlan", "Kind", "ReproducePlan", "plan_reproduction"]
@@ -83,6 +92,9 @@ class ReproducePlan:
     """Policy steps of every configuration (T − warm-up)."""
     warmup_fraction: float
     window_scale: float
+    """The factor W_paper was multiplied by (the number, or T / 1M for ``proportional``)."""
+    window_rule: str
+    """The spec's setting as a label: ``proportional`` or ``w<factor>`` (e.g. ``w0.1``)."""
     alpha: float
     k: int
     """Algorithm 1's K for D′ at this scale."""
@@ -180,18 +192,27 @@ class ReproducePlan:
         return d
 
 
-def plan_reproduction(spec: ReproduceSpec, scale: str) -> ReproducePlan:
+def plan_reproduction(spec: ReproduceSpec, scale: str, *, window_scale: float | str | None = None) -> ReproducePlan:
     """Resolve the five configurations of Section 4.3 at ``scale`` (no I/O).
 
     T = ``total_steps``; the baseline warms up for ``round(warmup_fraction · T)`` steps
     (d3rlpy's own rounding via :meth:`CoupledCVAEConfig.resolve_warmup`); ``fixed`` trains
     its CVAE for exactly that many; the adaptive settings use the scaled W, patience P and
-    the cap ``cvae_max_steps`` (default: the warm-up).
+    the cap ``cvae_max_steps`` (default: the warm-up). ``window_scale`` overrides the scale's
+    own (a number in (0, 1] or ``proportional``).
+
+    Raises:
+        SpecError: the override gives a W too long to stop on a plateau before the cap.
     """
     s = spec.scale(scale)
     total = s.total_steps
     warmup = round(spec.warmup_fraction * total)
     cap = s.cvae_max_steps or warmup
+    rule = s.window_scale if window_scale is None else window_scale
+    factor = window_factor(rule, total)
+    problem = spec.window_problem(factor, cap)
+    if problem:
+        raise SpecError(f"window_scale {rule}: {problem}")
     confs = [
         ConfigurationPlan(
             name=BASELINE, kind="coupled", label="PLAS baseline (coupled)", cvae_data="D_full", cvae_fixed_steps=warmup
@@ -206,7 +227,7 @@ def plan_reproduction(spec: ReproduceSpec, scale: str) -> ReproducePlan:
                 label=f"Adaptive ({round(a.delta * 100, 6):g}%, W={a.window / 1000:g}k)",
                 cvae_data="D′",
                 delta=float(a.delta),
-                window=scaled_window(a.window, s.window_scale),
+                window=scaled_window(a.window, factor),
                 window_paper=a.window,
                 patience=spec.patience,
                 cvae_max_steps=cap,
@@ -244,7 +265,8 @@ def plan_reproduction(spec: ReproduceSpec, scale: str) -> ReproducePlan:
         warmup_steps=warmup,
         policy_steps=total - warmup,
         warmup_fraction=spec.warmup_fraction,
-        window_scale=s.window_scale,
+        window_scale=factor,
+        window_rule=window_label(rule),
         alpha=spec.alpha,
         k=k,
         eval_every=s.eval_every,

@@ -23,7 +23,8 @@ this module returns.
 
 Every configuration then trains the policy for the same ``T − w`` steps on D_full and is
 evaluated with the same environment seeds (Appendix A.3: 10 seeds × 10 episodes). At budgets
-below the paper's, W is multiplied by the scale's ``window_scale`` (rounded, at least 1); the
+below the paper's, W is multiplied by the scale's ``window_scale`` (rounded, at least 1): a
+number (e.g. ``0.1``), or ``proportional`` for T / 1M, which keeps the paper's W / T. The
 results record the W actually used next to the paper's.
 
 **Beyond the paper.** ``train_seeds = N`` trains N independent policies *and* CVAEs per
@@ -36,7 +37,8 @@ situation: "we did not perform a formal statistical significance test", Appendix
 **Artifacts and resume.** CVAEs come from the :class:`~autorl.latent.CVAERegistry`, so a rerun
 (or another configuration with the same key) reuses them, and each run records whether it
 did. Each (configuration, training seed) result is written atomically to
-``<out>/<task>-<scale>/runs/<name>-seed<s>.json`` with a key over everything that determines
+``<out>/<results>/runs/<name>-seed<s>.json`` (``<results>``: the spec's ``results``, by default
+``<task>-<scale>``, with ``-<rule>`` appended when ``window_scale`` overrides the spec's) with a key over everything that determines
 it; a rerun skips runs whose file has the current key. The reproduction spec is its own YAML
 schema under a top-level ``reproduce:`` key (see :class:`ReproduceSpec`).
 """
@@ -59,9 +61,9 @@ import numpy as np
 from autorl._fs import atomic_write_text
 from autorl.errors import AutorlError, SpecError
 from autorl.reproduce._plan import ReproducePlan, plan_reproduction
-from autorl.reproduce._results import ReproduceResult, summarize_runs, write_results_json
+from autorl.reproduce._results import ReproduceResult, recon_tail_steps, summarize_runs, write_results_json
 from autorl.reproduce._runs import RunResult, _finite, pending_runs, run_key, write_run
-from autorl.reproduce._spec import ReproduceSpec, load_reproduce_spec
+from autorl.reproduce._spec import ReproduceSpec, load_reproduce_spec, window_label
 from autorl.run import DatasetCache, DatasetRef, ensure_dataset, run
 
 if TYPE_CHECKING:
@@ -172,6 +174,24 @@ def _describe(run: RunResult) -> str:
     return f"{run.name} seed {run.seed_index}: {c}, reward {run.reward_mean:.3f} ± {run.reward_std:.3f}"
 
 
+def results_dir_name(spec: ReproduceSpec, scale: str, *, window_scale: float | str | None = None) -> str:
+    """The results directory of ``scale`` under the output root: the spec's ``results`` filled in,
+    plus ``-<rule>`` when ``window_scale`` overrides the scale's own W rule with another one.
+
+    Example:
+        >>> spec = load_reproduce_spec("studies/reproduce-reach-ddpg.yaml")
+        >>> results_dir_name(spec, "cpu"), results_dir_name(spec, "cpu", window_scale="proportional")
+        ('FetchReachDense-cpu-ddpg', 'FetchReachDense-cpu-ddpg-proportional')
+        >>> results_dir_name(spec, "cpu", window_scale=0.1)
+        'FetchReachDense-cpu-ddpg'
+    """
+    name = spec.results_name(scale)
+    own = window_label(spec.scale(scale).window_scale)
+    if window_scale is not None and window_label(window_scale) != own:
+        name += f"-{window_label(window_scale)}"
+    return name
+
+
 def reproduce(
     spec: ReproduceSpec | str | os.PathLike[str],
     *,
@@ -182,6 +202,7 @@ def reproduce(
     log: Log | None = None,
     progress: bool = False,
     command: str | None = None,
+    window_scale: float | str | None = None,
 ) -> ReproduceResult:
     """Run (or resume) the five configurations of Section 4.3 and write the results table.
 
@@ -201,6 +222,9 @@ def reproduce(
         log: receives one line per step and finished run (``None``: silent).
         progress: progress bars of data collection.
         command: the command line to record in the results.
+        window_scale: overrides the scale's ``window_scale`` (a number in (0, 1] or
+            ``proportional``); the results directory gets ``-<rule>`` appended (``-proportional``,
+            ``-w0.2``) unless it equals the spec's own setting.
 
     Returns:
         The :class:`ReproduceResult`.
@@ -226,22 +250,28 @@ def reproduce(
         raise SpecError(f"train_seeds: must be an integer ≥ 1, got {train_seeds!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise SpecError(f"workers: must be an integer ≥ 1, got {workers!r}")
-    plan = plan_reproduction(spec, scale)
+    plan = plan_reproduction(spec, scale, window_scale=window_scale)
     root = Path(out_root) if out_root is not None else spec.path(spec.output)
-    out_dir = root / f"{plan.task}-{scale}"
+    out_dir = root / results_dir_name(spec, scale, window_scale=window_scale)
     out_dir.mkdir(parents=True, exist_ok=True)
     url = spec.storage_url
     if url.startswith("sqlite:///"):
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
 
     ref = spec.dataset_ref(scale)
-    if not Path(ref.path).exists() and ref.collect is not None:
+    collecting = not Path(ref.path).exists() and ref.collect is not None
+    if collecting:
         c = ref.collect
+        assert c is not None
         say(f"collecting {c.episodes} {c.behaviour} episodes of {spec.task} into {ref.path}")
+    t_stage = time.perf_counter()
     ensure_dataset(ref, workers=workers, progress=progress, extra={"reproduce": f"{spec.name}-{scale}"})
     path = Path(ref.path)
     ds = _DATASETS.get(ref)
+    stages: dict[str, Any] = {"dataset_seconds": time.perf_counter() - t_stage, "dataset_collected": collecting}
+    t_stage = time.perf_counter()
     subset: DistillResult = distill_dataset(ds, plan.distill_config(), cache_dir=spec.cache_dir, progress=progress)
+    stages |= {"distill_seconds": time.perf_counter() - t_stage, "distill_cached": subset.from_cache}
     say(
         f"D_full: {ds.n_episodes} episodes, {ds.n_transitions} transitions; D′ (α = {plan.alpha}, K = {plan.k}): "
         f"{subset.n_selected} episodes, {subset.dataset.n_transitions} transitions"
@@ -283,8 +313,14 @@ def reproduce(
             failures.append(f"{job.name}-seed{job.seed_index}: {type(exc).__name__}: {exc}")
             say(f"FAILED {job.name} seed {job.seed_index}: {type(exc).__name__}: {exc}")
 
+    def k_sweep() -> tuple[KSweepResult | None, str | None]:
+        t = time.perf_counter()
+        out = _k_sweep(plan, ds, out_dir=out_dir, cache_dir=spec.cache_dir, log=say)
+        stages["k_sweep_seconds"] = time.perf_counter() - t
+        return out
+
     if workers == 1 or len(jobs) <= 1:
-        sweep, sweep_error = _k_sweep(plan, ds, out_dir=out_dir, cache_dir=spec.cache_dir, log=say)
+        sweep, sweep_error = k_sweep()
         try:
             for job in jobs:
                 try:
@@ -300,7 +336,7 @@ def reproduce(
         ) as pool:
             futures = {pool.submit(_execute, job): job for job in jobs}
             # the sweep runs here while the workers train (it is cached for reruns)
-            sweep, sweep_error = _k_sweep(plan, ds, out_dir=out_dir, cache_dir=spec.cache_dir, log=say)
+            sweep, sweep_error = k_sweep()
             for fut in cf.as_completed(futures):
                 job = futures[fut]
                 error = fut.exception()
@@ -311,7 +347,11 @@ def reproduce(
         plan=plan,
         train_seeds=train_seeds,
         configurations=summarize_runs(
-            runs, order=order, conservative=plan.conservative, rng=np.random.default_rng(plan.seed)
+            runs,
+            order=order,
+            conservative=plan.conservative,
+            rng=np.random.default_rng(plan.seed),
+            recon_tail_steps=recon_tail_steps(plan),
         ),
         runs=runs,
         out_dir=out_dir,
@@ -336,6 +376,7 @@ def reproduce(
         new_runs=len(finished) - len(done),
         failed_runs=tuple(failures),
         seconds=time.perf_counter() - t0,
+        stage_seconds=stages,
         command=command,
     )
     write_results_json(result)
@@ -345,5 +386,11 @@ def reproduce(
 def with_runs(result: ReproduceResult, runs: Sequence[RunResult]) -> ReproduceResult:
     """A copy of ``result`` whose table is recomputed from ``runs`` (tests, what-if tables)."""
     order = [c.name for c in result.plan.configurations]
-    rows = summarize_runs(runs, order=order, conservative=result.plan.conservative, rng=np.random.default_rng(0))
+    rows = summarize_runs(
+        runs,
+        order=order,
+        conservative=result.plan.conservative,
+        rng=np.random.default_rng(0),
+        recon_tail_steps=recon_tail_steps(result.plan),
+    )
     return replace(result, runs=tuple(runs), configurations=rows)

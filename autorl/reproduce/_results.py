@@ -14,7 +14,7 @@ import json
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,7 +25,16 @@ from autorl.errors import AutorlError
 from autorl.reproduce._plan import ReproducePlan
 from autorl.reproduce._runs import RunResult, _finite
 from autorl.reproduce._spec import BASELINE, CONSERVATIVE
-from autorl.stats import bootstrap_ci, iqm, mann_whitney, percent_change, spearman, t_interval, welch_t
+from autorl.stats import (
+    bootstrap_ci,
+    iqm,
+    mann_whitney,
+    percent_change,
+    spearman,
+    t_interval,
+    welch_detectable_difference,
+    welch_t,
+)
 
 if TYPE_CHECKING:
     from autorl.distill import KSweepResult
@@ -79,7 +88,12 @@ class ConfigurationSummary:
     """Per training seed: whether the registry reused the artifact."""
     cvae_stop_reasons: tuple[str, ...]
     final_recon_loss: float | None
-    """Mean over training seeds (None for the coupled baseline: d3rlpy does not report it)."""
+    """Mean over training seeds of the registry's final loss, averaged over each run's own last W
+    updates (for ``fixed``: the config's default W), so not comparable across configurations; use
+    :attr:`recon_tail_loss`. None for the coupled baseline: d3rlpy does not report it."""
+    recon_tail_loss: float | None = None
+    """Mean over training seeds of the reconstruction loss over the same last ``recon_tail_steps``
+    updates of every decoupled run (:meth:`RunResult.recon_tail`): the comparable "final loss"."""
     iqm: float
     """Interquartile mean of the pooled per-eval-seed means (rliable)."""
     ci95: tuple[float, float]
@@ -87,7 +101,17 @@ class ConfigurationSummary:
     ci95_train: tuple[float, float] | None
     """95 % t-interval over the per-training-seed means (None at N = 1)."""
     test: dict[str, Any] | None
-    """``{name, statistic, p_value, n, scope}`` against the baseline (None for the baseline)."""
+    """``{name, statistic, p_value, n, scope, detectable_difference, detectable_difference_pct}``
+    against the baseline (None for the baseline). ``detectable_difference``: the smallest true
+    difference of means Welch's test would detect at 80 % power and α = 0.05, from the two arms'
+    observed spreads of per-training-seed means (:func:`~autorl.stats.welch_detectable_difference`;
+    None at N = 1); ``_pct``: as a percentage of the baseline's |mean|."""
+    policy_seconds: float = 0.0
+    """Mean policy-training wall seconds of a run (for the baseline, after its coupled warm-up: that is its CVAE seconds)."""
+    eval_seconds: float = 0.0
+    """Mean evaluation wall seconds of a run."""
+    wall_seconds: float = 0.0
+    """Mean wall seconds of a whole run (CVAE from the registry or trained, policy, evaluation)."""
     speedup_vs_conservative: float | None = None
     """Conservative setting's mean CVAE steps / this one's (adaptive settings only; Appendix B)."""
     speedup_seconds_vs_conservative: float | None = None
@@ -114,12 +138,28 @@ def _test(runs: Sequence[RunResult], base: Sequence[RunResult]) -> dict[str, Any
             b = [r.reward_mean for r in base]
             res = welch_t(a, b)
             scope = WELCH_SCOPE
+            detectable = welch_detectable_difference(
+                float(np.std(a, ddof=1)), float(np.std(b, ddof=1)), len(a), len(b), alpha=0.05, power=0.8
+            )
         else:
             a = list(runs[0].per_seed)
             b = list(base[0].per_seed)
             res = mann_whitney(a, b)
             scope = MANN_WHITNEY_SCOPE
-    return {"name": res.test, "statistic": res.statistic, "p_value": res.p_value, "n": [len(a), len(b)], "scope": scope}
+            detectable = None
+    base_mean = float(np.mean(b))
+    return {
+        "name": res.test,
+        "statistic": res.statistic,
+        "p_value": res.p_value,
+        "n": [len(a), len(b)],
+        "scope": scope,
+        # the smallest true difference from the baseline this design detects at 80 % power (α = 0.05)
+        "detectable_difference": detectable,
+        "detectable_difference_pct": None
+        if detectable is None or base_mean == 0
+        else 100.0 * detectable / abs(base_mean),
+    }
 
 
 def summarize_runs(
@@ -130,6 +170,7 @@ def summarize_runs(
     conservative: str | None = CONSERVATIVE,
     rng: np.random.Generator,
     n_resamples: int = 2000,
+    recon_tail_steps: int | None = None,
 ) -> tuple[ConfigurationSummary, ...]:
     """The results table: one :class:`ConfigurationSummary` per configuration (Section 5).
 
@@ -141,6 +182,8 @@ def summarize_runs(
         conservative: the adaptive configuration speed-ups are relative to (Appendix B).
         rng: the only source of randomness (the bootstrap).
         n_resamples: bootstrap replicates.
+        recon_tail_steps: the common tail of :attr:`ConfigurationSummary.recon_tail_loss`
+            (:func:`recon_tail_steps`); ``None``: not computed.
 
     Example:
         >>> r = lambda n, s, v: RunResult(name=n, seed_index=s, seed=s, run_key="", eval_seeds=(0, 1),
@@ -175,6 +218,7 @@ def summarize_runs(
         steps = float(np.mean([r.cvae_steps for r in rs]))
         secs = float(np.mean([r.cvae_seconds for r in rs]))
         recon = [r.final_recon_loss for r in rs if r.final_recon_loss is not None]
+        tails = [r.recon_tail(recon_tail_steps) for r in rs] if recon_tail_steps else []
         adaptive = name.startswith("adaptive-")
         rows.append(
             ConfigurationSummary(
@@ -195,10 +239,16 @@ def summarize_runs(
                 cvae_reused=tuple(r.cvae_reused for r in rs),
                 cvae_stop_reasons=tuple(r.cvae_stop_reason for r in rs),
                 final_recon_loss=float(np.mean(recon)) if len(recon) == len(rs) else None,
+                recon_tail_loss=float(np.mean([t for t in tails if t is not None]))
+                if tails and all(t is not None for t in tails)
+                else None,
                 iqm=iqm(pooled),
                 ci95=bootstrap_ci([list(r.per_seed) for r in rs], n_resamples=n_resamples, rng=rng),
                 ci95_train=t_interval(means),
                 test=None if name == baseline else _test(rs, base),
+                policy_seconds=float(np.mean([r.policy_seconds for r in rs])),
+                eval_seconds=float(np.mean([r.eval_seconds for r in rs])),
+                wall_seconds=float(np.mean([r.wall_seconds for r in rs])),
                 speedup_vs_conservative=cons_steps / steps if adaptive and cons_steps and steps > 0 else None,
                 speedup_seconds_vs_conservative=cons_secs / secs if adaptive and cons_secs and secs > 0 else None,
             )
@@ -206,17 +256,29 @@ def summarize_runs(
     return tuple(rows)
 
 
-def run_correlations(runs: Sequence[RunResult]) -> dict[str, Any]:
+def recon_tail_steps(plan: ReproducePlan) -> int:
+    """The common tail of the comparable final loss: the shortest W of the plan's adaptive settings."""
+    return min((c.window for c in plan.configurations if c.window), default=1)
+
+
+def _recon(run: RunResult, tail: int | None) -> float | None:
+    value = run.recon_tail(tail) if tail else run.final_recon_loss
+    return value if value is not None and math.isfinite(value) else None
+
+
+def run_correlations(runs: Sequence[RunResult], *, recon_tail_steps: int | None = None) -> dict[str, Any]:
     """Spearman correlations over the decoupled runs (one point per configuration × training seed).
 
     ``recon_vs_reward`` tests Section 5.2's claim that a lower reconstruction loss does not mean
-    a better policy (a negative ρ means lower loss went with higher reward);
-    ``cvae_steps_vs_reward`` relates the reward to how long the CVAE trained.
+    a better policy (a negative ρ means lower loss went with higher reward), on each run's loss
+    over its last ``recon_tail_steps`` updates (the same tail for all; ``None``: the registry's
+    final loss, whose tail is each run's own W); ``cvae_steps_vs_reward`` relates the reward to
+    how long the CVAE trained.
     """
-    dec = [r for r in runs if r.final_recon_loss is not None and math.isfinite(r.final_recon_loss)]
-    out: dict[str, Any] = {"n_runs": len(dec)}
+    dec = [r for r in runs if _recon(r, recon_tail_steps) is not None]
+    out: dict[str, Any] = {"n_runs": len(dec), "recon_tail_steps": recon_tail_steps}
     pairs = {
-        "recon_vs_reward": [float(r.final_recon_loss or 0.0) for r in dec],
+        "recon_vs_reward": [float(_recon(r, recon_tail_steps) or 0.0) for r in dec],
         "cvae_steps_vs_reward": [float(r.cvae_steps) for r in dec],
     }
     rewards = [r.reward_mean for r in dec]
@@ -253,6 +315,10 @@ class ReproduceResult:
     failed_runs: tuple[str, ...] = ()
     """``name-seed<s>: error`` for runs that raised (a rerun retries them)."""
     seconds: float = 0.0
+    stage_seconds: dict[str, Any] = field(default_factory=dict)
+    """This call's wall seconds of the stages before the runs: ``dataset_seconds`` (collecting or
+    loading D_full; ``dataset_collected``), ``distill_seconds`` (``distill_cached``) and
+    ``k_sweep_seconds`` (beside the runs when ``workers`` > 1; cached on a rerun)."""
     command: str | None = None
 
     @property
@@ -309,6 +375,7 @@ class ReproduceResult:
                 "baseline_warmup_steps": plan.warmup_steps,
                 "policy_steps": plan.policy_steps,
                 "window_scale": plan.window_scale,
+                "window_rule": plan.window_rule,
                 "adaptive_cap": f"cvae_max_steps = {plan.configurations[-1].cvae_max_steps} "
                 "(default: the baseline's warm-up; the paper states no cap)",
                 "evaluation": plan.evaluation,
@@ -318,6 +385,8 @@ class ReproduceResult:
                 "over training seeds",
                 "ci95": "stratified bootstrap of the mean (2000 resamples), each training seed a stratum of "
                 "per-eval-seed means; ci95_train: t-interval over per-training-seed means (N ≥ 2)",
+                "power": "detectable_difference: smallest true difference of means Welch's test detects at "
+                "80 % power (α = 0.05) given both arms' observed std of per-training-seed means (N ≥ 2)",
                 "test": "Welch's t on per-training-seed means when N ≥ 2; Mann–Whitney U on per-eval-seed "
                 "means when N = 1 (evaluation variability only)",
                 "std_change": "std_change_vs_baseline_pct > 0 means a higher std (less stable); "
@@ -341,10 +410,11 @@ class ReproduceResult:
                 "eval_seconds": sum(r.eval_seconds for r in self.runs),
                 "note": "summed over the runs in the table, whichever call ran them (seconds: this call only)",
             },
-            "correlations": run_correlations(self.runs),
+            "correlations": run_correlations(self.runs, recon_tail_steps=recon_tail_steps(plan)),
             "k_sweep": None if self.k_sweep is None else self.k_sweep.to_dict(),
             "k_sweep_error": self.k_sweep_error,
             "seconds": self.seconds,
+            "stage_seconds": self.stage_seconds,
         }
         return _finite(doc)  # type: ignore[no-any-return]
 

@@ -82,6 +82,29 @@ class RunResult:
         """Population std of the per-eval-seed means (Appendix A.3)."""
         return float(np.std(self.per_seed))
 
+    def recon_tail(self, steps: int) -> float | None:
+        """Mean reconstruction loss over (about) the last ``steps`` CVAE updates, from the loss curve.
+
+        Comparable across configurations, unlike :attr:`final_recon_loss`, whose tail is the run's
+        own W (and the config's unused default W for ``fixed``). Averages the last
+        ``ceil(steps / every)`` blocks of the curve (so the tail is rounded up to whole blocks);
+        ``None`` for the coupled baseline or a run without a curve.
+
+        Example:
+            >>> r = RunResult(name="fixed", seed_index=0, seed=0, run_key="", eval_seeds=(0,), per_seed=(-1.0,),
+            ...     episode_rewards=((-1.0,),), success_rate=1.0, cvae_key="k", cvae_reused=False, cvae_steps=40,
+            ...     cvae_seconds=1.0, cvae_stop_reason="fixed", final_recon_loss=0.5,
+            ...     loss_curve={"every": 10, "recon": [0.8, 0.6, 0.4, 0.2]})
+            >>> [round(r.recon_tail(n), 6) for n in (20, 15, 1000)]
+            [0.3, 0.3, 0.5]
+        """
+        curve = self.loss_curve or {}
+        recon, every = curve.get("recon") or [], int(curve.get("every") or 0)
+        if self.cvae_key is None or not recon or every < 1 or steps < 1:
+            return None
+        n = min(len(recon), -(-steps // every))
+        return float(np.mean(recon[-n:]))
+
     @classmethod
     def from_record(cls, record: RunRecord, *, name: str, seed_index: int, run_key: str) -> RunResult:
         """The run file of one executed (configuration, training seed)."""

@@ -33,6 +33,8 @@ __all__ = [
     "CONFIGURATION_NAMES",
     "CONSERVATIVE",
     "FIXED",
+    "PAPER_TOTAL_STEPS",
+    "PROPORTIONAL",
     "SCALES",
     "ReproduceSpec",
     "ScaleSpec",
@@ -40,7 +42,10 @@ __all__ = [
     "adaptive_name",
     "load_reproduce_spec",
     "parse_reproduce_spec",
+    "parse_window_scale",
     "scaled_window",
+    "window_factor",
+    "window_label",
 ]
 
 SCALES = ("smoke", "cpu", "paper")
@@ -53,6 +58,10 @@ CONSERVATIVE = "adaptive-3-5k"
 """The conservative adaptive setting (δ = 3 %, W = 5k) the speed-ups are measured against (Appendix B)."""
 CONFIGURATION_NAMES = (BASELINE, FIXED, "adaptive-3-5k", "adaptive-6-10k", "adaptive-10-15k")
 """The paper's five configurations, in the order of Section 4.3 and Figure 2."""
+PAPER_TOTAL_STEPS = 1_000_000
+"""T of the paper's protocol (Appendix A.3), the budget its W = 5k / 10k / 15k were chosen for."""
+PROPORTIONAL = "proportional"
+"""``window_scale: proportional``: W keeps the paper's W / T (W · T / 1M)."""
 
 
 def adaptive_name(delta: float, window: int) -> str:
@@ -83,8 +92,10 @@ class ScaleSpec(_Model):
 
     total_steps: int = Field(ge=2)
     """T: the baseline's warm-up + policy steps; every configuration's policy gets T − warm-up."""
-    window_scale: float = Field(gt=0, le=1)
-    """W used = max(1, round(W_paper · window_scale)) (1.0 at the paper's budget)."""
+    window_scale: float | Literal["proportional"]
+    """How W shrinks below the paper's budget: W used = max(1, round(W_paper · factor)), where the
+    factor is this number (1.0 at the paper's budget) or, for ``proportional``, T / 1M, so that
+    W / T stays the paper's (5k–15k of 1M: W = 100 / 200 / 300 at T = 20k)."""
     cvae_max_steps: int | None = Field(default=None, ge=1)
     """Cap of the adaptive CVAE runs; default the baseline's warm-up steps."""
     k_scale: float = Field(default=1.0, gt=0, le=1)
@@ -95,6 +106,18 @@ class ScaleSpec(_Model):
     """:class:`~autorl.policy.EvaluationConfig` fields."""
     dataset: DatasetSpec
     """D_full: ``path`` (default ``studies/data/reproduce-<name>-<scale>.h5``) and ``collect``."""
+
+    @field_validator("window_scale", mode="before")
+    @classmethod
+    def _window_scale(cls, v: Any) -> Any:
+        if not _valid_window_scale(v):
+            raise ValueError(f"must be a number in (0, 1] or {PROPORTIONAL!r}, got {v!r}")
+        return v
+
+    @property
+    def window_factor(self) -> float:
+        """The factor W_paper is multiplied by (:attr:`window_scale` resolved)."""
+        return window_factor(self.window_scale, self.total_steps)
 
 
 class StorageSettings(_Model):
@@ -117,15 +140,15 @@ class ReproduceSpec(_Model):
     """A reproduction of Section 4.3 for one task, at the budgets of ``scales``.
 
     Example:
-        >>> from autorl.study import plan_reproduction
+        >>> from autorl.reproduce import plan_reproduction
         >>> spec = parse_reproduce_spec({"reproduce": {
         ...     "name": "reach", "task": "FetchReachDense",
         ...     "scales": {"smoke": {"total_steps": 600, "window_scale": 0.004,
-        ...                          "dataset": {"episodes": 200}}}}})
+        ...                          "dataset": {"collect": {"episodes": 200}}}}}})
         >>> [c.name for c in plan_reproduction(spec, "smoke").configurations]
         ['baseline', 'fixed', 'adaptive-3-5k', 'adaptive-6-10k', 'adaptive-10-15k']
         >>> parse_reproduce_spec({"reproduce": {"name": "r", "task": "FetchReachDense",
-        ...     "scales": {"smoke": {"total_steps": 1, "window_scale": 0.1, "dataset": {"episodes": 2}}}}})
+        ...     "scales": {"smoke": {"total_steps": 1, "window_scale": 0.1, "dataset": {"collect": {"episodes": 2}}}}}})
         Traceback (most recent call last):
         ...
         autorl.errors.SpecError: <spec>: scales.smoke.total_steps: must be ≥ 2
@@ -161,7 +184,10 @@ class ReproduceSpec(_Model):
     """:class:`~autorl.policy.PolicyConfig` fields (default: d3rlpy's, as the paper)."""
     storage: StorageSettings = Field(default_factory=StorageSettings)
     output: str = "dashboards/results"
-    """Results root; a run writes ``<output>/<task>-<scale>/``."""
+    """Results root; a run writes ``<output>/<results>/``."""
+    results: str = Field(default="{task}-{scale}", pattern=r"^[A-Za-z0-9{}][A-Za-z0-9{}_.-]{0,99}$")
+    """Name of the results directory under :attr:`output`; ``{task}`` and ``{scale}`` are filled in
+    (e.g. ``{task}-{scale}-ddpg`` for a second data protocol beside the default one)."""
     scales: dict[Literal["smoke", "cpu", "paper"], ScaleSpec]
     base_dir: str = "."
     """Directory relative paths resolve against."""
@@ -173,6 +199,15 @@ class ReproduceSpec(_Model):
             return resolve_task(v).name
         except AutorlError as exc:
             raise ValueError(str(exc)) from None
+
+    @field_validator("results")
+    @classmethod
+    def _results(cls, v: str) -> str:
+        try:
+            v.format(task="t", scale="s")
+        except (KeyError, IndexError, ValueError):
+            raise ValueError("may use only the fields {task} and {scale}") from None
+        return v
 
     @field_validator("adaptive")
     @classmethod
@@ -197,22 +232,33 @@ class ReproduceSpec(_Model):
             warmup = round(self.warmup_fraction * s.total_steps)
             if warmup < 1 or warmup >= s.total_steps:
                 raise ValueError(f"scales.{scale}.total_steps: warm-up {warmup} must leave ≥ 1 policy step and be ≥ 1")
-            cap = s.cvae_max_steps or warmup
-            for a in self.adaptive:
-                w = scaled_window(a.window, s.window_scale)
-                if (self.patience + 1) * w > cap:
-                    raise ValueError(
-                        f"scales.{scale}.window_scale: {adaptive_name(a.delta, a.window)} uses W = {w}, which "
-                        f"needs ≥ (P + 1)·W = {(self.patience + 1) * w} CVAE steps to stop on a plateau, "
-                        f"but the cap is {cap}; lower window_scale or raise total_steps / cvae_max_steps"
-                    )
+            problem = self.window_problem(s.window_factor, s.cvae_max_steps or warmup)
+            if problem:
+                raise ValueError(
+                    f"scales.{scale}.window_scale: {problem}; lower window_scale or raise total_steps / cvae_max_steps"
+                )
         return self
+
+    def window_problem(self, factor: float, cap: int) -> str | None:
+        """Why W scaled by ``factor`` cannot stop on a plateau before ``cap`` CVAE updates (None: it can)."""
+        for a in self.adaptive:
+            w = scaled_window(a.window, factor)
+            if (self.patience + 1) * w > cap:
+                return (
+                    f"{adaptive_name(a.delta, a.window)} uses W = {w}, which needs ≥ (P + 1)·W = "
+                    f"{(self.patience + 1) * w} CVAE steps to stop on a plateau, but the cap is {cap}"
+                )
+        return None
 
     # -- resolved paths ----------------------------------------------------------------------
     def path(self, p: str) -> Path:
         """``p`` resolved against :attr:`base_dir` (``~`` expanded)."""
         q = Path(os.path.expanduser(p))
         return q if q.is_absolute() else Path(self.base_dir) / q
+
+    def results_name(self, scale: str) -> str:
+        """The results directory's name at ``scale`` (:attr:`results` filled in)."""
+        return self.results.format(task=self.task, scale=scale)
 
     def dataset_path(self, scale: str) -> Path:
         s = self.scale(scale)
@@ -251,6 +297,49 @@ class ReproduceSpec(_Model):
 def scaled_window(window: int, scale: float) -> int:
     """W at a reduced budget: ``max(1, round(window · scale))``."""
     return max(1, round(window * scale))
+
+
+def _valid_window_scale(v: Any) -> bool:
+    """``proportional`` or a number in (0, 1] (NaN and booleans are not)."""
+    return v == PROPORTIONAL or (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1)
+
+
+def window_factor(window_scale: float | str, total_steps: int) -> float:
+    """The factor of a ``window_scale`` setting: the number itself, or T / 1M for ``proportional``.
+
+    Example:
+        >>> window_factor(0.1, 20_000), window_factor("proportional", 20_000)
+        (0.1, 0.02)
+        >>> scaled_window(5_000, window_factor("proportional", 20_000))
+        100
+    """
+    if window_scale == PROPORTIONAL:
+        return total_steps / PAPER_TOTAL_STEPS
+    if not _valid_window_scale(window_scale):
+        raise SpecError(f"window_scale: must be a number in (0, 1] or {PROPORTIONAL!r}, got {window_scale!r}")
+    return float(window_scale)
+
+
+def parse_window_scale(text: str) -> float | str:
+    """``--window-scale`` of the CLI: ``proportional`` or a number in (0, 1].
+
+    Raises:
+        SpecError: anything else, in one line.
+    """
+    if text.strip().lower() == PROPORTIONAL:
+        return PROPORTIONAL
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not _valid_window_scale(value):
+        raise SpecError(f"--window-scale: must be a number in (0, 1] or {PROPORTIONAL!r}, got {text!r}")
+    return value
+
+
+def window_label(window_scale: float | str) -> str:
+    """Short name of a window rule for directory names and tables: ``proportional`` or ``w0.1``."""
+    return PROPORTIONAL if window_scale == PROPORTIONAL else f"w{float(window_scale):g}"
 
 
 _MESSAGES: dict[str, Callable[[dict[str, Any]], str]] = {

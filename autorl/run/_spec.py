@@ -11,11 +11,12 @@ suggestions into a ``RunSpec``; the reproduction is a fixed grid of them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
 from autorl._validate import choice, number, optional_number
-from autorl.data import DataSource, HoldoutSplit
+from autorl.data import DataSource, DDPGHERConfig, HoldoutSplit
 from autorl.distill import DistillConfig
 from autorl.errors import ConfigError
 from autorl.latent import CVAEConfig
@@ -39,6 +40,10 @@ class CollectConfig:
     """Rollout processes (``None``: the caller's default)."""
     timesteps: int | None = None
     """``ddpg-her``: cap on the behaviour agents' training timesteps; ``sac``: its total timesteps."""
+    ddpg_her: DDPGHERConfig | None = None
+    """``ddpg-her``: training settings that differ from the paper's (a mapping of
+    :class:`~autorl.data.DDPGHERConfig` fields, e.g. ``{train_reward: sparse, gamma: 0.95}``);
+    ``None``: the paper's settings."""
 
     def __post_init__(self) -> None:
         c = "CollectConfig"
@@ -47,9 +52,31 @@ class CollectConfig:
         number(c, "seed", self.seed, integer=True, ge=0)
         optional_number(c, "workers", self.workers, integer=True, ge=1)
         optional_number(c, "timesteps", self.timesteps, integer=True, ge=1)
+        if isinstance(self.ddpg_her, Mapping):
+            try:
+                object.__setattr__(self, "ddpg_her", DDPGHERConfig.from_dict(self.ddpg_her))
+            except ConfigError as exc:
+                raise ConfigError(c, f"ddpg_her.{exc.field}", exc.problem, exc.value) from None
+        if self.ddpg_her is not None:
+            if not isinstance(self.ddpg_her, DDPGHERConfig):
+                raise ConfigError(c, "ddpg_her", "must be a mapping of DDPG+HER settings, or null", self.ddpg_her)
+            if self.behaviour != "ddpg-her":
+                raise ConfigError(c, "ddpg_her", f"only applies to behaviour ddpg-her, not {self.behaviour}")
+
+    @property
+    def ddpg_her_config(self) -> DDPGHERConfig:
+        """The DDPG+HER settings to train with (``timesteps``, when set, caps them)."""
+        cfg = self.ddpg_her or DDPGHERConfig()
+        return cfg if self.timesteps is None else replace(cfg, total_timesteps=self.timesteps)
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        # only where set, so records made before the field existed describe the same collection
+        if self.ddpg_her is None:
+            del d["ddpg_her"]
+        else:
+            d["ddpg_her"] = self.ddpg_her.to_dict()
+        return d
 
 
 @dataclass(frozen=True, kw_only=True)

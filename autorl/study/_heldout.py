@@ -32,6 +32,8 @@ from autorl.study._keep import POLICY_REMOVED_ATTR, _kept, _store, _write, load_
 from autorl.study._spec import StudySpec
 
 if TYPE_CHECKING:
+    from optuna.trial import FrozenTrial
+
     from autorl._optuna_compat import ArtifactStore
 
 __all__ = [
@@ -242,6 +244,54 @@ def test_trials(
     _positive("n_episodes", n_episodes)
     tuning = tuning_evaluation(spec)
     test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
+    store = _store(artifact_store, spec)
+    has_success = resolve_task(spec.task).goal_layout is not None
+    tested: dict[int, TestResult] = {}
+    bar: Any = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=top_k, desc="testing", unit="trial")
+    try:
+        with _evaluators(spec.task, test_seeds, n_episodes, vectorization, n_envs) as evaluate:
+            # Other workers may still be finishing trials: one that enters the top k pushes a
+            # policy out, and that worker's PolicyPruner removes it, maybe while we read it. A
+            # policy gone because its trial left the top k means our ranking is stale: rank again
+            # and test who is in the top k now (each trial is tested once).
+            while True:
+                top = _top_with_policies(study, top_k)
+                if bar is not None:
+                    bar.total = len(top)
+                    bar.refresh()
+                stale = False
+                for t in top:
+                    if t.number in tested:
+                        continue
+                    try:
+                        learner = load_kept_policy(t, artifact_store=store)
+                    except AutorlError:
+                        if t.number not in {u.number for u in top_trials(study, top_k)}:
+                            stale = True
+                            break
+                        raise
+                    result = evaluate(learner.predict)
+                    row = TestResult(trial=t.number, tuning_value=float(t.value), result=result)  # type: ignore[arg-type]
+                    d = row.to_dict()
+                    if not has_success:  # e.g. Hopper: no success to report, not a success rate of 0
+                        d["test_success_rate"] = None
+                    _write(study, t, {k: d[k] for k in TEST_ATTRS})
+                    tested[t.number] = row
+                    if bar is not None:
+                        bar.update(1)
+                if not stale:
+                    return [tested[t.number] for t in top]
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _top_with_policies(study: optuna.Study, top_k: int) -> list[FrozenTrial]:
+    """The top-k COMPLETE trials, each with a kept policy (else the one-line error naming the fix)."""
     top = top_trials(study, top_k)
     if not top:
         raise AutorlError(f"study {study.study_name!r} has no COMPLETE trial to test")
@@ -254,31 +304,7 @@ def test_trials(
             f"trial {first.number} (rank {missing[0] + 1} of the top {top_k}) has no kept policy ({why}); "
             f"{fix}, or keep more policies (keep_policies)"
         )
-    store = _store(artifact_store, spec)
-    has_success = resolve_task(spec.task).goal_layout is not None
-    results: list[TestResult] = []
-    bar: Any = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(top), desc="testing", unit="trial")
-    try:
-        with _evaluators(spec.task, test_seeds, n_episodes, vectorization, n_envs) as evaluate:
-            for t in top:
-                learner = load_kept_policy(t, artifact_store=store)
-                result = evaluate(learner.predict)
-                tested = TestResult(trial=t.number, tuning_value=float(t.value), result=result)  # type: ignore[arg-type]
-                d = tested.to_dict()
-                if not has_success:  # e.g. Hopper: no success to report, not a success rate of 0
-                    d["test_success_rate"] = None
-                _write(study, t, {k: d[k] for k in TEST_ATTRS})
-                results.append(tested)
-                if bar is not None:
-                    bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-    return results
+    return top
 
 
 test_trials.__test__ = False  # type: ignore[attr-defined]  # a library function, not a pytest test

@@ -124,6 +124,9 @@ def _distill(w: World, out: str) -> list[str]:
     return ["distill", str(src), "--k", "4", "--out", out.format(src=src, root=w.root), "--no-progress"]
 
 
+_REACH_DDPG = str(Path(__file__).resolve().parents[2] / "studies" / "reproduce-reach-ddpg.yaml")
+
+
 def _reproduce_onto_its_spec(w: World) -> list[str]:
     spec = w.text("reproduce: {}\n", name="repro.yaml")
     return ["reproduce", spec, "--out", spec]
@@ -214,6 +217,8 @@ CASES: list[Case] = [
     ("pretrain-artifacts-is-the-dataset", lambda w: ["pretrain", "--dataset", str(w.copy()), "--storage", f"sqlite:///{w.root / 'r.db'}", "--artifacts", str(w.root / "reach.h5")], "--artifacts {root}/reach.h5: would overwrite the input --dataset"),
     ("train-out-is-the-dataset", lambda w: ["train", "--dataset", str(w.copy()), "--coupled", "--steps", "2", "--out", str(w.root / "reach.h5")], "--out {root}/reach.h5: would overwrite the input --dataset"),
     ("reproduce-onto-its-spec", _reproduce_onto_its_spec, "--out {root}/repro.yaml: is a file; give the results root directory"),
+    ("reproduce-window-scale", lambda w: ["reproduce", _REACH_DDPG, "--scale", "cpu", "--window-scale", "half", "--out", str(w.root / "res")], "--window-scale: must be a number in (0, 1] or 'proportional', got 'half'"),
+    ("reproduce-window-too-long", lambda w: ["reproduce", _REACH_DDPG, "--scale", "cpu", "--window-scale", "1", "--out", str(w.root / "res")], "window_scale 1.0: adaptive-3-5k uses W = 5000, which needs ≥ (P + 1)·W = 15000 CVAE steps"),
 ]  # fmt: skip
 
 

@@ -50,6 +50,14 @@ from autorl.errors import ConfigError, DatasetError, TrainingError
         ({"medium_window": (0.7, 0.6)}, "medium_window"),
         ({"medium_target": 0.5}, "medium_target"),
         ({"checkpoint_every": 300, "resume_every": 1000}, "resume_every"),
+        ({"train_reward": "shaped"}, "train_reward"),
+        ({"action_noise": "pink"}, "action_noise"),
+        ({"net_arch": ()}, "net_arch"),
+        ({"net_arch": (64, 0)}, "net_arch"),
+        ({"net_arch": (64, True)}, "net_arch"),
+        ({"normalize_observations": "yes"}, "normalize_observations"),
+        ({"random_eps": 1.5}, "random_eps"),
+        ({"action_l2": -1.0}, "action_l2"),
     ],
 )
 def test_config_rejects_bad_fields_naming_them(kwargs: dict[str, Any], field: str) -> None:
@@ -93,6 +101,15 @@ def test_config_round_trips_through_dict_and_rejects_unknown_keys() -> None:
     cfg = DDPGHERConfig(seed=3, noise_sigma=0.1, medium_basis="timesteps").resolve("FetchPushDense")
     data = json.loads(json.dumps(cfg.to_dict()))
     assert DDPGHERConfig.from_dict(data) == cfg
+    other = DDPGHERConfig(
+        train_reward="sparse", action_noise="normal", net_arch=[256, 256], normalize_observations=True
+    )  # type: ignore[arg-type]
+    assert other.net_arch == (256, 256) and hash(other)  # a list becomes a tuple: the config stays hashable
+    assert DDPGHERConfig.from_dict(json.loads(json.dumps(other.to_dict()))) == other
+    old = {
+        k: v for k, v in data.items() if k not in ("train_reward", "action_noise", "net_arch", "normalize_observations")
+    }
+    assert DDPGHERConfig.from_dict(old) == cfg  # a manifest from before these fields: the paper's settings
     with pytest.raises(ConfigError, match=r"^DDPGHERConfig.lr: unknown field"):
         DDPGHERConfig.from_dict({**data, "lr": 1e-3})
     with pytest.raises(ConfigError, match=r"^DDPGHERConfig.schema: must be 1 .*, got 99"):
@@ -435,3 +452,123 @@ def test_reduced_run_stops_at_the_expert_and_picks_the_medium(tmp_path: Path, mo
         progress=False,
     )
     assert again == res and len(_manifest_of(out)["sessions"]) == 1
+
+
+@pytest.mark.slow
+def test_sparse_normalised_run_saves_statistics_resumes_them_and_acts_through_them(tmp_path: Path) -> None:
+    """The non-paper recipe (sparse training reward, observation normalisation, Gaussian noise,
+    own layers): rewards in the buffer are the sparse ones, each checkpoint carries its
+    statistics, a resumed run continues them, and behaviours and evaluation normalise."""
+    from stable_baselines3 import DDPG
+
+    from autorl.data._ddpg_her._sb3 import NormalizedPolicy, _load_normalizer, normalization_path
+    from autorl.data._envs import make_env
+
+    out = tmp_path / "agents"
+    recipe = {
+        "train_reward": "sparse",
+        "normalize_observations": True,
+        "action_noise": "normal",
+        "net_arch": (32, 32),
+        "random_eps": 0.3,
+        "action_l2": 1.0,
+    }
+    cfg = DDPGHERConfig(total_timesteps=800, require_target=False, **recipe, **_SMALL)  # type: ignore[arg-type]
+    models: list[Any] = []
+    on_step = _ddpg_her._Trainer.on_step
+
+    def spy(self: Any, model: Any, bar: Any) -> bool:
+        if not models or models[-1] is not model:
+            models.append(model)
+        return on_step(self, model, bar)
+
+    with pytest.MonkeyPatch.context() as mp_:
+        mp_.setattr(_ddpg_her._Trainer, "on_step", spy)
+        with pytest.warns(RuntimeWarning, match="not reached"):
+            train_ddpg_her("FetchReachDense", cfg, out_dir=out, progress=False)
+        model = models[-1]
+        buffer = model.replay_buffer
+        rewards = buffer.rewards[: buffer.pos].ravel()
+        assert set(np.unique(rewards)) <= {-1.0, 0.0}, "the agents learn from the sparse reward"
+        assert model.actor.mu[0].out_features == 32  # net_arch reached the policy
+        m = _manifest_of(out)
+        for c in m["checkpoints"]:
+            assert normalization_path(out / c["file"]).is_file(), c["file"]
+        first = _load_normalizer(normalization_path(out / m["checkpoints"][-1]["file"]))
+        # 4 envs' first observations + 800 steps (VecNormalize's count starts at 1e-4)
+        assert first.obs_rms["observation"].count == pytest.approx(4 + 800 + 1e-4, rel=1e-9)
+
+        longer = DDPGHERConfig(total_timesteps=1_200, require_target=False, **recipe, **_SMALL)  # type: ignore[arg-type]
+        with pytest.warns(RuntimeWarning, match="not reached"):
+            res = train_ddpg_her("FetchReachDense", longer, out_dir=out, progress=False)
+        assert "q1_forward" in vars(models[-1].critic)  # the resumed model keeps its action penalty
+        assert models[-1].random_eps == 0.3
+        resumed = models[-1].get_vec_normalize_env()
+        # continued from the saved statistics (+ the restarted envs' first observations + 400 steps)
+        assert resumed.obs_rms["observation"].count == pytest.approx(804 + 4 + 400 + 1e-4, rel=1e-9)
+
+    expert, _medium = ddpg_her_behaviours("FetchReachDense", longer, out_dir=out, progress=False)
+    env = make_env("FetchReachDense")
+    obs, _ = env.reset(seed=0)
+    a = expert.act(obs, np.random.default_rng(0))
+    loaded = expert._get_model()
+    assert isinstance(loaded, NormalizedPolicy)
+    raw = loaded.model
+    assert isinstance(raw, DDPG) and raw.num_timesteps == res.expert_timesteps
+    stats = _load_normalizer(normalization_path(res.expert_checkpoint))
+    want, _ = raw.predict(stats.normalize_obs(obs), deterministic=True)
+    np.testing.assert_allclose(a, want, rtol=1e-6)
+    unnormalised, _ = raw.predict(obs, deterministic=True)
+    assert not np.allclose(a, unnormalised)  # the statistics matter
+
+
+def test_random_eps_replaces_the_exploration_action_by_a_uniform_one() -> None:
+    from autorl.data._ddpg_her._sb3 import _build_model, _make_vec_env
+    from autorl.data._tasks import resolve_fetch_task
+
+    task = resolve_fetch_task("FetchReachDense")
+    chosen: dict[float, np.ndarray] = {}
+    for eps in (0.0, 1.0):
+        cfg = DDPGHERConfig(random_eps=eps, buffer_size=1_000, net_arch=(16,)).resolve(task)
+        env = _make_vec_env(task, cfg, seed=0)
+        model = _build_model(task, cfg, env)
+        assert model.random_eps == eps
+        model._last_obs = env.reset()
+        model.num_timesteps = cfg.learning_starts  # past the warm-up
+        policy, _ = model.predict(model._last_obs, deterministic=True)
+        actions = [model._sample_action(cfg.learning_starts, None, cfg.n_envs) for _ in range(50)]
+        env.close()
+        for action, buffer_action in actions:
+            assert action.shape == (4, 4) and np.all(np.abs(action) <= 1.0)
+            np.testing.assert_allclose(action, buffer_action, atol=1e-6)  # [-1, 1] actions: stored as taken
+        chosen[eps] = np.stack([a for a, _ in actions])
+        if eps == 0.0:  # no noise: the policy's own action
+            np.testing.assert_allclose(chosen[eps], np.broadcast_to(policy, chosen[eps].shape), atol=1e-6)
+    uniform = chosen[1.0].ravel()
+    assert uniform.std() == pytest.approx(1 / np.sqrt(3), rel=0.1)  # U(-1, 1), not the policy's
+    assert np.abs(uniform.mean()) < 0.1
+
+
+def test_action_l2_penalises_the_actors_objective_only() -> None:
+    import torch
+
+    from autorl.data._ddpg_her._sb3 import _build_model, _make_vec_env
+    from autorl.data._tasks import resolve_fetch_task
+
+    task = resolve_fetch_task("FetchReachDense")
+    cfg = DDPGHERConfig(action_l2=2.0, buffer_size=1_000, net_arch=(16,)).resolve(task)
+    env = _make_vec_env(task, cfg, seed=0)
+    model = _build_model(task, cfg, env)
+    obs, _ = model.policy.obs_to_tensor(env.reset())
+    env.close()
+    actions = torch.rand(4, 4) * 2 - 1
+    with torch.no_grad():
+        q_both = model.critic(obs, actions)  # what the critic's TD loss uses: unchanged
+        penalised = model.critic.q1_forward(obs, actions)
+    np.testing.assert_allclose(
+        penalised.numpy(), (q_both[0] - 2.0 * (actions**2).mean(dim=1, keepdim=True)).numpy(), rtol=1e-5, atol=1e-6
+    )
+    plain = _build_model(
+        task, DDPGHERConfig(buffer_size=1_000, net_arch=(16,)).resolve(task), _make_vec_env(task, cfg, 0)
+    )
+    assert "q1_forward" not in vars(plain.critic)  # λ = 0: SB3's own method

@@ -216,7 +216,9 @@ def test_batched_evaluation_equals_each_member_alone(data: tuple[Any, CVAEArtifa
         learner = b.export_member(i)
         with PolicyEvaluator("FetchReachDense", ev_cfg) as ev:
             alone = ev.evaluate(learner.predict)
-        np.testing.assert_allclose(together[i].episode_rewards, alone.episode_rewards, rtol=1e-9)
+        # float32: a stacked (batched) matmul and a single one may round differently on some CPUs
+        # (seen: 1.5e-8 relative on episode rewards); a member mix-up differs by far more
+        np.testing.assert_allclose(together[i].episode_rewards, alone.episode_rewards, rtol=1e-6)
         assert (together[i].episode_success == alone.episode_success).all()
 
 

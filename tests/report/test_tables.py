@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import autorl.stats as rp_stats
 from autorl import reproduce as rp
 from autorl.report import results_markdown, write_results_tables
 from autorl.reproduce import CONFIGURATION_NAMES, write_results_json
@@ -54,4 +56,19 @@ def test_results_files(tmp_path: Path) -> None:
     md = paths["markdown"].read_text()
     assert md == results_markdown(doc)
     assert "| adaptive-6-10k | 40 |" in md and "Welch" in md and "Command: `autorl reproduce" in md
+    # power: Welch's detectable difference at N = 2 per arm, from the two arms' spreads of seed means
+    fixed = doc["configurations"][1]
+    base = doc["configurations"][0]
+    expected = rp_stats.welch_detectable_difference(
+        float(np.std(fixed["per_train_seed"], ddof=1)), float(np.std(base["per_train_seed"], ddof=1)), 2, 2
+    )
+    assert fixed["test"]["detectable_difference"] == pytest.approx(expected)
+    assert fixed["test"]["detectable_difference_pct"] == pytest.approx(100 * expected / abs(base["reward_mean"]))
+    assert "detectable Δ (80% power)" in md and f"{expected:.3f}" in md
+    assert "detectable_difference" in csv_lines[0]
+    # what the next budget is planned from: per-run wall time by stage
+    assert "| configuration | CVAE s | policy s | eval s | run s |" in md
+    assert "| fixed | 3 | 4 | 0.5 | 7 |" in md  # seeds 0/1: policy 3 / 4 s, CVAE 3 s, run 6.5 / 7.5 s
+    assert "Stages: D_full 2 s (collected); distillation 0.5 s (computed)" in md
+    assert fixed["wall_seconds"] == pytest.approx(np.mean([r.wall_seconds for r in result.runs if r.name == "fixed"]))
     assert not list(result.out_dir.glob(".*.tmp"))

@@ -73,6 +73,10 @@ def fake_run(
             {"step": 60, "mu_prev": 0.5, "mu_curr": 0.49, "delta": 0.02, "counter": 1},
         ),
         loss_curve={"every": 10, "recon": [1.0, 0.5, 0.3]},
+        policy_steps=300,
+        policy_seconds=3.0 + s,
+        eval_seconds=0.5,
+        wall_seconds=seconds + 3.5 + s,
     )
 
 
@@ -109,5 +113,11 @@ def fake_result(tmp_path: Path, n_seeds: int = 1) -> ReproduceResult:
             "behaviour_policy": "scripted",
         },
         distilled={"key": "d", "episodes": 10, "transitions": 200, "alpha": 0.5, "k": 40},
+        stage_seconds={
+            "dataset_seconds": 2.0,
+            "dataset_collected": True,
+            "distill_seconds": 0.5,
+            "distill_cached": False,
+        },
         command="autorl reproduce studies/reproduce-reach.yaml --scale smoke",
     )

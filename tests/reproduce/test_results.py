@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from autorl import reproduce as rp
-from autorl.reproduce import CONFIGURATION_NAMES, summarize_runs
-from tests.reproduce.reproduce_helpers import fake_run, fake_runs
+from autorl.reproduce import CONFIGURATION_NAMES, RunResult, summarize_runs
+from tests.reproduce.reproduce_helpers import STUDIES, fake_run, fake_runs
 
 
 def test_single_seed_table_is_the_papers_statistic_with_a_labelled_mann_whitney() -> None:
@@ -56,9 +58,37 @@ def test_correlations_need_varied_decoupled_runs() -> None:
     assert cor["n_runs"] == 4
     assert cor["recon_vs_reward"]["rho"] == pytest.approx(-1.0)  # lower loss, higher reward
     assert cor["cvae_steps_vs_reward"]["rho"] == pytest.approx(-1.0)
-    assert rp.run_correlations(runs[:2]) == {"n_runs": 2, "recon_vs_reward": None, "cvae_steps_vs_reward": None}
+    assert rp.run_correlations(runs[:2]) == {
+        "n_runs": 2,
+        "recon_tail_steps": None,
+        "recon_vs_reward": None,
+        "cvae_steps_vs_reward": None,
+    }
 
 
 def test_table_without_baseline_has_no_changes() -> None:
     rows = summarize_runs([fake_run("fixed", 0, (-1.0, -2.0))], rng=np.random.default_rng(0))
     assert rows[0].change_vs_baseline_pct is None and rows[0].test is None
+
+
+def test_the_final_loss_is_compared_over_the_same_tail_for_every_configuration() -> None:
+    """``fixed``'s registry loss averages the config's default W (5,000 updates), an adaptive run's its own W:
+    the table and the recon-vs-reward correlation use the same last-N-updates tail for all runs instead."""
+    falling = [1.0 - 0.01 * i for i in range(100)]  # block means of a loss still falling, every 10 updates
+
+    def run(name: str, s: int, reward: float, registry_loss: float) -> RunResult:
+        r = fake_run(name, s, (reward, reward), steps=1000, recon=registry_loss)
+        return dataclasses.replace(r, loss_curve={"every": 10, "recon": falling})
+
+    runs = [run("fixed", s, -1.0 - s, registry_loss=0.9) for s in range(3)]
+    runs += [run("adaptive-3-5k", s, -2.0 - s, registry_loss=0.1 + 0.01 * s) for s in range(3)]
+    rows = {r.name: r for r in summarize_runs(runs, rng=np.random.default_rng(0), recon_tail_steps=50)}
+    assert rows["fixed"].final_recon_loss == pytest.approx(0.9)
+    assert rows["fixed"].recon_tail_loss == pytest.approx(np.mean(falling[-5:]))
+    assert rows["adaptive-3-5k"].recon_tail_loss == pytest.approx(rows["fixed"].recon_tail_loss)
+    same_tail = rp.run_correlations(runs, recon_tail_steps=50)
+    assert same_tail["recon_tail_steps"] == 50 and same_tail["recon_vs_reward"] is None  # all tails equal
+    own_tail = rp.run_correlations(runs)
+    assert own_tail["recon_vs_reward"]["rho"] > 0  # the registry losses alone: "higher loss, higher reward"
+    plan = rp.plan_reproduction(rp.load_reproduce_spec(STUDIES / "reproduce-reach-ddpg.yaml"), "cpu")
+    assert rp.recon_tail_steps(plan) == 500

@@ -49,6 +49,18 @@ from tests.reproduce.reproduce_helpers import STUDIES, TASK_SPECS, spec_body
         ),
         (
             spec_body(
+                scales={
+                    "smoke": {
+                        "total_steps": 600,
+                        "window_scale": 0.004,
+                        "dataset": {"collect": {"behaviour": "ddpg-her", "ddpg_her": {"train_reward": "shaped"}}},
+                    }
+                }
+            ),
+            "scales.smoke.dataset.collect.ddpg_her.train_reward: must be one of dense, sparse, got 'shaped'",
+        ),
+        (
+            spec_body(
                 scales={"tiny": {"total_steps": 600, "window_scale": 0.004, "dataset": {"collect": {"episodes": 2}}}}
             ),
             "scales.tiny:",
@@ -59,6 +71,20 @@ from tests.reproduce.reproduce_helpers import STUDIES, TASK_SPECS, spec_body
         (spec_body(policy={"nope": 1}), "policy.nope: unknown key; known: "),
         (spec_body(adaptive=[{"delta": 0.03, "window": 5000}, {"delta": 0.03, "window": 5000}]), "adaptive:"),
         ({"name": "no top-level key"}, "single top-level key 'reproduce'"),
+        (
+            spec_body(
+                scales={"smoke": {"total_steps": 600, "window_scale": "half", "dataset": {"collect": {"episodes": 2}}}}
+            ),
+            "scales.smoke.window_scale: must be a number in (0, 1] or 'proportional', got 'half'",
+        ),
+        (
+            spec_body(
+                scales={"smoke": {"total_steps": 600, "window_scale": 1.5, "dataset": {"collect": {"episodes": 2}}}}
+            ),
+            "scales.smoke.window_scale: must be a number in (0, 1] or 'proportional', got 1.5",
+        ),
+        (spec_body(results="{task}-{nope}"), "results: may use only the fields {task} and {scale}"),
+        (spec_body(results="../escape"), "results:"),
     ],
 )
 def test_spec_errors_name_the_key_path(body: dict[str, Any], message: str) -> None:

@@ -426,10 +426,14 @@ def test_ensure_dataset_passes_the_collect_settings(tmp_path: Path, monkeypatch:
         "seed": 5,
         "workers": 3,  # the caller's default when the spec leaves it open
         "timesteps": 123,
+        "ddpg_her": None,  # the paper's DDPG+HER settings
         "progress": False,
         "extra": {"study": "s"},
     }
     assert k2["workers"] == 2  # the spec's own setting wins
+    recipe = dataclasses.replace(c, ddpg_her={"train_reward": "sparse"})  # type: ignore[arg-type]
+    ensure_dataset(DatasetRef(path=ref.path, task=ref.task, collect=recipe), workers=3)
+    assert calls[-1][1]["ddpg_her"] == recipe.ddpg_her and recipe.ddpg_her.train_reward == "sparse"  # type: ignore[union-attr]
     assert k2["progress"] is True
 
 

@@ -60,6 +60,27 @@ def test_collect_config_rejects(field: str, value: Any, message: str) -> None:
     assert (info.value.owner, info.value.field) == ("CollectConfig", field)
 
 
+def test_collect_config_ddpg_her_settings_validate_into_the_config_and_cap_with_timesteps() -> None:
+    from autorl.data import DDPGHERConfig
+
+    c = CollectConfig(behaviour="ddpg-her", timesteps=5000, ddpg_her={"train_reward": "sparse", "gamma": 0.95})  # type: ignore[arg-type]
+    assert c.ddpg_her == DDPGHERConfig(train_reward="sparse", gamma=0.95)
+    assert c.ddpg_her_config == DDPGHERConfig(train_reward="sparse", gamma=0.95, total_timesteps=5000)
+    assert CollectConfig(behaviour="ddpg-her").ddpg_her_config == DDPGHERConfig()  # the paper's settings
+    d = json.loads(json.dumps(c.to_dict()))
+    assert CollectConfig(**d) == c and hash(c) == hash(CollectConfig(**d))
+    assert "ddpg_her" not in CollectConfig(behaviour="ddpg-her").to_dict()  # records made before the field
+    with pytest.raises(ConfigError) as info:
+        CollectConfig(behaviour="ddpg-her", ddpg_her={"gamma": 2.0})  # type: ignore[arg-type]
+    assert str(info.value) == "CollectConfig.ddpg_her.gamma: must be in [0, 1], got 2.0"
+    with pytest.raises(ConfigError, match=r"^CollectConfig.ddpg_her.lr: unknown field; known: "):
+        CollectConfig(behaviour="ddpg-her", ddpg_her={"lr": 1e-3})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^CollectConfig.ddpg_her: only applies to behaviour ddpg-her, not sac"):
+        CollectConfig(behaviour="sac", ddpg_her={"gamma": 0.9})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"^CollectConfig.ddpg_her: must be a mapping"):
+        CollectConfig(behaviour="ddpg-her", ddpg_her=[1])  # type: ignore[arg-type]
+
+
 def test_collect_config_edges_accepted() -> None:
     c = CollectConfig(episodes=1, seed=0, workers=1, timesteps=1)
     assert (c.episodes, c.workers, c.timesteps) == (1, 1, 1)

@@ -141,3 +141,49 @@ def test_result_types_are_not_collected_by_pytest() -> None:
         ),
     )
     assert r.gap == -0.5 and r.to_dict()["test_seeds"] == [100]
+
+
+def test_test_trials_rank_again_when_another_worker_removes_a_policy_mid_test(
+    url: str, tiny_spec: StudySpec, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another worker finishes a better trial while we test: its PolicyPruner removes the policy of
+    the trial that left the top k, which our ranking still held. We rank again and test the new top."""
+    from optuna.trial import TrialState
+
+    from autorl.policy import PolicyConfig, _d3rlpy
+    from autorl.study._keep import keep_policy
+    from tests.study.test_keep import FakeLearner
+
+    store = InMemoryArtifactStore()
+    study = _study(url, [1.0, 3.0, 2.0], store)
+    keep = KeepPolicies(k=2)
+    prune_policies(study, artifact_store=store, keep=keep)  # trial 0 leaves: the top 2 are trials 1, 2
+    loaded: list[bytes] = []
+
+    class Acting:
+        def predict(self, obs: np.ndarray) -> np.ndarray:
+            return np.zeros((len(obs), 4), dtype=np.float32)
+
+    def load_d3(path: Path) -> Acting:
+        loaded.append(Path(path).read_bytes())
+        if len(loaded) == 1:  # meanwhile, on another machine: trial 3 beats both, trial 2 leaves the top 2
+            trial = study.ask()
+            keep_policy(trial, FakeLearner(b"policy 3"), artifact_store=store, config=PolicyConfig())  # type: ignore[arg-type]
+            study.tell(trial, 5.0)
+            assert prune_policies(study, artifact_store=store, keep=keep) == [2]
+        return Acting()
+
+    monkeypatch.setattr(_d3rlpy, "load_d3", load_d3)
+    results = run_tests(
+        study, tiny_spec, top_k=2, seeds=(100,), n_episodes=1, artifact_store=store, vectorization="sync"
+    )
+    assert [r.trial for r in results] == [3, 1]  # the top 2 now, best first
+    assert loaded == [b"policy 1", b"policy 3"]  # trial 1 tested once, trial 2 (gone) skipped
+    by_number = {t.number: t for t in fresh_trials(study)}
+    assert "test_reward_mean" in by_number[3].user_attrs and "test_reward_mean" in by_number[1].user_attrs
+    assert "test_reward_mean" not in by_number[2].user_attrs
+    assert by_number[3].state == TrialState.COMPLETE
+    # a policy that vanished while its trial is still in the top k is an error, not a silent skip
+    store.remove(by_number[3].user_attrs["policy_artifact_id"])
+    with pytest.raises(AutorlError, match=r"^trial 3: its policy artifact .* cannot be read"):
+        run_tests(study, tiny_spec, top_k=2, seeds=(100,), n_episodes=1, artifact_store=store, vectorization="sync")

@@ -59,6 +59,15 @@ nothing. Ctrl-C finishes the current step, evaluates and saves, then raises
 ``KeyboardInterrupt``; a second Ctrl-C aborts at once. A resumed run is not bit-identical to an
 uninterrupted one (fresh env episodes and noise, re-seeded with ``seed + timesteps``).
 
+Other settings (``dataset.collect.ddpg_her`` in a spec): the paper's settings stay the default;
+four fields take the agents towards OpenAI's DDPG+HER (Andrychowicz et al., 2017; Plappert et al.,
+2018) where the paper's do not reach the expert: ``train_reward: sparse`` (the agents learn from
+the task's sparse twin, HER's setting; the data is still recorded in the dense task),
+``action_noise: normal``, ``net_arch`` and ``normalize_observations`` (``VecNormalize`` statistics
+saved beside every checkpoint and applied when it acts), plus the numeric ones (``gamma``,
+``tau``, ``learning_rate``, ...). The manifest records the config, so a run directory is only
+resumed with the settings it was trained with.
+
 Code layout (one job per module; this package re-exports their public names):
 
 * :mod:`~autorl.data._ddpg_her._config`: :class:`DDPGHERConfig` and the per-task presets;

@@ -101,6 +101,29 @@ class DDPGHERConfig:
     """Polyak coefficient of the target networks (SB3's default)."""
     gamma: float = 0.99
     """Discount factor (SB3's default)."""
+    train_reward: Literal["dense", "sparse"] = "dense"
+    """The reward the agents learn from: the task's own (``dense``, the paper's setting) or the
+    task's ``sparse`` twin (the env made with ``reward_type="sparse"``: −1 until the goal is within
+    the success threshold, then 0), HER's own setting; Andrychowicz et al. (2017, Section 4.4)
+    find DDPG+HER fails on Push with a shaped reward. Evaluation (success), checkpoints and the
+    collected episodes are the task's either way: only the training reward changes."""
+    action_noise: Literal["ou", "normal"] = "ou"
+    """Exploration noise per action dimension with std :attr:`noise_sigma`: Ornstein-Uhlenbeck (the
+    paper) or independent Gaussian (OpenAI's DDPG+HER, ``noise_eps``)."""
+    random_eps: float = 0.0
+    """Probability, per env and step after ``learning_starts``, of acting uniformly at random
+    instead of policy + noise (OpenAI's DDPG+HER ``random_eps``: 0.3; the paper: 0)."""
+    action_l2: float = 0.0
+    """Weight λ of the actor's action penalty: the actor maximises Q(s, π(s)) − λ·mean(π(s)²)
+    over the action dimensions (OpenAI's DDPG+HER ``action_l2``: 1.0; the paper: 0). It keeps
+    the actor off the tanh bounds, where a Push gripper drives away from the block."""
+    net_arch: tuple[int, ...] | None = None
+    """Hidden layers of actor and critic (``None``: SB3's DDPG default, [400, 300])."""
+    normalize_observations: bool = False
+    """Normalise observations and goals by running mean and std, clipped to ±5 (SB3's
+    ``VecNormalize(norm_reward=False, clip_obs=5)``; OpenAI's DDPG+HER normalises the same way).
+    The statistics are saved next to every checkpoint (``ckpt_*.vecnormalize.pkl``) and applied
+    when a checkpoint acts."""
     eval_every: int | None = None
     """Evaluate every this many timesteps. ``None``: per task (Reach 1000, others 20000)."""
     eval_episodes: int = 20
@@ -146,6 +169,22 @@ class DDPGHERConfig:
         choice(c, "vec_env", self.vec_env, ("dummy", "subproc"))
         choice(c, "goal_selection_strategy", self.goal_selection_strategy, ("future", "final", "episode"))
         choice(c, "medium_basis", self.medium_basis, ("wall_seconds", "timesteps"))
+        choice(c, "train_reward", self.train_reward, ("dense", "sparse"))
+        choice(c, "action_noise", self.action_noise, ("ou", "normal"))
+        number(c, "random_eps", self.random_eps, ge=0, le=1)
+        number(c, "action_l2", self.action_l2, ge=0)
+        if self.net_arch is not None:
+            if isinstance(self.net_arch, list):
+                object.__setattr__(self, "net_arch", tuple(self.net_arch))
+            arch = self.net_arch
+            if not (
+                isinstance(arch, tuple)
+                and arch
+                and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in arch)
+            ):
+                raise ConfigError(c, "net_arch", "must be a non-empty list of layer widths ≥ 1, or null", arch)
+        if not isinstance(self.normalize_observations, bool):
+            raise ConfigError(c, "normalize_observations", "must be true or false", self.normalize_observations)
         number(c, "seed", self.seed, integer=True, ge=0)
         number(c, "eval_seed", self.eval_seed, integer=True, ge=0)
         window = self.medium_window
@@ -204,6 +243,7 @@ class DDPGHERConfig:
         """Plain-JSON form with a schema version (inverse of :meth:`from_dict`)."""
         data = dataclasses.asdict(self)
         data["medium_window"] = list(self.medium_window)
+        data["net_arch"] = None if self.net_arch is None else list(self.net_arch)
         data["schema"] = CONFIG_SCHEMA
         return data
 
@@ -218,4 +258,6 @@ class DDPGHERConfig:
         if "medium_window" in data:
             lo, hi = data["medium_window"]
             data["medium_window"] = (float(lo), float(hi))
+        if isinstance(data.get("net_arch"), list):
+            data["net_arch"] = tuple(data["net_arch"])
         return from_dict(cls, data, schema=CONFIG_SCHEMA)

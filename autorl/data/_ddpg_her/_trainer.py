@@ -38,7 +38,10 @@ from autorl.data._ddpg_her._sb3 import (
     _load_policy_model,
     _make_vec_env,
     _resume_model,
+    _save_normalization,
+    acting_policy,
     evaluate_success,
+    normalization_path,
 )
 from autorl.data._ddpg_her._selection import CheckpointRecord, select_medium_checkpoint
 from autorl.data._tasks import FetchTask, resolve_fetch_task
@@ -119,7 +122,11 @@ class _Trainer:
         if evals and evals[-1]["timesteps"] == t:  # already evaluated this very model
             return float(evals[-1]["success"])
         success = evaluate_success(
-            model, self.task, n_episodes=self.config.eval_episodes, seed=self.config.eval_seed, envs=self.eval_envs
+            acting_policy(model),
+            self.task,
+            n_episodes=self.config.eval_episodes,
+            seed=self.config.eval_seed,
+            envs=self.eval_envs,
         )
         evals.append({"timesteps": t, "wall_seconds": round(self.seconds(), 3), "success": success})
         return success
@@ -130,6 +137,7 @@ class _Trainer:
         t = int(model.num_timesteps)
         rel = f"checkpoints/ckpt_{t:010d}.zip"
         _save_model(model, self.out_dir / rel)
+        _save_normalization(model, self.out_dir / rel)
         record = CheckpointRecord(
             file=rel, timesteps=t, wall_seconds=round(self.seconds(), 3), eval_success=success, kind=kind
         )
@@ -344,12 +352,15 @@ def train_ddpg_her(
             keep = [c for c in manifest["checkpoints"] if c["timesteps"] <= res["timesteps"]]
             for c in manifest["checkpoints"]:
                 if c["timesteps"] > res["timesteps"]:
-                    with contextlib.suppress(FileNotFoundError):
-                        _inside(out, c["file"], what="checkpoints[].file").unlink()
+                    dropped = _inside(out, c["file"], what="checkpoints[].file")
+                    for path in (dropped, normalization_path(dropped)):
+                        with contextlib.suppress(FileNotFoundError):
+                            path.unlink()
             manifest["checkpoints"] = keep
             manifest["evaluations"] = [e for e in manifest["evaluations"] if e["timesteps"] <= res["timesteps"]]
             base_seconds = float(res["wall_seconds"])
-            env = _make_vec_env(spec, cfg, cfg.seed + int(res["timesteps"]))
+            stats = normalization_path(_inside(out, res["checkpoint"], what="resume.checkpoint"))
+            env = _make_vec_env(spec, cfg, cfg.seed + int(res["timesteps"]), stats=stats)
             model = _resume_model(spec, cfg, out, res, env)
         else:
             manifest["checkpoints"], manifest["evaluations"] = [], []
