@@ -72,7 +72,7 @@ def optimize(
     ] = None,
     device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
     precision: Annotated[
-        str | None, typer.Option(help="fp32 or bf16 arithmetic of batched training (budget.precision).")
+        str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
     ] = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
@@ -130,7 +130,7 @@ def worker(
     ] = None,
     device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
     precision: Annotated[
-        str | None, typer.Option(help="fp32 or bf16 arithmetic of batched training (budget.precision).")
+        str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
     ] = None,
     allow_spec_change: Annotated[
         bool,

@@ -130,7 +130,8 @@ def _rows_of(starts: IntArray, lengths: IntArray) -> IntArray:
     if total == 0:
         return np.zeros(0, dtype=np.int64)
     offsets = np.cumsum(lengths) - lengths
-    return np.repeat(starts - offsets, lengths) + np.arange(total, dtype=np.int64)
+    rows: IntArray = np.repeat(starts - offsets, lengths) + np.arange(total, dtype=np.int64)
+    return rows
 
 
 def state_action_coverage(labels: npt.ArrayLike, episode_ids: npt.ArrayLike, n_episodes: int, k: int) -> FloatArray:

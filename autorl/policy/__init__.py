@@ -28,8 +28,10 @@ from autorl.policy._batched import (
     BatchedPLAS,
     MemberLosses,
     Precision,
+    PrecisionChoice,
     batch_group,
     measure_policy_step_seconds,
+    resolve_precision,
 )
 from autorl.policy._config import (
     CONFIG_SCHEMA_VERSION,
@@ -93,6 +95,7 @@ __all__ = [
     "PolicyConfig",
     "PolicyEvaluator",
     "Precision",
+    "PrecisionChoice",
     "TrainResult",
     "TrainedPolicy",
     "batch_group",
@@ -106,6 +109,7 @@ __all__ = [
     "fqe_score",
     "load_policy",
     "measure_policy_step_seconds",
+    "resolve_precision",
     "to_plas_config",
     "train_policy",
 ]

@@ -36,10 +36,11 @@ d3rlpy's decoupled PLAS from the same weights on the same minibatches). Members 
 the architecture and batch size (:func:`batch_group`); a study groups trials by it.
 
 **Precision.** ``precision="bf16"`` runs the forward and backward passes in bfloat16
-(AMX/AVX-512 on this CPU, tensor cores on a GPU) on bf16 copies of the weights, refreshed from
+(AMX tiles on a CPU, tensor cores on a GPU) on bf16 copies of the weights, refreshed from
 the fp32 masters once per use (one cast per buffer, not per layer as ``torch.autocast`` would);
 gradients land in fp32 buffers, the optimisers, their state and the losses are fp32.
-Equivalence is defined in fp32.
+Equivalence is defined in fp32. ``precision="auto"`` takes bf16 only where the hardware runs it
+natively (:func:`resolve_precision`): on a CPU without AMX it is slower than fp32.
 """
 
 from __future__ import annotations
@@ -72,9 +73,58 @@ if TYPE_CHECKING:
     from autorl.latent import CVAEArchitecture, CVAEArtifact
     from autorl.policy._d3rlpy import PLASLearner
 
-__all__ = ["GROUP_FIELDS", "BatchedPLAS", "MemberLosses", "Precision", "batch_group", "measure_policy_step_seconds"]
+__all__ = [
+    "GROUP_FIELDS",
+    "BatchedPLAS",
+    "MemberLosses",
+    "Precision",
+    "PrecisionChoice",
+    "batch_group",
+    "measure_policy_step_seconds",
+    "resolve_precision",
+]
 
 Precision = Literal["fp32", "bf16"]
+"""The arithmetic a batch computes in."""
+PrecisionChoice = Literal["auto", "fp32", "bf16"]
+"""What a spec or caller may ask for: ``auto`` picks :func:`resolve_precision`'s answer."""
+
+
+def _cpu_has_amx() -> bool:
+    import torch
+
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    if callable(probe):
+        return bool(probe())
+    try:  # older torch: the kernel's CPU flags
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            return "amx_bf16" in f.read()
+    except OSError:
+        return False
+
+
+def resolve_precision(precision: str, device: str = "cpu") -> Precision:
+    """The concrete arithmetic for ``precision`` on ``device``.
+
+    ``fp32`` and ``bf16`` stay as asked. ``auto`` gives bf16 where the hardware computes bfloat16
+    matmuls natively and fast: a CUDA device that supports bf16, or a CPU with AMX tiles (measured
+    1.5–1.8× over fp32 there, benchmarks/batched.py). Everywhere else it gives fp32: on CPUs
+    without AMX, oneDNN's bf16 path is slower than fp32 (emulated on AVX2; not measured faster on
+    AVX-512-BF16 alone), and fp32 is what equivalence with d3rlpy is defined in.
+    """
+    if precision not in ("auto", "fp32", "bf16"):
+        raise TrainingError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    if precision != "auto":
+        return precision  # type: ignore[return-value]
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
+    if dev.type == "cpu":
+        return "bf16" if _cpu_has_amx() else "fp32"
+    return "fp32"
+
 
 GROUP_FIELDS = (
     "batch_size",
@@ -157,7 +207,8 @@ class BatchedPLAS:
         group: a :class:`PolicyConfig` with the shared fields (:data:`GROUP_FIELDS`).
         slots: K, the number of members trained at once.
         device: torch device.
-        precision: ``fp32`` or ``bf16`` (autocast forward passes, fp32 master weights).
+        precision: ``fp32``, ``bf16`` (bf16 compute copies, fp32 master weights) or ``auto``
+            (:func:`resolve_precision`); :attr:`precision` holds the one in use.
 
     Members are placed with :meth:`set_member` and removed with :meth:`clear_member`; an
     empty slot costs compute but is never stepped.
@@ -171,18 +222,16 @@ class BatchedPLAS:
         group: PolicyConfig,
         slots: int,
         device: str = "cpu",
-        precision: Precision = "fp32",
+        precision: PrecisionChoice = "fp32",
     ) -> None:
         import torch
 
         if not isinstance(slots, int) or slots < 1:
             raise TrainingError(f"slots must be an integer ≥ 1, got {slots!r}")
-        if precision not in ("fp32", "bf16"):
-            raise TrainingError(f"precision must be fp32 or bf16, got {precision!r}")
         self.group = group
         self.slots = slots
         self.device = torch.device(device)
-        self.precision: Precision = precision
+        self.precision: Precision = resolve_precision(precision, device)
         self.observation_size, self.action_size = int(dataset.observations.shape[1]), int(dataset.actions.shape[1])
         if (architecture.observation_size, architecture.action_size) != (self.observation_size, self.action_size):
             raise TrainingError(
@@ -245,7 +294,7 @@ class BatchedPLAS:
         # (no copies); in bf16 contiguous bf16 copies, refreshed from the masters once per use
         # (one multi-tensor cast per network, not one per layer and forward pass as autocast does,
         # and contiguous so that oneDNN's bf16 batched matmul needs no further copies)
-        self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self._dtype = torch.bfloat16 if self.precision == "bf16" else torch.float32
         self._m_decoder = flat_views(self.decoder, self.decoder_layout)
         self._m_actor = flat_views(self.actor, self.actor_layout)
         self._m_critic = flat_views(self.critic.view(k * c, -1), self.critic_layout)

@@ -35,9 +35,11 @@ from autorl.policy import (
     EvaluationResult,
     Evaluator,
     Precision,
+    PrecisionChoice,
     TrainResult,
     batch_group,
     measure_policy_step_seconds,
+    resolve_precision,
 )
 from autorl.run._run import CVAEUse, RunRecord
 from autorl.run._spec import RunSpec
@@ -81,7 +83,8 @@ class BatchedRunner:
         evaluator: the evaluator of the batch's task and protocol; it should be built with
             ``members=slots`` so that its envs fit K × n_total episodes.
         device: torch device of the batch.
-        precision: ``fp32`` or ``bf16`` (see :class:`~autorl.policy.BatchedPLAS`).
+        precision: ``auto``, ``fp32`` or ``bf16`` (see :class:`~autorl.policy.BatchedPLAS`); resolved
+            here, so :attr:`precision` is the arithmetic in use.
     """
 
     def __init__(
@@ -92,14 +95,14 @@ class BatchedRunner:
         slots: int,
         evaluator: Evaluator,
         device: str = "cpu",
-        precision: Precision = "fp32",
+        precision: PrecisionChoice = "fp32",
     ) -> None:
         self.dataset = dataset
         self.fingerprint = fingerprint
         self.slots = slots
         self.evaluator = evaluator
         self.device = device
-        self.precision: Precision = precision
+        self.precision: Precision = resolve_precision(precision, device)
         self._plas: BatchedPLAS | None = None
         self._members: dict[int, _Member] = {}
         self._schedule: tuple[Any, ...] | None = None

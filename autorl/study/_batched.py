@@ -40,7 +40,7 @@ import optuna
 from optuna.trial import TrialState
 
 from autorl._optuna_compat import study_storage, trial_id
-from autorl.policy import Precision
+from autorl.policy import PrecisionChoice
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
 from autorl.study._keep import PolicyPruner
 from autorl.study._objective import Objective, TrialReporter
@@ -116,7 +116,7 @@ def optimize_batched(
     batch: int,
     timeout: float | None = None,
     device: str = "cpu",
-    precision: Precision = "fp32",
+    precision: PrecisionChoice = "fp32",
     log: Callable[[str], None] | None = None,
     before_ask: Callable[[], None] | None = None,
 ) -> None:
@@ -129,7 +129,7 @@ def optimize_batched(
         batch: K, trials trained at once.
         timeout: seconds after which no new trial is asked (live ones finish).
         device: torch device of the batch.
-        precision: ``fp32`` or ``bf16``.
+        precision: ``auto``, ``fp32`` or ``bf16`` (:func:`~autorl.policy.resolve_precision`).
         log: per-trial progress lines.
         before_ask: called before each ask (the runner reaps orphaned trials there).
     """

@@ -7,7 +7,7 @@ settings measured in DESIGN.md §5).
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import optuna
 
@@ -50,16 +50,14 @@ def build_sampler(
 
     cls = getattr(optuna.samplers, spec.name, None)
     if not (isinstance(cls, type) and "seed" in inspect.signature(cls).parameters):
-        sampler: optuna.samplers.BaseSampler = _component(optuna.samplers, "sampler", spec)
-        return sampler
+        return cast("optuna.samplers.BaseSampler", _component(optuna.samplers, "sampler", spec))
     base = spec.kwargs.get("seed", seed)
     if worker is not None and isinstance(base, int) and not isinstance(base, bool):
         base = worker_seed(base, worker)
     seeded = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "seed": base})
     with warnings.catch_warnings():  # constant_liar is "experimental" in Optuna; batched trials rely on it knowingly
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        sampler = _component(optuna.samplers, "sampler", seeded)
-    return sampler
+        return cast("optuna.samplers.BaseSampler", _component(optuna.samplers, "sampler", seeded))
 
 
 def build_pruner(spec: OptunaComponentSpec) -> optuna.pruners.BasePruner:

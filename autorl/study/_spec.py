@@ -82,9 +82,11 @@ class BudgetSpec(_Spec):
     batch: int = Field(default=1, ge=1, le=1024)
     """K: trials each worker trains at once on the frozen decoders (1: one trial at a time, the
     d3rlpy path; > 1: :mod:`autorl.study._batched`, DESIGN.md §7)."""
-    precision: Literal["fp32", "bf16"] = "bf16"
-    """Arithmetic of batched training (``batch`` > 1): bf16 with fp32 master weights learned as fp32
-    did here (benchmarks/batched.py --quality) and runs 1.5–1.8× faster on CPUs with AMX."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Arithmetic of batched training (``batch`` > 1). ``auto``: bf16 where the hardware runs it
+    natively (CPU with AMX, CUDA with bf16), else fp32. bf16 with fp32 master weights learned as
+    fp32 did here (benchmarks/batched.py --quality) and runs 1.5–1.8× faster on CPUs with AMX, but
+    is slower than fp32 on CPUs without it."""
     device: str = "cpu"
     """Torch device of batched training, e.g. ``cuda`` (the single-trial path uses the CPU)."""
 

@@ -20,7 +20,7 @@ import torch
 from autorl.data import make_synthetic_dataset
 from autorl.errors import TrainingError
 from autorl.latent import CVAEArtifact, CVAEConfig, fit_cvae
-from autorl.policy import BatchedPLAS, EvaluationConfig, PolicyConfig, PolicyEvaluator
+from autorl.policy import BatchedPLAS, EvaluationConfig, PolicyConfig, PolicyEvaluator, resolve_precision
 from autorl.policy._d3rlpy import TransitionSampler, build_decoupled
 
 SMALL = {"batch_size": 32, "actor_hidden_size": 32, "critic_hidden_size": 32}
@@ -156,6 +156,28 @@ def test_members_must_share_the_group(data: tuple[Any, CVAEArtifact]) -> None:
         b.set_member(0, artifact=art, config=PolicyConfig(**SMALL, n_critics=3), seed=0)
     with pytest.raises(TrainingError, match="precision"):
         BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=1, precision="fp16")  # type: ignore[arg-type]
+
+
+def test_auto_precision_takes_bf16_only_where_the_hardware_runs_it(
+    data: tuple[Any, CVAEArtifact], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from autorl.policy import _batched
+
+    assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
+    with pytest.raises(TrainingError, match="precision must be auto, fp32 or bf16, got 'fp16'"):
+        resolve_precision("fp16")
+    for amx, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(_batched, "_cpu_has_amx", lambda amx=amx: amx)
+        assert resolve_precision("auto", "cpu") == expected
+        ds, art = data
+        b = BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=1, precision="auto")
+        assert b.precision == expected
+        assert b._actor_views[0].dtype == (torch.bfloat16 if amx else torch.float32)
+    monkeypatch.undo()
+    # this machine's answer agrees with its CPU flags
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    if flags:
+        assert resolve_precision("auto") == ("bf16" if "amx_bf16" in flags else "fp32")
 
 
 def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(

@@ -49,6 +49,7 @@ def _with(**sections: Any) -> dict[str, Any]:
         (_with(budget={"policy_steps": "many"}), "budget.policy_steps: Input should be a valid integer"),
         (_with(budget={"policy_steps": 0}), "budget.policy_steps: Input should be greater than or equal to 1"),
         (_with(budget={"preset": "huge"}), "budget.preset:"),
+        (_with(budget={"precision": "fp16"}), "budget.precision: Input should be 'auto', 'fp32' or 'bf16'"),
         (_with(distill={"tau": 0}), "distill.tau: must be a number > 0, got 0"),
         (_with(distill={"alpha": 0.5}), "distill.alpha: unknown key; known: k, w_tq"),
         (_with(distill={"k": 0}), "distill.k: must be an integer ≥ 1, got 0"),
@@ -89,6 +90,7 @@ def test_valid_spec_and_search_values() -> None:
     assert spec.searched_latent() == ["delta"]
     assert spec.storage_url == "sqlite:///studies/t.db"
     assert spec.budget.resolved("policy_steps") == BUDGET_PRESETS["smoke"]["policy_steps"]
+    assert spec.budget.precision == "auto"  # bf16 only where the hardware runs it (resolve_precision)
 
 
 def test_shipped_specs_parse() -> None:
