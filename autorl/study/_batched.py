@@ -145,6 +145,7 @@ def optimize_batched(
     runner = BatchedRunner(
         dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
     )
+    say(f"batched training: K = {batch} trials at once, {runner.precision} on {device}")
     beats = _Heartbeats(study)
     keep = spec.storage.keep
     pruner = PolicyPruner(objective.registry.store, keep, log=say) if keep.keeps_any else None
