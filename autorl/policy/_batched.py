@@ -36,11 +36,12 @@ d3rlpy's decoupled PLAS from the same weights on the same minibatches). Members 
 the architecture and batch size (:func:`batch_group`); a study groups trials by it.
 
 **Precision.** ``precision="bf16"`` runs the forward and backward passes in bfloat16
-(AMX tiles on a CPU, tensor cores on a GPU) on bf16 copies of the weights, refreshed from
+(AMX tiles or AVX-512-BF16 on a CPU, tensor cores on a GPU) on bf16 copies of the weights, refreshed from
 the fp32 masters once per use (one cast per buffer, not per layer as ``torch.autocast`` would);
 gradients land in fp32 buffers, the optimisers, their state and the losses are fp32.
 Equivalence is defined in fp32. ``precision="auto"`` takes bf16 only where the hardware runs it
-natively (:func:`resolve_precision`): on a CPU without AMX it is slower than fp32.
+natively (:func:`resolve_precision`): on a CPU with neither AMX nor AVX-512-BF16 it is slower
+than fp32.
 """
 
 from __future__ import annotations
@@ -90,27 +91,30 @@ PrecisionChoice = Literal["auto", "fp32", "bf16"]
 """What a spec or caller may ask for: ``auto`` picks :func:`resolve_precision`'s answer."""
 
 
-def _cpu_has_amx() -> bool:
+def _cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 matmuls in hardware: AMX tiles or AVX-512-BF16."""
     import torch
 
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    if callable(probe):
-        return bool(probe())
+    probes = [getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if all(callable(p) for p in probes):
+        return any(bool(p()) for p in probes)  # type: ignore[misc]
     try:  # older torch: the kernel's CPU flags
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            return "amx_bf16" in f.read()
+            flags = f.read()
     except OSError:
         return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def resolve_precision(precision: str, device: str = "cpu") -> Precision:
     """The concrete arithmetic for ``precision`` on ``device``.
 
     ``fp32`` and ``bf16`` stay as asked. ``auto`` gives bf16 where the hardware computes bfloat16
-    matmuls natively and fast: a CUDA device that supports bf16, or a CPU with AMX tiles (measured
-    1.5–1.8× over fp32 there, benchmarks/batched.py). Everywhere else it gives fp32: on CPUs
-    without AMX, oneDNN's bf16 path is slower than fp32 (emulated on AVX2; not measured faster on
-    AVX-512-BF16 alone), and fp32 is what equivalence with d3rlpy is defined in.
+    matmuls natively: a CUDA device that supports bf16, or a CPU with AMX tiles or AVX-512-BF16
+    (benchmarks/batched.py, K = 16: 1.5–1.8× the fp32 policy steps/s with AMX, 2.4× on an AMD
+    EPYC with AVX-512-BF16 and no AMX). Everywhere else it gives fp32: on an AVX2-only CPU,
+    oneDNN emulates bf16 and ran 15× *slower* than fp32, and fp32 is what equivalence with
+    d3rlpy is defined in.
     """
     if precision not in ("auto", "fp32", "bf16"):
         raise TrainingError(f"precision must be auto, fp32 or bf16, got {precision!r}")
@@ -122,7 +126,7 @@ def resolve_precision(precision: str, device: str = "cpu") -> Precision:
     if dev.type == "cuda":
         return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
     if dev.type == "cpu":
-        return "bf16" if _cpu_has_amx() else "fp32"
+        return "bf16" if _cpu_has_native_bf16() else "fp32"
     return "fp32"
 
 

@@ -84,9 +84,9 @@ class BudgetSpec(_Spec):
     d3rlpy path; > 1: :mod:`autorl.study._batched`, DESIGN.md §7)."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """Arithmetic of batched training (``batch`` > 1). ``auto``: bf16 where the hardware runs it
-    natively (CPU with AMX, CUDA with bf16), else fp32. bf16 with fp32 master weights learned as
-    fp32 did here (benchmarks/batched.py --quality) and runs 1.5–1.8× faster on CPUs with AMX, but
-    is slower than fp32 on CPUs without it."""
+    natively (CPU with AMX or AVX-512-BF16, CUDA with bf16), else fp32. bf16 with fp32 master
+    weights learned as fp32 did (benchmarks/batched.py --quality) and ran 1.5–2.4× faster on such
+    CPUs, but 15× slower than fp32 on an AVX2-only CPU."""
     device: str = "cpu"
     """Torch device of batched training, e.g. ``cuda`` (the single-trial path uses the CPU)."""
 

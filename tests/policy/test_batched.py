@@ -166,18 +166,19 @@ def test_auto_precision_takes_bf16_only_where_the_hardware_runs_it(
     assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
     with pytest.raises(TrainingError, match="precision must be auto, fp32 or bf16, got 'fp16'"):
         resolve_precision("fp16")
-    for amx, expected in ((True, "bf16"), (False, "fp32")):
-        monkeypatch.setattr(_batched, "_cpu_has_amx", lambda amx=amx: amx)
+    for native, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(_batched, "_cpu_has_native_bf16", lambda native=native: native)
         assert resolve_precision("auto", "cpu") == expected
         ds, art = data
         b = BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=1, precision="auto")
         assert b.precision == expected
-        assert b._actor_views[0].dtype == (torch.bfloat16 if amx else torch.float32)
+        assert b._actor_views[0].dtype == (torch.bfloat16 if native else torch.float32)
     monkeypatch.undo()
     # this machine's answer agrees with its CPU flags
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     if flags:
-        assert resolve_precision("auto") == ("bf16" if "amx_bf16" in flags else "fp32")
+        native = "amx_bf16" in flags or "avx512_bf16" in flags
+        assert resolve_precision("auto") == ("bf16" if native else "fp32")
 
 
 def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
