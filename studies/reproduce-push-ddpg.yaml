@@ -41,6 +41,12 @@ reproduce:
           # 5% of episodes whose block starts on the goal). These are OpenAI's DDPG+HER settings
           # (Plappert et al. 2018: sparse reward, normalised observations, 30% random actions,
           # Gaussian noise 0.2, action L2 penalty 1.0, gamma 0.98, polyak 0.95, lr 1e-3, 3 x 256 layers).
+          # They stayed at 0.05 through 420k timesteps here; OpenAI reached 1.0 with 19 MPI workers
+          # (~1.9M timesteps), beyond a session on 2 cores (issue 16 is blocked on Push).
+          # Caution on tau: OpenAI applies polyak 0.95 once per cycle of 40 gradient steps (100
+          # transitions per worker); SB3 applies tau at every gradient step (one per 4 transitions
+          # here), so tau 0.05 moves the targets ~25-40x faster. The per-transition match is
+          # tau ~ 0.002 (per gradient step ~ 0.0013); untested to convergence (0.05 success at 140k).
           ddpg_her:
             train_reward: sparse
             normalize_observations: true
