@@ -38,15 +38,15 @@ reproduce:
           episodes: 2000
           seed: 0
           # The paper's agent settings stay at 0.05 success through 980k timesteps here (the
-          # 5% of episodes whose block starts on the goal). These are OpenAI's DDPG+HER settings
+          # 5% of episodes whose block starts on the goal); so did OpenAI's DDPG+HER settings
           # (Plappert et al. 2018: sparse reward, normalised observations, 30% random actions,
-          # Gaussian noise 0.2, action L2 penalty 1.0, gamma 0.98, polyak 0.95, lr 1e-3, 3 x 256 layers).
-          # They stayed at 0.05 through 420k timesteps here; OpenAI reached 1.0 with 19 MPI workers
-          # (~1.9M timesteps), beyond a session on 2 cores (issue 16 is blocked on Push).
-          # Caution on tau: OpenAI applies polyak 0.95 once per cycle of 40 gradient steps (100
-          # transitions per worker); SB3 applies tau at every gradient step (one per 4 transitions
-          # here), so tau 0.05 moves the targets ~25-40x faster. The per-transition match is
-          # tau ~ 0.002 (per gradient step ~ 0.0013); untested to convergence (0.05 success at 140k).
+          # Gaussian noise 0.2, action L2 penalty 1.0, gamma 0.98, lr 1e-3, 3 x 256 layers) with
+          # SB3's per-gradient-step tau = 0.05 (through 420k) or 0.002 (through 460k) at batch 256.
+          # What learns here: those settings with tau 0.002 and batch 512 (expert: 0.95 success
+          # after 480k timesteps, 75 min on one core; medium-expert: 320k, 66%, 0.65). OpenAI applies polyak
+          # 0.95 once per 40 gradient steps (tau 0.002 matches it per transition), and averages its
+          # 256-batches over 19 MPI workers (a single-process batch of 256 does not learn Push;
+          # TianhongDai/hindsight-experience-replay#19).
           ddpg_her:
             train_reward: sparse
             normalize_observations: true
@@ -55,6 +55,7 @@ reproduce:
             action_noise: normal
             noise_sigma: 0.2
             gamma: 0.98
-            tau: 0.05
+            tau: 0.002
+            batch_size: 512
             learning_rate: 1.0e-3
             net_arch: [256, 256, 256]
