@@ -41,7 +41,7 @@ reproduce:
           # 5% of episodes whose block starts on the goal); so did OpenAI's DDPG+HER settings
           # (Plappert et al. 2018: sparse reward, normalised observations, 30% random actions,
           # Gaussian noise 0.2, action L2 penalty 1.0, gamma 0.98, lr 1e-3, 3 x 256 layers) with
-          # SB3's per-gradient-step tau = 0.05 (through 420k) or 0.002 (through 460k) at batch 256.
+          # SB3's per-gradient-step tau = 0.05 (through 420k) or 0.002 (through 560k) at batch 256.
           # What learns here: those settings with tau 0.002 and batch 512 (expert: 0.95 success
           # after 480k timesteps, 75 min on one core; medium-expert: 320k, 66%, 0.65). OpenAI applies polyak
           # 0.95 once per 40 gradient steps (tau 0.002 matches it per transition), and averages its
