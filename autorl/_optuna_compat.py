@@ -28,6 +28,10 @@ Optuna and its private modules are imported inside the functions (and :data:`Art
                             ``trial_heartbeats``)
 ``filesystem_store_root``   ``FileSystemArtifactStore._base_path``
 ``cache_alembic_scripts``   ``optuna.storages._rdb.storage._VersionManager._create_alembic_script``
+``write_finished_trial_attr`` ``optuna.storages._rdb.models.Trial{User,System}AttributeModel``,
+                            ``_CachedStorage._studies`` (a finished trial's attr, upserted)
+``remove_system_attr``      ``optuna.storages._rdb.models.{Trial,Study}SystemAttributeModel``,
+                            ``_CachedStorage._studies`` (a trial's or study's system attr, deleted)
 ==========================  ==================================================================
 """
 
@@ -56,9 +60,11 @@ __all__ = [
     "heartbeat_trial_ids",
     "rdb_engine",
     "rdb_storage",
+    "remove_system_attr",
     "study_id",
     "study_storage",
     "trial_id",
+    "write_finished_trial_attr",
 ]
 
 CHECKED_OPTUNA_VERSION = "4.9.0"
@@ -199,7 +205,6 @@ def write_finished_trial_attr(
     """
     import json
 
-    from optuna.storages._cached_storage import _CachedStorage
     from optuna.storages._rdb.models import TrialModel, TrialSystemAttributeModel, TrialUserAttributeModel
 
     tid = trial if isinstance(trial, int) else trial_id(trial)
@@ -219,9 +224,55 @@ def write_finished_trial_attr(
         except sa.exc.IntegrityError:  # a concurrent writer inserted the row first: update it (once)
             if attempt == 2:
                 raise
+    _reread_trial(study, tid)
+
+
+def _reread_trial(study: optuna.Study, tid: int) -> None:
+    """Make the study's ``_CachedStorage`` re-read trial ``tid`` on its next ``get_trials`` (the id
+    goes into ``_StudyInfo.unfinished_trial_ids``; Optuna 4.9.0)."""
+    from optuna.storages._cached_storage import _CachedStorage
+
     cached = study_storage(study)
     if isinstance(cached, _CachedStorage):
         with cached._lock:
             info = cached._studies.get(study_id(study))
             if info is not None:
                 info.unfinished_trial_ids.add(tid)
+
+
+def remove_system_attr(
+    study: optuna.Study, key: str, *, trial: optuna.trial.FrozenTrial | optuna.trial.Trial | int | None = None
+) -> bool:
+    """Delete a system attr of a trial (any state) or, with ``trial=None``, of the study itself.
+
+    Optuna has no delete for attrs; optuna-dashboard "deletes" an artifact by setting its
+    ``artifacts:<id>`` attr to ``null``, which Optuna's own ``get_all_artifact_meta`` then fails on
+    (``TypeError: 'NoneType' object is not subscriptable``). Removing the row leaves both APIs
+    listing exactly the artifacts that exist. Deletes from
+    ``optuna.storages._rdb.models.TrialSystemAttributeModel`` (table ``trial_system_attributes``) or
+    ``StudySystemAttributeModel`` (``study_system_attributes``) and makes the study's
+    ``_CachedStorage`` re-read the trial; Optuna 4.9.0.
+
+    Returns:
+        Whether a row was deleted (False: there was none).
+
+    Raises:
+        TypeError: the study is not on an ``RDBStorage``.
+        KeyError: no trial with that id in this study.
+    """
+    from optuna.storages._rdb.models import StudySystemAttributeModel, TrialModel, TrialSystemAttributeModel
+
+    sid = study_id(study)
+    with rdb_engine(study).begin() as conn:
+        if trial is None:
+            table = StudySystemAttributeModel.__table__
+            deleted = conn.execute(sa.delete(table).where((table.c.study_id == sid) & (table.c.key == key))).rowcount
+            return bool(deleted)
+        tid = trial if isinstance(trial, int) else trial_id(trial)
+        owner = conn.execute(sa.select(TrialModel.study_id).where(TrialModel.trial_id == tid)).scalar()
+        if owner is None or int(owner) != sid:
+            raise KeyError(f"no trial with id {tid} in study {study.study_name!r}")
+        table = TrialSystemAttributeModel.__table__
+        deleted = conn.execute(sa.delete(table).where((table.c.trial_id == tid) & (table.c.key == key))).rowcount
+    _reread_trial(study, tid)
+    return bool(deleted)

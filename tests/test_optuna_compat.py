@@ -233,3 +233,24 @@ def test_write_finished_trial_attr(url: str) -> None:
     with pytest.raises(TypeError):
         compat.write_finished_trial_attr(study, frozen, "x", object())
     compat.rdb_engine(study).dispose()
+
+
+def test_remove_system_attr(url: str) -> None:
+    """``TrialSystemAttributeModel`` / ``StudySystemAttributeModel`` rows deleted, and the cache re-reads the trial."""
+    study = optuna.create_study(study_name="done", storage=url)
+    other = optuna.create_study(study_name="other", storage=url)
+    trial = study.ask()
+    trial.storage.set_trial_system_attr(trial._trial_id, "artifacts:a", {"artifact_id": "a"})
+    trial.storage.set_trial_system_attr(trial._trial_id, "keep", 1)
+    study.tell(trial, 1.0)
+    compat.study_storage(study).set_study_system_attr(compat.study_id(study), "artifacts:s", {"artifact_id": "s"})
+    frozen = study.get_trials()[0]
+    assert compat.remove_system_attr(study, "artifacts:a", trial=frozen) is True
+    assert compat.remove_system_attr(study, "artifacts:a", trial=compat.trial_id(frozen)) is False  # gone already
+    assert study.get_trials()[0].system_attrs == {"keep": 1}  # the study's own cache
+    assert optuna.load_study(study_name="done", storage=url).trials[0].system_attrs == {"keep": 1}
+    assert compat.remove_system_attr(study, "artifacts:s") is True
+    assert "artifacts:s" not in compat.study_storage(study).get_study_system_attrs(compat.study_id(study))
+    with pytest.raises(KeyError, match="no trial with id"):
+        compat.remove_system_attr(other, "keep", trial=frozen)
+    compat.rdb_engine(study).dispose()

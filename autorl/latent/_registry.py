@@ -716,13 +716,13 @@ class CVAERegistry:
         return valid
 
     def _discard_payload(self, artifact_id: object, *, study: Any = None) -> bool:
-        """Remove a registry payload from the store and tombstone its study attribute (as
-        optuna-dashboard does); True when removed. Refuses (False, logged) any id that is not a
+        """Remove a registry payload from the store and its ``artifacts:<id>`` study attribute (so
+        ``optuna.artifacts.get_all_artifact_meta`` lists what exists); True when removed. Refuses (False, logged) any id that is not a
         valid artifact id of the registry study, so a tampered row cannot point a removal at
         another file or another study's artifact."""
         from optuna.artifacts.exceptions import ArtifactNotFound
 
-        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
+        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX, remove_system_attr
 
         try:
             study = study if study is not None else self._registry_study()
@@ -731,7 +731,7 @@ class CVAERegistry:
                 return False
             with contextlib.suppress(ArtifactNotFound):
                 self.store.remove(valid)
-            study_storage(study).set_study_system_attr(study_id(study), ARTIFACTS_ATTR_PREFIX + valid, json.dumps(None))
+            remove_system_attr(study, ARTIFACTS_ATTR_PREFIX + valid)  # not a null: Optuna's listing fails on one
         except Exception as exc:  # the row is gone; a stray payload is what gc's orphan scan is for
             _log.warning("could not remove payload %s (%s)", artifact_id, root_cause(exc))
             return False

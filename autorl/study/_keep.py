@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import tempfile
 from collections.abc import Callable, Sequence
@@ -33,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from autorl._optuna_compat import rdb_storage, study_id, write_finished_trial_attr
+from autorl._optuna_compat import rdb_storage, remove_system_attr, study_id, write_finished_trial_attr
 from autorl._validate import choice, number
 from autorl.errors import AutorlError
 from autorl.latent import resolve_artifact_store
@@ -178,8 +177,8 @@ def prune_policies(
     ``top-k``: COMPLETE trials ranked below ``k`` (by value, the study's direction; ties keep
     the earlier trial); ``none``: every COMPLETE trial's; any mode: trials that ended PRUNED or
     FAIL. Each removed policy's bytes leave the store (``artifact_store.remove``), its trial gets
-    ``policy_artifact_removed`` (``left the top 5``) and its artifact entry is cleared the way
-    optuna-dashboard's delete clears it (so the trial page stops listing it). Idempotent, and
+    ``policy_artifact_removed`` (``left the top 5``) and its ``artifacts:<id>`` system attr is removed
+    (so optuna-dashboard's trial page and Optuna's ``get_all_artifact_meta`` stop listing it). Idempotent, and
     safe to run from several workers at once. Call it after a trial finishes (the
     :class:`PolicyPruner` callback of ``study.optimize``).
     """
@@ -200,16 +199,28 @@ def prune_policies(
             reasons[t.number] = f"trial ended {t.state.name}"
     removed: list[int] = []
     for t in trials:
+        _drop_tombstones(study, t)
         aid = _kept(t)
         if t.number not in reasons or aid is None:
             continue
         with contextlib.suppress(ArtifactNotFound):  # removed already (another worker, a dashboard user)
             store.remove(validate_artifact_id(aid))
-        # optuna-dashboard's own delete writes this value (the JSON text "null"); its trial page then omits it
-        write_finished_trial_attr(study, t, ARTIFACTS_ATTR_PREFIX + aid, json.dumps(None), system=True)
+        # the attr goes, not set to null as optuna-dashboard's delete does: Optuna's own
+        # get_all_artifact_meta fails on a null (TypeError), the dashboard skips both
+        remove_system_attr(study, ARTIFACTS_ATTR_PREFIX + aid, trial=t)
         write_finished_trial_attr(study, t, POLICY_REMOVED_ATTR, reasons[t.number])
         removed.append(t.number)
     return removed
+
+
+def _drop_tombstones(study: optuna.Study, trial: FrozenTrial) -> None:
+    """Remove the null ``artifacts:<id>`` attrs that older autorl (and optuna-dashboard's delete)
+    left on a trial, so Optuna's ``get_all_artifact_meta`` reads the trial again."""
+    from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
+
+    for key, value in trial.system_attrs.items():
+        if key.startswith(ARTIFACTS_ATTR_PREFIX) and value in (None, "null"):
+            remove_system_attr(study, key, trial=trial)
 
 
 class PolicyPruner:

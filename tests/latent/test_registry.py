@@ -8,7 +8,6 @@ unless ``AUTORL_REQUIRE_POSTGRES=1``). Stores: optuna's ``FileSystemArtifactStor
 from __future__ import annotations
 
 import io
-import json
 import threading
 import time
 from typing import Any
@@ -308,10 +307,11 @@ def test_half_written_upload_is_never_loaded(
     assert reg.load(key).steps == 8
     report = reg.gc(min_age_seconds=reg.lease_seconds)
     assert len(report.orphan_payloads) == 1 and store.ids() == [ok.artifact_id]
-    # the registry study tombstones the removed upload (as optuna-dashboard does)
+    # the removed upload's attr goes too, so Optuna's own listing lists exactly what the store holds
     study = reg._registry_study()
     attrs = study_storage(study).get_study_system_attrs(study_id(study))
-    assert json.loads(attrs[f"artifacts:{report.orphan_payloads[0]}"]) is None
+    assert f"artifacts:{report.orphan_payloads[0]}" not in attrs
+    assert [m.artifact_id for m in optuna.artifacts.get_all_artifact_meta(study)] == [ok.artifact_id]
 
 
 def test_waiter_times_out_with_a_clear_error(

@@ -78,7 +78,7 @@ def test_prune_policies_keeps_the_top_k_and_records_why(url: str) -> None:
     assert trials[0].user_attrs["policy_artifact_removed"] == "left the top 3"
     assert trials[2].user_attrs["policy_artifact_removed"] == "trial ended PRUNED"
     assert "policy_artifact_removed" not in trials[1].user_attrs
-    assert trials[0].system_attrs["artifacts:" + ids[0]] == "null"  # as optuna-dashboard's own delete leaves it
+    assert "artifacts:" + ids[0] not in trials[0].system_attrs  # removed, not the null optuna-dashboard writes
     assert prune_policies(study, artifact_store=store, keep=KeepPolicies(k=3)) == []  # idempotent
     trial = study.ask()  # a new best pushes trial 5 out
     keep_policy(trial, FakeLearner(b"new"), artifact_store=store)  # type: ignore[arg-type]
@@ -105,3 +105,42 @@ def test_policy_pruner_reports_instead_of_failing(url: str) -> None:
     compat.write_finished_trial_attr(study, study.trials[0], "policy_artifact_id", "../../etc/passwd")
     pruner(study, study.trials[-1])
     assert len(seen) == 1 and "invalid artifact id" in seen[0]
+
+
+def _listed(study: optuna.Study) -> dict[int, list[str]]:
+    """Each trial's artifact ids as Optuna's public API and optuna-dashboard's API list them (asserted equal)."""
+    from optuna_dashboard.artifact._backend import list_trial_artifacts
+
+    fresh = optuna.load_study(study_name=study.study_name, storage=compat.rdb_storage(study))  # as another process
+    storage = compat.study_storage(fresh)
+    study_attrs = storage.get_study_system_attrs(compat.study_id(study))
+    by_optuna, by_dashboard = {}, {}
+    for t in fresh.get_trials():
+        by_optuna[t.number] = sorted(m.artifact_id for m in optuna.artifacts.get_all_artifact_meta(t, storage=storage))
+        by_dashboard[t.number] = sorted(m["artifact_id"] for m in list_trial_artifacts(study_attrs, t.system_attrs, t))
+    assert by_optuna == by_dashboard
+    return by_optuna
+
+
+def test_removed_policies_leave_optuna_and_the_dashboard_listing_exactly_the_kept_ones(url: str) -> None:
+    store = InMemoryArtifactStore()
+    study = _study(url, [0.5, 3.0, None, 2.0, 1.0], store)
+    ids = {t.number: t.user_attrs["policy_artifact_id"] for t in study.trials}
+    prune_policies(study, artifact_store=store, keep=KeepPolicies(k=2))
+    assert _listed(study) == {0: [], 1: [ids[1]], 2: [], 3: [ids[3]], 4: []}
+    assert sorted(store.ids()) == sorted([ids[1], ids[3]])
+
+
+def test_an_older_study_with_null_artifact_attrs_still_reads_and_is_mended(url: str) -> None:
+    """Studies written before the fix (and a dashboard user's delete) hold ``artifacts:<id>`` = null."""
+    store = InMemoryArtifactStore()
+    study = _study(url, [1.0, 2.0, 3.0], store)
+    old = study.trials[0]
+    aid = old.user_attrs["policy_artifact_id"]
+    store.remove(aid)
+    compat.write_finished_trial_attr(study, old, "artifacts:" + aid, "null", system=True)  # what the old code wrote
+    compat.write_finished_trial_attr(study, old, "policy_artifact_removed", "left the top 2")
+    with pytest.raises(TypeError):  # Optuna's listing on such a trial, as users hit it
+        optuna.artifacts.get_all_artifact_meta(fresh_trials(study)[0], storage=compat.rdb_storage(study))
+    assert prune_policies(study, artifact_store=store, keep=KeepPolicies(k=2)) == []  # reads; nothing else to do
+    assert _listed(study)[0] == []
