@@ -75,6 +75,7 @@ if TYPE_CHECKING:  # Optuna is imported on first use: `import autorl.latent` sta
 
 
 __all__ = [
+    "CONNECT_TIMEOUT_S",
     "CREATE_TOKEN_ATTR",
     "SQLITE_BUSY_TIMEOUT_MS",
     "SQLITE_CONNECT_TIMEOUT_S",
@@ -82,6 +83,7 @@ __all__ = [
     "HeartbeatSettings",
     "RetryingRDBStorage",
     "check_url",
+    "connect_timeout",
     "create_engine",
     "db_now",
     "engine_kwargs_for",
@@ -93,6 +95,7 @@ __all__ = [
     "retry_transient",
     "retrying",
     "root_cause",
+    "set_connect_timeout",
 ]
 
 _log = logging.getLogger("autorl.db")
@@ -167,6 +170,38 @@ def retry_seconds() -> float:
         raise RegistryError(f"AUTORL_DB_RETRY_SECONDS={raw!r}: expected a number of seconds") from None
     if not value >= 0:  # also refuses nan
         raise RegistryError(f"AUTORL_DB_RETRY_SECONDS={raw!r}: must be ≥ 0")
+    return value
+
+
+CONNECT_TIMEOUT_S = 10.0
+"""How long opening one database connection may take before it fails (``AUTORL_DB_CONNECT_TIMEOUT``, or
+a spec's ``storage.connect_timeout``): a server that accepts TCP and never answers fails in seconds,
+not never. libpq rounds it up to whole seconds, at least 2."""
+
+_connect_timeout: float | None = None
+
+
+def set_connect_timeout(seconds: float | None) -> None:
+    """This process's connect timeout (a spec's ``storage.connect_timeout``); None: back to
+    ``AUTORL_DB_CONNECT_TIMEOUT`` / :data:`CONNECT_TIMEOUT_S`. Engines created afterwards use it."""
+    global _connect_timeout
+    if seconds is not None and not seconds > 0:
+        raise ConfigError(f"connect_timeout: must be > 0 seconds, got {seconds!r}")
+    _connect_timeout = seconds
+
+
+def connect_timeout() -> float:
+    """The connect timeout in force: :func:`set_connect_timeout`, else ``AUTORL_DB_CONNECT_TIMEOUT`` when
+    set (> 0), else :data:`CONNECT_TIMEOUT_S`."""
+    if _connect_timeout is not None:
+        return _connect_timeout
+    raw = os.environ.get("AUTORL_DB_CONNECT_TIMEOUT", "")
+    try:
+        value = float(raw) if raw else CONNECT_TIMEOUT_S
+    except ValueError:
+        raise RegistryError(f"AUTORL_DB_CONNECT_TIMEOUT={raw!r}: expected a number of seconds") from None
+    if not value > 0:  # also refuses nan
+        raise RegistryError(f"AUTORL_DB_CONNECT_TIMEOUT={raw!r}: must be > 0")
     return value
 
 
@@ -290,11 +325,13 @@ def read_db_now(engine: sa.Engine) -> float:
 
 # -- engines --------------------------------------------------------------------------------
 def engine_kwargs_for(url: str) -> dict[str, Any]:
-    """Engine settings measured in DESIGN.md §5: SQLite timeout 60 s; pre-ping for servers."""
+    """Engine settings measured in DESIGN.md §5: SQLite timeout 60 s (a lock wait: the file is
+    local); for servers pre-ping and a connect timeout (:func:`connect_timeout`) on every connection."""
     backend = sa.make_url(url).get_backend_name()
     if backend == "sqlite":
         return {"connect_args": {"timeout": SQLITE_CONNECT_TIMEOUT_S}}
-    return {"pool_pre_ping": True}
+    # libpq (psycopg, psycopg2) and the MySQL drivers take whole seconds
+    return {"pool_pre_ping": True, "connect_args": {"connect_timeout": max(1, math.ceil(connect_timeout()))}}
 
 
 def check_url(url: str) -> sa.URL:

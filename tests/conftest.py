@@ -307,6 +307,7 @@ def tiny_spec_data(root: Path, dataset: Path, **overrides: Any) -> dict[str, Any
             "critic_hidden_size": 32,
         },
         "budget": {"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 3},
+        "evaluation": {"test_top_k": 3},  # ≤ n_trials (a spec rule)
         "sampler": {"name": "RandomSampler"},
         "pruner": {"name": "NopPruner"},
         "storage": {

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from autorl._db import check_url, create_engine, root_cause
+from autorl._db import check_url, connect_timeout, create_engine, root_cause
 from autorl.data import OfflineDataset, check_split, import_source, load_dataset
 from autorl.errors import DatasetError, RegistryError, SpecError
 from autorl.study._spec import StudySpec
@@ -161,6 +161,8 @@ def check_storage(url: str) -> None:
     except (sa.exc.SQLAlchemyError, OSError) as exc:
         lines = str(root_cause(exc)).strip().splitlines()
         why = lines[0] if lines else type(root_cause(exc)).__name__
+        if "timeout" in why.lower() and engine.dialect.name != "sqlite":
+            why += f" (no answer within {connect_timeout():g} s: storage.connect_timeout or AUTORL_DB_CONNECT_TIMEOUT)"
         raise RegistryError(f"storage: cannot open {shown}: {why}") from None
     finally:
         engine.dispose()

@@ -30,7 +30,7 @@ import optuna
 import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl._db import open_optuna_storage
+from autorl._db import open_optuna_storage, set_connect_timeout
 from autorl._redact import redact_text, redact_url
 from autorl.data import OfflineDataset, save_dataset
 from autorl.errors import AutorlError, RegistryError, SpecError
@@ -191,6 +191,7 @@ def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: in
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = StudySpec.model_validate_json(spec_json)
+    set_connect_timeout(spec.storage.connect_timeout)
     worker = register_worker(storage_url, study_name)
     study = _make_study(spec, study_name, storage_url, worker=worker, create=False)
     objective = Objective(
@@ -247,6 +248,7 @@ def run_study(
     if search_space is not None and workers != 1:
         raise SpecError("workers: a Python search_space callable runs in-process only; use workers=1")
     check_counts(n_trials=n_trials, workers=workers)
+    set_connect_timeout(spec.storage.connect_timeout)
     url = storage or spec.storage_url
     name = study_name or spec.name
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))
@@ -346,6 +348,7 @@ def join_study(
     ``allow_spec_change``.
     """
     check_counts(n_trials=n_trials)
+    set_connect_timeout(spec.storage.connect_timeout)
     name = study_name or spec.name
     missing = f"no study {name!r} in {redact_url(storage)}; start it with `autorl optimize` first"
     dataset = existing_dataset(spec)

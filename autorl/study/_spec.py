@@ -161,6 +161,10 @@ class StorageSpec(_Spec):
     """Which COMPLETE trials keep their trained policy as an Optuna artifact (``.d3``, listed
     and downloadable in optuna-dashboard): every one, the ``keep_top_k`` best, or none."""
     keep_top_k: int = Field(default=5, ge=1)
+    connect_timeout: float | None = Field(default=None, gt=0)
+    """Seconds one database connection may take to open (PostgreSQL, MySQL) before it fails: the
+    pre-start check then stops with one line, a running worker retries. ``None``:
+    ``AUTORL_DB_CONNECT_TIMEOUT``, else 10 s."""
 
     @property
     def heartbeat(self) -> HeartbeatSettings:
@@ -269,6 +273,32 @@ class StudySpec(_Spec):
             )
         if self.objective.kind == "fqe" and self.coupled is not None:
             raise ValueError("objective.kind: fqe is for autorl's decoupled trials; remove coupled or use kind: env")
+        return self
+
+    @model_validator(mode="after")
+    def _outputs(self) -> StudySpec:
+        """Rules that span sections, checked here so a spec that cannot finish is refused before
+        anything runs (held-out tests read the kept policies of the top trials)."""
+        k = self.evaluation.test_top_k
+        if not k:
+            return self
+        storage = self.storage
+        if storage.keep_policies == "none":
+            raise ValueError(
+                f"evaluation.test_top_k: {k} trials are tested on held-out seeds, but storage.keep_policies: none "
+                "keeps no policy to test; set evaluation.test_top_k: 0 or keep_policies: top-k"
+            )
+        if storage.keep_policies == "top-k" and k > storage.keep_top_k:
+            raise ValueError(
+                f"evaluation.test_top_k: {k} trials are tested on held-out seeds, but storage.keep_top_k: "
+                f"{storage.keep_top_k} keeps only that many policies; set test_top_k ≤ keep_top_k"
+            )
+        n_trials = int(self.budget.resolved("n_trials"))
+        if k > n_trials:
+            raise ValueError(
+                f"evaluation.test_top_k: {k} trials are tested on held-out seeds, but budget.n_trials: {n_trials} "
+                "runs fewer; set test_top_k ≤ n_trials"
+            )
         return self
 
     @model_validator(mode="after")

@@ -161,6 +161,11 @@ CASES: list[Case] = [
     ("bad-value", lambda w: ["optimize", w.spec(latent={**w.good["latent"], "delta": 3.0})], "latent.delta: must be in [0, 1), got 3.0"),
     ("missing-spec", lambda w: ["optimize", str(w.root / "nope.yaml")], "nope.yaml: no such study spec"),
     ("unknown-sampler", lambda w: ["optimize", w.spec(sampler={"name": "Nope"})], "sampler.name: unknown Optuna sampler 'Nope'"),
+    # -- rules that span sections: a spec that cannot finish is refused before it runs ----------
+    ("test-top-k-over-kept", lambda w: ["optimize", w.spec(storage={**w.good["storage"], "keep_policies": "top-k", "keep_top_k": 2})], "evaluation.test_top_k: 3 trials are tested on held-out seeds, but storage.keep_top_k: 2"),
+    ("test-top-k-nothing-kept", lambda w: ["optimize", w.spec(storage={**w.good["storage"], "keep_policies": "none"})], "but storage.keep_policies: none keeps no policy"),
+    ("test-top-k-over-n-trials", lambda w: ["optimize", w.spec(evaluation={"test_top_k": 5})], "evaluation.test_top_k: 5 trials are tested on held-out seeds, but budget.n_trials: 3"),
+    ("connect-timeout-0", lambda w: ["optimize", w.storage(connect_timeout=0)], "storage.connect_timeout: Input should be greater than 0"),
     # -- counts ------------------------------------------------------------------------------
     ("n-trials-0", lambda w: ["optimize", w.spec(), "--n-trials", "0"], "n_trials (--n-trials): must be an integer ≥ 1, got 0"),
     ("n-trials-negative", lambda w: ["optimize", w.spec(), "--n-trials", "-5"], "n_trials (--n-trials): must be an integer ≥ 1, got -5"),
@@ -248,3 +253,37 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     assert expected.format(root=tmp_path) in lines[0], lines[0]
     assert "Traceback" not in res.output
     assert _snapshot(tmp_path) == before, "nothing is written"
+
+
+@pytest.fixture
+def silent_server() -> Any:
+    """A local port that accepts TCP connections and never answers (no PostgreSQL behind it)."""
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(16)  # the kernel completes the handshakes; nobody ever reads or writes
+    yield f"postgresql://autorl@127.0.0.1:{sock.getsockname()[1]}/autorl"
+    sock.close()
+
+
+@pytest.mark.parametrize("how", ["env", "spec"])
+def test_an_unresponsive_database_fails_within_the_connect_timeout(
+    tmp_path: Path, spec_data: Any, reach_h5: Path, silent_server: str, how: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import time
+
+    world = World(root=tmp_path, good=spec_data(), reach=reach_h5)
+    if how == "env":
+        monkeypatch.setenv("AUTORL_DB_CONNECT_TIMEOUT", "2")
+        args = ["optimize", world.spec(), "--storage", silent_server]
+    else:
+        monkeypatch.delenv("AUTORL_DB_CONNECT_TIMEOUT", raising=False)
+        args = ["optimize", world.storage(connect_timeout=2), "--storage", silent_server]
+    start = time.monotonic()
+    res = CliRunner().invoke(app, args)
+    elapsed = time.monotonic() - start
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.exit_code == 2, res.output
+    assert len(lines) == 1 and "timeout expired (no answer within 2 s" in lines[0], lines
+    assert elapsed < 2 + 8, f"took {elapsed:.1f} s"  # the timeout, plus start-up on a loaded machine
