@@ -11,6 +11,13 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from autorl._quiet import quiet as _quiet
+
+# Every process that imports autorl drops two third-party start-up banners before d3rlpy or
+# gymnasium-robotics can print them: the CLI, each benchmark, the Python API, and the
+# spawn/forkserver children of all of these (which re-import their parent's modules first).
+_quiet()
+
 __version__ = "0.1.0"
 
 # name -> submodule that defines it; resolved on first attribute access (PEP 562)

@@ -186,7 +186,7 @@ def set_connect_timeout(seconds: float | None) -> None:
     ``AUTORL_DB_CONNECT_TIMEOUT`` / :data:`CONNECT_TIMEOUT_S`. Engines created afterwards use it."""
     global _connect_timeout
     if seconds is not None and not seconds > 0:
-        raise ConfigError(f"connect_timeout: must be > 0 seconds, got {seconds!r}")
+        raise ConfigError("storage", "connect_timeout", "must be > 0 seconds", seconds)
     _connect_timeout = seconds
 
 

@@ -9,6 +9,9 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
+
+import pytest
 
 ADROIT = "reward functions were updated in v1.2.1"
 GYM = "Gym has been unmaintained since 2022"
@@ -68,3 +71,23 @@ def test_quiet_is_idempotent_and_only_drops_those_notices() -> None:
     assert "gymnasium_robotics" not in farama_notifications.notifications
     assert gym_notices.notices.notices == {}
     assert farama_notifications.notifications.get("gymnasium", {}) == gymnasium_notices
+
+
+def test_importing_autorl_first_silences_them() -> None:
+    out = _run("import autorl\n" + _IMPORTS_AND_WARN)
+    assert ADROIT not in out and GYM not in out
+    assert "autorl-own-warning" in out
+
+
+@pytest.mark.slow
+def test_a_benchmark_and_its_worker_processes_print_no_banner(tmp_path: Path) -> None:
+    """``benchmarks/batched.py`` at its smallest size: its spawned workers import d3rlpy afresh."""
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, str(root / "benchmarks" / "batched.py"), "--ks", "1", "--steps", "2", "--eval-every", "2",
+         "--seeds", "1", "--episodes", "1", "--data-episodes", "10", "--cvae-steps", "2", "--precision", "fp32"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "batched fp32" in proc.stdout  # it ran its workers
+    assert GYM not in proc.stderr and ADROIT not in proc.stderr, proc.stderr[-2000:]

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from autorl.cli._app import app, cli_errors, print_json
+from autorl.cli._app import app, cli_errors, fail, print_json
 
 
 def _print_summary(summary: dict[str, Any]) -> None:
@@ -115,6 +115,22 @@ def optimize(
 
         shown = redact_url(storage or s.storage_url)
         typer.echo(f"inspect: autorl dashboard --storage {shown} --artifacts {s.artifacts_dir}")
+    if summary["no_complete"] is not None:
+        _nothing_complete(summary, s.pruner.name)
+
+
+def _nothing_complete(summary: dict[str, Any], pruner: str) -> None:
+    """A study that ran but kept nothing: what to try, then exit 0 (its trials were pruned: the search
+    ran as asked) or 1 (every trial failed: the root cause)."""
+    if summary["n_complete"] or summary["n_running"]:
+        return
+    if summary["n_pruned"]:
+        typer.echo(
+            f"{summary['no_complete']}: nothing to test, export or retrain. To try: a gentler pruner "
+            f"(e.g. {pruner} with n_warmup_steps, or NopPruner), more budget.policy_steps, or a wider search space"
+        )
+        return
+    raise fail(f"every trial failed ({summary['failure'] or 'no reason recorded'}); fix it and rerun", code=1)
 
 
 @app.command()

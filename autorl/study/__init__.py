@@ -30,7 +30,15 @@ from autorl.study._heldout import (
     validate_test_seeds,
 )
 from autorl.study._identity import spec_hash, spec_identity
-from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, keep_policy, prune_policies, top_trials
+from autorl.study._keep import (
+    KeepPolicies,
+    PolicyPruner,
+    fresh_trials,
+    keep_policy,
+    no_complete_reason,
+    prune_policies,
+    top_trials,
+)
 from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
 from autorl.study._notes import annotate_registry, annotate_study
 from autorl.study._objective import Objective, SearchSpace
@@ -74,6 +82,7 @@ __all__ = [
     "keep_policy",
     "load_spec",
     "mark_study",
+    "no_complete_reason",
     "optimize",
     "parse_spec",
     "prepare_dataset",

@@ -42,12 +42,10 @@ from optuna.trial import TrialState
 from autorl._optuna_compat import study_storage, trial_id
 from autorl.policy import PrecisionChoice
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
-from autorl.study._keep import PolicyPruner
-from autorl.study._objective import Objective, TrialReporter
+from autorl.study._keep import FAIL_REASON_ATTR, PolicyPruner
+from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
 
 __all__ = ["optimize_batched"]
-
-_COUNTED = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
 @dataclass(eq=False)
@@ -104,10 +102,6 @@ class _Heartbeats:
             self._thread.join(timeout=5.0)
 
 
-def _counted(study: optuna.Study) -> int:
-    return len(study.get_trials(deepcopy=False, states=_COUNTED))
-
-
 def optimize_batched(
     study: optuna.Study,
     objective: Objective,
@@ -156,7 +150,7 @@ def optimize_batched(
     def budget_left() -> bool:
         if deadline is not None and time.monotonic() >= deadline:
             return False
-        return _counted(study) + len(live) + len(waiting) < n_trials
+        return spent_trials(study) + len(live) + len(waiting) < n_trials
 
     def ask() -> _Asked | None:
         if before_ask is not None:
@@ -180,7 +174,7 @@ def optimize_batched(
                 log=lambda m: say(f"trial {trial.number}: {m}"),
             )
         except Exception as exc:  # a bad suggestion or a CVAE that cannot be built fails this trial only
-            _tell(study, beats, trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
+            _fail(study, beats, trial, exc, url=objective.storage_url, log=say)
             return None
         objective.record_cvae(trial, cvae)
         return _Asked(trial, run_spec, cvae, distill_seconds, objective.reporter(trial, run_spec))
@@ -213,7 +207,7 @@ def optimize_batched(
                 except optuna.TrialPruned as exc:
                     _tell(study, beats, item.trial, state=TrialState.PRUNED, why=str(exc), log=say)
                 except Exception as exc:
-                    _tell(study, beats, item.trial, state=TrialState.FAIL, why=f"{type(exc).__name__}: {exc}", log=say)
+                    _fail(study, beats, item.trial, exc, url=objective.storage_url, log=say)
                 else:
                     _tell(study, beats, item.trial, value=value, log=say)
                 if pruner is not None:
@@ -224,6 +218,22 @@ def optimize_batched(
                 _tell(study, beats, item.trial, state=TrialState.FAIL, why="worker stopped", log=say)
         beats.close()
         evaluator.close()
+
+
+def _fail(
+    study: optuna.Study,
+    beats: _Heartbeats,
+    trial: optuna.Trial,
+    exc: BaseException,
+    *,
+    url: str,
+    log: Callable[[str], None],
+) -> None:
+    """Tell ``trial`` FAIL for an error of its own, recording its ``fail_reason`` (the budget counts it)."""
+    why = fail_reason(exc, storage_url=url)
+    with contextlib.suppress(Exception):  # the reason is for people; the FAIL must be told regardless
+        trial.set_user_attr(FAIL_REASON_ATTR, why)
+    _tell(study, beats, trial, state=TrialState.FAIL, why=why, log=log)
 
 
 def _tell(

@@ -32,7 +32,15 @@ from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import PolicyConfig
 from autorl.run import RunSpec
 from autorl.study._heldout import TEST_ATTRS, tuning_evaluation
-from autorl.study._keep import POLICY_CONFIG_ATTR, _kept, _store, fresh_trials, load_kept_policy, top_trials
+from autorl.study._keep import (
+    POLICY_CONFIG_ATTR,
+    _kept,
+    _store,
+    fresh_trials,
+    load_kept_policy,
+    no_complete_reason,
+    top_trials,
+)
 from autorl.study._spec import StudySpec
 
 if TYPE_CHECKING:
@@ -150,12 +158,16 @@ def _pick(study: optuna.Study, trial: int | None, best: bool) -> FrozenTrial:
     if best:
         top = top_trials(study, 1)
         if not top:
-            raise AutorlError(f"study {study.study_name!r} has no COMPLETE trial")
+            raise AutorlError(f"{no_complete_reason(study)}: nothing to export")
         return top[0]
     assert trial is not None
     t = _trial(study, trial)
     if t.state != TrialState.COMPLETE:
-        raise AutorlError(f"trial {trial} is {t.state.name}; only COMPLETE trials have a policy to export")
+        nothing = no_complete_reason(study)
+        raise AutorlError(
+            f"trial {trial} is {t.state.name}; only COMPLETE trials have a policy and a configuration to use"
+            + (f" ({nothing})" if nothing else "")
+        )
     return t
 
 

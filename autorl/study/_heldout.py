@@ -28,7 +28,15 @@ import optuna
 from autorl.data import resolve_task
 from autorl.errors import AutorlError, SpecError
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator
-from autorl.study._keep import POLICY_REMOVED_ATTR, _kept, _store, _write, load_kept_policy, top_trials
+from autorl.study._keep import (
+    POLICY_REMOVED_ATTR,
+    _kept,
+    _store,
+    _write,
+    load_kept_policy,
+    no_complete_reason,
+    top_trials,
+)
 from autorl.study._spec import StudySpec
 
 if TYPE_CHECKING:
@@ -245,6 +253,9 @@ def test_trials(
     tuning = tuning_evaluation(spec)
     test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
     store = _store(artifact_store, spec)
+    nothing = no_complete_reason(study)
+    if nothing is not None:  # before any bar or evaluator starts
+        raise AutorlError(f"{nothing}: nothing to test")
     has_success = resolve_task(spec.task).goal_layout is not None
     tested: dict[int, TestResult] = {}
     bar: Any = None
@@ -294,7 +305,7 @@ def _top_with_policies(study: optuna.Study, top_k: int) -> list[FrozenTrial]:
     """The top-k COMPLETE trials, each with a kept policy (else the one-line error naming the fix)."""
     top = top_trials(study, top_k)
     if not top:
-        raise AutorlError(f"study {study.study_name!r} has no COMPLETE trial to test")
+        raise AutorlError(f"{no_complete_reason(study)}: nothing to test")
     missing = [i for i, t in enumerate(top) if _kept(t) is None]
     if missing:
         first = top[missing[0]]

@@ -43,14 +43,17 @@ if TYPE_CHECKING:
     from autorl._optuna_compat import ArtifactStore
 
 __all__ = [
+    "FAIL_REASON_ATTR",
     "POLICY_ARTIFACT_ATTR",
     "POLICY_CONFIG_ATTR",
     "POLICY_REMOVED_ATTR",
     "KeepPolicies",
     "PolicyPruner",
+    "failure_cause",
     "fresh_trials",
     "keep_policy",
     "load_kept_policy",
+    "no_complete_reason",
     "prune_policies",
     "top_trials",
 ]
@@ -83,6 +86,42 @@ def top_trials(study: optuna.Study, k: int | None = None) -> list[FrozenTrial]:
         key=lambda t: (sign * float(t.value), t.number),  # type: ignore[arg-type]
     )
     return ranked if k is None else ranked[:k]
+
+
+FAIL_REASON_ATTR = "fail_reason"
+"""Trial user attr: the error a FAIL trial ended with (``RuntimeError: …``). Set only for trials
+that failed by an error of their own, not for a killed worker's (those are retried)."""
+
+
+def _pruner_name(study: optuna.Study) -> str:
+    stored = study.user_attrs.get("spec")
+    name = stored.get("pruner", {}).get("name") if isinstance(stored, dict) else None
+    return str(name) if name else type(study.pruner).__name__
+
+
+def no_complete_reason(study: optuna.Study) -> str | None:
+    """None when the study has a COMPLETE trial; else one line saying why it has none.
+
+    E.g. ``study 'q' has no COMPLETE trial: 8 pruned (by MedianPruner), 0 failed`` or
+    ``…: 0 pruned, 3 failed (RuntimeError: boom)``: the pruner that stopped the trials, or the
+    error most of the failed trials ended with.
+    """
+    trials = fresh_trials(study)
+    if any(t.state == TrialState.COMPLETE for t in trials):
+        return None
+    pruned = sum(t.state == TrialState.PRUNED for t in trials)
+    failed = [t for t in trials if t.state == TrialState.FAIL]
+    line = f"study {study.study_name!r} has no COMPLETE trial: {pruned} pruned"
+    line += f" (by {_pruner_name(study)})" if pruned else ""
+    line += f", {len(failed)} failed"
+    cause = failure_cause(failed)
+    return line + (f" ({cause})" if cause else "")
+
+
+def failure_cause(trials: Sequence[FrozenTrial]) -> str | None:
+    """The error most of ``trials`` failed with (their ``fail_reason``), else None."""
+    reasons = [str(t.user_attrs[FAIL_REASON_ATTR]) for t in trials if t.user_attrs.get(FAIL_REASON_ATTR)]
+    return max(reasons, key=reasons.count) if reasons else None
 
 
 def _write(study: optuna.Study, trial: FrozenTrial, attrs: dict[str, Any]) -> None:

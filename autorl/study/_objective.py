@@ -20,7 +20,9 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import optuna
+from optuna.trial import TrialState
 
+from autorl._redact import redact_text
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import (
     CoupledCVAEConfig,
@@ -31,13 +33,31 @@ from autorl.policy import (
     PolicyEvaluator,
 )
 from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
-from autorl.study._keep import keep_policy
+from autorl.study._keep import FAIL_REASON_ATTR, keep_policy
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._space import suggest
 from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
 
-__all__ = ["Objective", "SearchSpace", "TrialReporter"]
+__all__ = ["Objective", "SearchSpace", "TrialReporter", "fail_reason", "spent_trials"]
+
+
+def fail_reason(exc: BaseException, *, storage_url: str | None = None) -> str:
+    """The one line a trial that failed with ``exc`` records as its ``fail_reason`` (passwords masked)."""
+    from autorl._db import root_cause
+
+    cause = root_cause(exc)
+    lines = str(cause).strip().splitlines()
+    return redact_text(f"{type(cause).__name__}: {lines[0] if lines else ''}".rstrip(": "), [storage_url or ""])
+
+
+def spent_trials(study: optuna.Study) -> int:
+    """Trials that spent the study's budget: COMPLETE, PRUNED, and FAIL by an error of their own
+    (``fail_reason``), so a study whose every trial fails ends instead of asking for more. A killed
+    worker's trial (FAIL without a reason) is retried as a new trial, and does not count."""
+    trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))
+    return sum(1 for t in trials if t.state != TrialState.FAIL or FAIL_REASON_ATTR in t.user_attrs)
+
 
 SearchSpace = Callable[[optuna.Trial], dict[str, Any]]
 """A user's policy/critic space: returns ``PolicyConfig`` keyword arguments for a trial."""
@@ -190,6 +210,15 @@ class Objective:
         )
 
     def __call__(self, trial: optuna.Trial) -> float:
+        try:
+            return self._trial(trial)
+        except optuna.TrialPruned:
+            raise
+        except Exception as exc:  # FAIL, with the reason the study summary names
+            trial.set_user_attr(FAIL_REASON_ATTR, fail_reason(exc, storage_url=self.storage_url))
+            raise
+
+    def _trial(self, trial: optuna.Trial) -> float:
         latent, config = self.suggest(trial)
         run_spec = self.run_spec(latent, config)
         reporter = self.reporter(trial, run_spec)

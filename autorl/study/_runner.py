@@ -55,18 +55,16 @@ from autorl.study._identity import (
     spec_changed_message,
     spec_hash,
 )
-from autorl.study._keep import PolicyPruner
+from autorl.study._keep import PolicyPruner, failure_cause, no_complete_reason
 from autorl.study._ledger import Ledger, compute_report
 from autorl.study._notes import annotate_registry, annotate_study
-from autorl.study._objective import Objective, SearchSpace
+from autorl.study._objective import Objective, SearchSpace, spent_trials
 from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._reaper import mark_study, reap_orphans
 from autorl.study._spec import StudySpec
 from autorl.study._workers import register_worker
 
 __all__ = ["StudySummary", "join_study", "prepare_dataset", "reap_orphans", "run_study", "summarize_study"]
-
-_COUNTED = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
 def prepare_dataset(spec: StudySpec, *, progress: bool = True) -> OfflineDataset:
@@ -98,10 +96,6 @@ def _data_attrs(spec: StudySpec, dataset: OfflineDataset) -> dict[str, Any]:
         "objective": spec.objective.kind,
         "simulator": spec.evaluation.env,
     }
-
-
-def _counted(study: optuna.Study) -> int:
-    return len(study.get_trials(deepcopy=False, states=_COUNTED))
 
 
 def _make_study(
@@ -156,13 +150,12 @@ def _optimize(
             before_ask=lambda: _reap_quietly(study, objective.spec),
         )
         return
-    stop = optuna.study.MaxTrialsCallback(n_trials, states=_COUNTED)
-    callbacks: list[Any] = [stop]
+    callbacks: list[Any] = []
     keep = objective.spec.storage.keep
     if keep.keeps_any:
         callbacks.append(PolicyPruner(objective.registry.store, keep, log=objective.log))
     deadline = None if timeout is None else time.monotonic() + timeout
-    while _counted(study) < n_trials:
+    while spent_trials(study) < n_trials:
         if deadline is not None and time.monotonic() >= deadline:
             break
         _reap_quietly(study, objective.spec)
@@ -171,7 +164,7 @@ def _optimize(
                 objective,
                 n_trials=1,
                 callbacks=callbacks,
-                catch=(),
+                catch=(Exception,),  # a trial's error fails that trial (its fail_reason), as in a batch
                 gc_after_trial=True,
             )
         except (UnboundLocalError, AssertionError) as exc:  # Optuna issue #5280: storage errors in disguise
@@ -319,7 +312,10 @@ def finish_study(
     seeds, then the dashboard notes of the study and of the CVAE registry."""
     say = log or (lambda _m: None)
     ev = spec.evaluation
-    if ev.test_top_k > 0 and spec.storage.keep.keeps_any:
+    nothing = no_complete_reason(study)
+    if nothing is not None and ev.test_top_k > 0:
+        say(f"{nothing}: held-out tests skipped (nothing to test)")
+    elif ev.test_top_k > 0 and spec.storage.keep.keeps_any:
         say(f"testing the top {ev.test_top_k} trials on held-out seeds {ev.test_seeds[0]}…{ev.test_seeds[-1]}")
         test_trials(
             study,
@@ -395,6 +391,10 @@ class StudySummary:
     """Tuning vs held-out test score of the top trials (:func:`~autorl.study.summarize_tests`)."""
     data: dict[str, Any] | None = None
     """The study's data attrs: objective, whether the success term applies, the source."""
+    no_complete: str | None = None
+    """Why the study has no COMPLETE trial (:func:`~autorl.study.no_complete_reason`); None when it has one."""
+    failure: str | None = None
+    """The error most FAIL trials ended with (their ``fail_reason``); None when none failed by an error."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -419,4 +419,6 @@ def summarize_study(study: optuna.Study, storage_url: str) -> StudySummary:
         compute=compute_report(storage_url, study.study_name).totals,
         tests=summarize_tests(study).to_dict(),
         data=study.user_attrs.get(DATA_ATTR),
+        no_complete=no_complete_reason(study),
+        failure=failure_cause([t for t in trials if t.state == TrialState.FAIL]),
     )

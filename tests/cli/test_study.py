@@ -97,7 +97,10 @@ def test_a_clean_run_leaves_no_sqlite_wal_or_shm_files(spec_data: Any, tmp_path:
 
     import yaml
 
-    data = spec_data(budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 2})
+    data = spec_data(
+        budget={"policy_steps": 10, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 2},
+        evaluation={"test_top_k": 2},
+    )
     path = tmp_path / "spec.yaml"
     path.write_text(yaml.safe_dump(data))
     done = subprocess.run(

@@ -64,7 +64,10 @@ def test_batch_of_four_with_pruning_refills_slots(spec_data: Any) -> None:
 
 def test_batched_member_equals_the_single_trial_path(spec_data: Any, tmp_path: Path) -> None:
     """Same params, same seed: a trial trained in a batch of 2 gets the value the single-trial loop gets."""
-    data = spec_data(budget={"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 2})
+    data = spec_data(
+        budget={"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 2, "n_trials": 2},
+        evaluation={"test_top_k": 2},
+    )
     spec = parse_spec(data)
     params = [{"delta": 0.05, "actor_learning_rate": 1e-4}, {"delta": 0.05, "actor_learning_rate": 5e-4}]
 

@@ -122,7 +122,7 @@ def test_test_trials_refuse_overlapping_seeds_and_missing_policies(url: str, tin
     ):
         run_tests(study, tiny_spec, top_k=3, artifact_store=store)
     empty = optuna.create_study(study_name="empty", storage=url, direction="maximize")
-    with pytest.raises(AutorlError, match="no COMPLETE trial to test"):
+    with pytest.raises(AutorlError, match=r"no COMPLETE trial: .*nothing to test"):
         run_tests(empty, tiny_spec, artifact_store=store)
 
 
