@@ -154,18 +154,32 @@ def test_eight_processes_train_once(db_url: str, dataset_path: Path, tmp_path: P
     procs += [Proc([*args, "--consumer", f"worker-{i}"], tmp_path, f"p{i}") for i in range(8)]
     results = [p.result() for p in procs]
 
+    # the property: one key, one completed training, seven reuses, one payload. How many leases
+    # that took is timing (a starved builder's 2 s lease may expire and be taken over), so the
+    # generation is bounded, not pinned, and the lease protocol's invariants are checked instead.
     keys = {r["key"] for r in results}
     assert len(keys) == 1, keys
     assert sorted(r["reused"] for r in results) == [False] + [True] * 7
     assert len({r["artifact_id"] for r in results}) == 1  # everyone loaded the one payload
     assert len({r["steps"] for r in results}) == 1
     rows, uses = _rows(db_url)
-    assert [(r["status"], r["generation"], r["failures"]) for r in rows] == [("ready", 1, 0)]
+    assert len(rows) == 1 and rows[0]["status"] == "ready", rows
+    row = rows[0]
+    abandoned = row["generation"] - 1
+    assert row["failures"] == abandoned  # every takeover counted the build it abandoned
+    assert abandoned <= 3, f"{abandoned} builds abandoned: takeovers cascade (lease renewed too rarely?)"
+    assert sum(bool(r["superseded"]) for r in results) <= abandoned  # only a lost lease supersedes a builder
     assert sorted(u["reused"] for u in uses) == [False] + [True] * 7
+    assert len({u["consumer"] for u in uses}) == 8  # one use row per consumer, none double-counted
     assert [p.name for p in artifacts.iterdir()] == [results[0]["artifact_id"]]
+    # seconds lost to abandoned builds: each is at most one build plus its lease running out
+    winner = next(r for r in results if not r["reused"])
+    slowest = max(r["call_seconds"] for r in results)
+    lease = float(ENV["AUTORL_CVAE_LEASE_SECONDS"])
+    assert slowest - winner["call_seconds"] <= abandoned * (winner["call_seconds"] + 2 * lease) + 60
     print(
-        f"\n8 processes ({db_url.split(':')[0]}): 1 trained {results[0]['steps']} steps "
-        f"({results[0]['stop_reason']}), 7 reused; call seconds "
+        f"\n8 processes ({db_url.split(':')[0]}): 1 trained {winner['steps']} steps "
+        f"({winner['stop_reason']}), 7 reused, {abandoned} abandoned builds; call seconds "
         f"{sorted(round(r['call_seconds'], 1) for r in results)}"
     )
 
