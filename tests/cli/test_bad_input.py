@@ -267,6 +267,7 @@ def silent_server() -> Any:
     sock.close()
 
 
+@pytest.mark.timeout(60)  # without a connect timeout the check waited forever
 @pytest.mark.parametrize("how", ["env", "spec"])
 def test_an_unresponsive_database_fails_within_the_connect_timeout(
     tmp_path: Path, spec_data: Any, reach_h5: Path, silent_server: str, how: str, monkeypatch: pytest.MonkeyPatch
