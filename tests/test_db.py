@@ -12,17 +12,17 @@ import pytest
 import sqlalchemy as sa
 
 import autorl._db as db
+import autorl._optuna_compat as compat
 from autorl._db import (
     HeartbeatSettings,
     check_url,
     create_engine,
     engine_kwargs_for,
     insert_ignore,
-    open_optuna_storage,
     retrying,
     root_cause,
 )
-from autorl._optuna_compat import rdb_engine
+from autorl._optuna_compat import open_optuna_storage, rdb_engine
 from autorl.errors import ConfigError, RegistryError
 
 
@@ -73,9 +73,29 @@ def test_missing_driver_is_a_registry_error() -> None:
         create_engine("postgresql+nosuchdriver://u@localhost/db")
 
 
-def test_engine_kwargs_measured_settings() -> None:
+def test_engine_kwargs_measured_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("AUTORL_DB_CONNECT_TIMEOUT", raising=False)
     assert engine_kwargs_for("sqlite:///x.db") == {"connect_args": {"timeout": 60}}
-    assert engine_kwargs_for("postgresql+psycopg2://u@h/db") == {"pool_pre_ping": True}
+    expected = {"pool_pre_ping": True, "connect_args": {"connect_timeout": 10}}
+    assert engine_kwargs_for("postgresql+psycopg2://u@h/db") == expected
+
+
+def test_the_connect_timeout_comes_from_the_spec_then_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("AUTORL_DB_CONNECT_TIMEOUT", "2.5")
+    assert db.connect_timeout() == 2.5
+    assert engine_kwargs_for("postgresql://u@h/db")["connect_args"] == {"connect_timeout": 3}  # whole seconds
+    try:
+        db.set_connect_timeout(7)
+        assert db.connect_timeout() == 7
+    finally:
+        db.set_connect_timeout(None)
+    assert db.connect_timeout() == 2.5
+    with pytest.raises(ConfigError, match="connect_timeout: must be > 0"):
+        db.set_connect_timeout(0)
+    for bad in ("soon", "0", "-1", "nan"):
+        monkeypatch.setenv("AUTORL_DB_CONNECT_TIMEOUT", bad)
+        with pytest.raises(RegistryError, match="AUTORL_DB_CONNECT_TIMEOUT"):
+            db.connect_timeout()
 
 
 def test_sqlite_engine_uses_wal_and_a_busy_timeout(tmp_path: Path) -> None:
@@ -407,10 +427,10 @@ def _flaky(monkeypatch: pytest.MonkeyPatch, name: str, *, fails: int = 1, commit
 def test_open_optuna_storage_returns_the_retrying_storage(storage: Any, tmp_path: Path) -> None:
     import pickle
 
-    assert isinstance(storage, db.RetryingRDBStorage) and isinstance(storage, optuna.storages.RDBStorage)
+    assert isinstance(storage, compat.RetryingRDBStorage) and isinstance(storage, optuna.storages.RDBStorage)
     optuna.create_study(study_name="p", storage=storage)
     clone = pickle.loads(pickle.dumps(storage))  # Optuna pickles storages (e.g. to other processes)
-    assert isinstance(clone, db.RetryingRDBStorage)
+    assert isinstance(clone, compat.RetryingRDBStorage)
     assert [s.study_name for s in clone.get_all_studies()] == ["p"]
     rdb_engine(clone).dispose()
 
@@ -489,7 +509,7 @@ def test_trial_creation_is_retried_without_duplicates(storage: Any, monkeypatch:
     second = study.ask()
     trials = study.get_trials()
     assert [t.number for t in trials] == [trial.number, second.number] == [0, 1]
-    tokens = {t.system_attrs[db.CREATE_TOKEN_ATTR] for t in trials}
+    tokens = {t.system_attrs[compat.CREATE_TOKEN_ATTR] for t in trials}
     assert len(tokens) == 2
     assert all(t.state == optuna.trial.TrialState.RUNNING for t in trials)
 

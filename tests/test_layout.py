@@ -41,7 +41,7 @@ BOTTOM = {
 """The bottom of the house and the third-party packages each may import (besides the stdlib)."""
 
 OPTUNA_PRIVATE_ATTRS = {"_storage", "_study_id", "_trial_id", "_backend", "_base_path", "_VersionManager"}
-"""Private Optuna attributes that only :mod:`autorl._optuna_compat` may touch."""
+"""Private Optuna attributes that only :mod:`autorl._optuna_compat` (a package) may touch."""
 
 ROOT = Path(autorl.__file__).parent
 
@@ -106,8 +106,8 @@ def test_nothing_imports_the_cli() -> None:
 def test_bottom_modules_import_only_the_stdlib_and_their_packages() -> None:
     offenders = []
     for name, allowed in BOTTOM.items():
-        path = ROOT / f"{name}.py"
-        for module in _imports(path):
+        paths = sorted((ROOT / name).rglob("*.py")) if (ROOT / name).is_dir() else [ROOT / f"{name}.py"]
+        for module in (m for path in paths for m in _imports(path)):
             top = module.split(".")[0]
             if top == "autorl":
                 if _stage(module) not in BOTTOM:
@@ -121,7 +121,7 @@ def test_only_the_compat_module_touches_optuna_private_names() -> None:
     offenders = []
     for path in ROOT.rglob("*.py"):
         rel = path.relative_to(ROOT).as_posix()
-        if rel == "_optuna_compat.py":
+        if rel.startswith("_optuna_compat/"):
             continue
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
@@ -147,3 +147,153 @@ def test_study_and_reproduce_are_siblings() -> None:
         for path in (ROOT / own).rglob("*.py"):
             crossing += [f"{own}/{path.name} imports {m}" for m in _imports(path) if _stage(m) == other]
     assert crossing == []
+
+
+def _module_name(path: Path, root: Path) -> str:
+    parts = list(path.relative_to(root.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _circles(root: Path) -> list[list[str]]:
+    """Import circles among the modules of the package at ``root``: strongly connected sets of
+    modules that import each other, directly or not (function-level imports count, as a reader
+    of one module must read the other). ``from pkg.mod import name`` is an edge to ``pkg.mod.name``
+    when that is a module, else to ``pkg.mod``."""
+    files = {_module_name(p, root): p for p in root.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        targets = set()
+        for module in _imports_under(path, root):
+            while module and module not in files:
+                module = module.rpartition(".")[0]
+            if module and module != name:
+                targets.add(module)
+        graph[name] = targets
+    # Tarjan's strongly connected components
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            scc = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                scc.append(w)
+                if w == v:
+                    break
+            if len(scc) > 1:
+                out.append(sorted(scc))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def _imports_under(path: Path, root: Path) -> set[str]:
+    """:func:`_imports` for a package anywhere (``root``), package imports counted as their modules."""
+    tree = ast.parse(path.read_text())
+    package = _module_name(path, root).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - (node.level - 1)]
+                module = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                module = node.module or ""
+            out.add(module)
+            out.update(f"{module}.{alias.name}" for alias in node.names)
+    return out
+
+
+def test_no_import_circles_inside_the_package() -> None:
+    """Every package has a bottom: no modules that import each other (``python -m tests.test_layout`` lists them)."""
+    assert _circles(ROOT) == []
+
+
+def test_the_circle_check_finds_a_planted_circle(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "_a.py").write_text("from pkg.sub._b import helper\n")
+    (pkg / "sub" / "_b.py").write_text("def helper():\n    from pkg.sub import _c\n")  # function-level counts
+    (pkg / "sub" / "_c.py").write_text("from . import _a\n")  # relative imports count
+    (pkg / "_d.py").write_text("from pkg.sub._a import x\n")  # imports into the circle: not part of it
+    assert _circles(pkg) == [["pkg.sub._a", "pkg.sub._b", "pkg.sub._c"]]
+
+
+def _private_overrides(root: Path, *, allowed: str) -> list[str]:
+    """Classes outside the ``allowed`` folder of ``root`` that subclass an Optuna class and define an
+    underscore method: an override of Optuna's private API, or a private name a later Optuna may
+    take and so silently override (dunders aside)."""
+    offenders = []
+    for path in root.rglob("*.py"):
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith(f"{allowed}/"):
+            continue
+        tree = ast.parse(path.read_text())
+        optuna_names = {"optuna"}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "optuna":
+                optuna_names.update(alias.asname or alias.name for alias in node.names)
+            elif isinstance(node, ast.Import):
+                optuna_names.update(
+                    (a.asname or a.name).split(".")[0] for a in node.names if a.name.startswith("optuna")
+                )
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.ClassDef):
+                continue
+            bases = [ast.unparse(b).split(".")[0] for b in node.bases]
+            if not any(b in optuna_names for b in bases):
+                continue
+            for item in node.body:
+                dunder = item.name.startswith("__") and item.name.endswith("__") if hasattr(item, "name") else True
+                if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef)) and item.name.startswith("_") and not dunder:
+                    offenders.append(f"{rel}:{item.lineno} {node.name}.{item.name}")
+    return sorted(offenders)
+
+
+def test_only_the_compat_package_overrides_optuna_private_methods() -> None:
+    assert _private_overrides(ROOT, allowed="_optuna_compat") == []
+    # the storage that does override them is inside it
+    assert len(_private_overrides(ROOT, allowed="no-such-folder")) >= 5
+
+
+def test_the_override_check_finds_a_planted_override(tmp_path: Path) -> None:
+    (tmp_path / "_x.py").write_text(
+        "import optuna\nfrom optuna.storages import RDBStorage as R\n"
+        "class A(optuna.storages.RDBStorage):\n    def _get_trials(self): ...\n    def __init__(self): ...\n"
+        "class B(R):\n    def _create_new_trial(self): ...\n    def public(self): ...\n"
+        "class C:\n    def _private(self): ...\n"
+    )
+    assert _private_overrides(tmp_path, allowed="_optuna_compat") == [
+        "_x.py:4 A._get_trials",
+        "_x.py:7 B._create_new_trial",
+    ]
+
+
+if __name__ == "__main__":  # the import circles of autorl/, one per line (exit 1 when there are any)
+    found = _circles(ROOT)
+    for circle in found:
+        print("circle: " + " -> ".join(circle))
+    print(f"{len(found)} import circles among the modules of {ROOT}")
+    raise SystemExit(1 if found else 0)

@@ -15,7 +15,8 @@ import pytest
 import sqlalchemy as sa
 
 from autorl import _optuna_compat as compat
-from autorl._db import HeartbeatSettings, open_optuna_storage
+from autorl._db import HeartbeatSettings
+from autorl._optuna_compat import open_optuna_storage
 from autorl.latent import InMemoryArtifactStore
 
 
@@ -177,14 +178,12 @@ def test_cached_storage_calls_the_private_methods_the_retrying_storage_overrides
 ) -> None:
     """``optuna.storages._CachedStorage`` reaches its ``RDBStorage`` backend through these private
     methods (``_create_new_trial``, ``_get_trials``, ``_set_trial_param``, ``_get_best_trial_id``,
-    ``_get_stale_trial_ids``; Optuna 4.9.0); ``autorl._db.RetryingRDBStorage`` overrides each to
+    ``_get_stale_trial_ids``; Optuna 4.9.0); ``autorl._optuna_compat.RetryingRDBStorage`` overrides each to
     retry blips, so a rename would silently drop the retries of a running trial's calls."""
     import warnings
 
-    from autorl import _db
-
     storage = open_optuna_storage(url, heartbeat=HeartbeatSettings(interval=60))
-    cls = _db.RetryingRDBStorage
+    cls = compat.RetryingRDBStorage
     assert name in vars(cls) and callable(getattr(optuna.storages.RDBStorage, name))
     study = optuna.create_study(study_name="cached", storage=storage, direction="maximize")
     assert isinstance(compat.study_storage(study), optuna.storages._CachedStorage)

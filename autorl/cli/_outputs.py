@@ -81,7 +81,7 @@ def open_study(study_name: str, storage: str, artifacts: Path | None, spec_file:
     """
     import optuna
 
-    from autorl._db import open_optuna_storage
+    from autorl._optuna_compat import open_optuna_storage
     from autorl._redact import redact_url
     from autorl.cli._data import sqlite_path
     from autorl.errors import AutorlError

@@ -197,7 +197,7 @@ def compute(
     if json_out:
         import optuna
 
-        from autorl._db import open_optuna_storage
+        from autorl._optuna_compat import open_optuna_storage
         from autorl.study import summarize_tests
 
         loaded = optuna.load_study(study_name=study, storage=open_optuna_storage(storage))

@@ -17,22 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from autorl.data._tasks import FetchTask, GymTask, Task, resolve_task
+from autorl.data._tasks import FetchTask, GymTask, Task, register_fetch_envs, resolve_task
 
 __all__ = ["flatten_for", "flatten_observation", "make_env", "register_fetch_envs"]
-
-
-def register_fetch_envs() -> None:
-    """Register gymnasium-robotics' envs with Gymnasium (idempotent)."""
-    import warnings
-
-    import gymnasium as gym
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import gymnasium_robotics
-
-    gym.register_envs(gymnasium_robotics)
 
 
 def _reset_sim_restoring_initial_state(self: Any) -> bool:

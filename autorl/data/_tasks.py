@@ -34,6 +34,7 @@ __all__ = [
     "ObservationLayout",
     "Task",
     "fetch_task",
+    "register_fetch_envs",
     "resolve_fetch_task",
     "resolve_task",
     "task_names",
@@ -265,11 +266,22 @@ def _space_text(space: Any) -> str:
     return type(space).__name__ + (f"{tuple(space.shape)}" if getattr(space, "shape", None) else "")
 
 
+def register_fetch_envs() -> None:
+    """Register gymnasium-robotics' envs with Gymnasium (idempotent; :mod:`autorl.data._envs` makes them)."""
+    import warnings
+
+    import gymnasium as gym
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+
+
 @functools.lru_cache(maxsize=64)
 def _gym_task(env_id: str) -> GymTask:
     import gymnasium as gym
-
-    from autorl.data._envs import register_fetch_envs
 
     register_fetch_envs()
     try:

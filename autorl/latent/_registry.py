@@ -73,9 +73,9 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import sqlalchemy as sa
 
-from autorl._db import create_engine, open_optuna_storage, retry_seconds, retry_transient, retrying, root_cause
+from autorl._db import create_engine, retry_seconds, retry_transient, retrying, root_cause
 from autorl._fs import canonical_json
-from autorl._optuna_compat import rdb_engine, study_id, study_storage
+from autorl._optuna_compat import open_optuna_storage, rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
 from autorl.errors import ArtifactError, RegistryError
 from autorl.latent._artifact import CVAEArtifact

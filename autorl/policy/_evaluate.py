@@ -54,6 +54,7 @@ __all__ = [
     "EvaluationResult",
     "Evaluator",
     "MemberActFn",
+    "OPEResult",
     "PolicyEvaluator",
     "default_n_envs",
     "episode_reset_seed",
@@ -108,6 +109,46 @@ def default_n_envs(n_total: int, workers: int | None = None) -> int:
     return max(1, min(n_total, 10 * workers))
 
 
+@dataclass(frozen=True, kw_only=True)
+class OPEResult:
+    """One FQE estimate of one policy (:mod:`autorl.policy._ope` makes it; an :class:`EvaluationResult` carries it)."""
+
+    value: float
+    """Mean Q̂(s₀, π(s₀)) over held-out episodes."""
+    soft_opc: float | None
+    """Soft-OPC on the held-out transitions (``None``: the data has no success)."""
+    steps: int
+    seconds: float
+    n_episodes: int
+    """Held-out episodes it was fitted on."""
+
+    def metrics(self) -> dict[str, float]:
+        out = {"ope/fqe_value": self.value, "ope/seconds": self.seconds}
+        if self.soft_opc is not None:
+            out["ope/soft_opc"] = self.soft_opc
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "value": self.value,
+            "soft_opc": self.soft_opc,
+            "steps": self.steps,
+            "seconds": self.seconds,
+            "n_episodes": self.n_episodes,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OPEResult:
+        soft = data.get("soft_opc")
+        return cls(
+            value=float(data["value"]),
+            soft_opc=None if soft is None else float(soft),
+            steps=int(data["steps"]),
+            seconds=float(data["seconds"]),
+            n_episodes=int(data["n_episodes"]),
+        )
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class EvaluationResult:
     """Every episode of one evaluation, and the paper's statistic over them.
@@ -133,8 +174,8 @@ class EvaluationResult:
     """Sub-envs (worker processes when async) of the vector env."""
     vectorization: str = "sync"
     """``sync`` or ``async``."""
-    ope: Any = None
-    """The off-policy estimate of the same policy (an :class:`~autorl.policy.OPEResult`) when the
+    ope: OPEResult | None = None
+    """The off-policy estimate of the same policy (an :class:`OPEResult`) when the
     run scores with FQE; ``None`` otherwise. With ``evaluation: none`` the episode arrays are empty."""
 
     @property
@@ -222,8 +263,6 @@ class EvaluationResult:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EvaluationResult:
-        from autorl.policy._ope import OPEResult
-
         ope = data.get("ope")
         return cls(
             ope=None if ope is None else OPEResult.from_dict(ope),

@@ -34,7 +34,7 @@ import numpy.typing as npt
 
 from autorl._validate import number
 from autorl.data import OfflineDataset
-from autorl.policy._evaluate import ActFn, EvaluationResult, MemberActFn, PolicyEvaluator
+from autorl.policy._evaluate import ActFn, EvaluationResult, MemberActFn, OPEResult, PolicyEvaluator
 
 __all__ = ["OPEConfig", "OPEResult", "OfflineEvaluator", "fqe_score"]
 
@@ -64,46 +64,6 @@ class OPEConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-@dataclass(frozen=True, kw_only=True)
-class OPEResult:
-    """One FQE estimate of one policy."""
-
-    value: float
-    """Mean Q̂(s₀, π(s₀)) over held-out episodes."""
-    soft_opc: float | None
-    """Soft-OPC on the held-out transitions (``None``: the data has no success)."""
-    steps: int
-    seconds: float
-    n_episodes: int
-    """Held-out episodes it was fitted on."""
-
-    def metrics(self) -> dict[str, float]:
-        out = {"ope/fqe_value": self.value, "ope/seconds": self.seconds}
-        if self.soft_opc is not None:
-            out["ope/soft_opc"] = self.soft_opc
-        return out
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "value": self.value,
-            "soft_opc": self.soft_opc,
-            "steps": self.steps,
-            "seconds": self.seconds,
-            "n_episodes": self.n_episodes,
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> OPEResult:
-        soft = data.get("soft_opc")
-        return cls(
-            value=float(data["value"]),
-            soft_opc=None if soft is None else float(soft),
-            steps=int(data["steps"]),
-            seconds=float(data["seconds"]),
-            n_episodes=int(data["n_episodes"]),
-        )
 
 
 class _ActImpl:

@@ -16,6 +16,7 @@ from autorl.report._heldout import (
     retrain_info_from_trials,
     write_retrain_figure,
 )
+from autorl.report._html import figures_to_html
 from autorl.report._k_sensitivity import KSensitivityInfo, KSensitivitySeries, k_sensitivity_info, plot_k_sensitivity
 from autorl.report._loss import LossCurveLine, LossCurvesInfo, loss_curves_info, plot_loss_curves
 from autorl.report._paper import (
@@ -36,7 +37,6 @@ from autorl.report._png import png_unavailable, write_pngs
 from autorl.report._study import (
     ComputeSavedInfo,
     compute_saved_info,
-    figures_to_html,
     plot_compute_saved,
     serve_dashboard,
     write_study_report,

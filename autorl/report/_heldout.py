@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from autorl._fs import atomic_write_text
-from autorl.report._html import escape_text
+from autorl.report._html import escape_text, figures_to_html
 from autorl.report._loss import palette_color
 
 if TYPE_CHECKING:
@@ -326,8 +326,6 @@ def heldout_figures(study: optuna.Study) -> list[tuple[str, Any]]:
 
 def write_retrain_figure(result: RetrainResult, path: str | os.PathLike[str]) -> Path:
     """The ``autorl retrain`` page (plotly.js inlined: opens offline), written atomically."""
-    from autorl.report._study import figures_to_html
-
     target = Path(path)
     info = retrain_info([result])
     heading = f"Trial {result.trial}: {len(result.runs)} retrainings on the test seeds"

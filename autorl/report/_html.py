@@ -11,8 +11,9 @@ such text; our own markup (``<br>``, ``<sup>``) is added around it afterwards. P
 from __future__ import annotations
 
 import html
+from typing import Any
 
-__all__ = ["escape_text"]
+__all__ = ["escape_text", "figures_to_html"]
 
 
 def escape_text(value: object) -> str:
@@ -26,3 +27,19 @@ def escape_text(value: object) -> str:
         '&lt;script&gt;alert(1)&lt;/script&gt;'
     """
     return html.escape(str(value), quote=False)
+
+
+def figures_to_html(figures: list[tuple[str, Any]], *, title: str) -> str:
+    """One self-contained page (plotly.js inlined once, so it opens offline).
+
+    ``title`` and the headings are plain text (HTML-escaped here): a study called
+    ``<script>…`` shows as that text. Plotly writes each figure's data as JSON with ``<``, ``>``
+    and ``/`` escaped, so no figure text can close the page's script tags either.
+    """
+    safe_title = escape_text(title)
+    parts = [f"<html><head><meta charset='utf-8'><title>{safe_title}</title></head><body><h1>{safe_title}</h1>"]
+    for i, (heading, fig) in enumerate(figures):
+        parts.append(f"<h2>{escape_text(heading)}</h2>")
+        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
+    parts.append("</body></html>")
+    return "\n".join(parts)

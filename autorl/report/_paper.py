@@ -30,11 +30,10 @@ from typing import Any
 
 from autorl._fs import atomic_write_text
 from autorl.latent import LossCurve
-from autorl.report._html import escape_text
+from autorl.report._html import escape_text, figures_to_html
 from autorl.report._k_sensitivity import plot_k_sensitivity
 from autorl.report._loss import LossCurveLine, LossCurvesInfo, palette_color, plot_loss_curves
 from autorl.report._png import write_pngs
-from autorl.report._study import figures_to_html
 from autorl.reproduce import ReproduceResult
 
 __all__ = [

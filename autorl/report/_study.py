@@ -21,19 +21,18 @@ from typing import Any
 
 import numpy as np
 
-from autorl._db import open_optuna_storage
 from autorl._fs import atomic_write_text
+from autorl._optuna_compat import open_optuna_storage
 from autorl._redact import redact_url
 from autorl.latent import CVAEArtifact, CVAERegistry
 from autorl.report._heldout import heldout_figures
-from autorl.report._html import escape_text
+from autorl.report._html import escape_text, figures_to_html
 from autorl.report._loss import loss_curves_info, plot_loss_curves
 from autorl.study import ComputeReport, compute_report
 
 __all__ = [
     "ComputeSavedInfo",
     "compute_saved_info",
-    "figures_to_html",
     "plot_compute_saved",
     "serve_dashboard",
     "write_study_report",
@@ -72,22 +71,6 @@ def plot_compute_saved(info: ComputeSavedInfo) -> Any:
     fig.add_trace(go.Scatter(x=x, y=info.cvae_seconds_saved, name="CVAE seconds saved by reuse", line={"dash": "dot"}))
     fig.update_layout(title="Compute over trials (cumulative)", xaxis_title="trial", yaxis_title="seconds")
     return fig
-
-
-def figures_to_html(figures: list[tuple[str, Any]], *, title: str) -> str:
-    """One self-contained page (plotly.js inlined once, so it opens offline).
-
-    ``title`` and the headings are plain text (HTML-escaped here): a study called
-    ``<script>…`` shows as that text. Plotly writes each figure's data as JSON with ``<``, ``>``
-    and ``/`` escaped, so no figure text can close the page's script tags either.
-    """
-    safe_title = escape_text(title)
-    parts = [f"<html><head><meta charset='utf-8'><title>{safe_title}</title></head><body><h1>{safe_title}</h1>"]
-    for i, (heading, fig) in enumerate(figures):
-        parts.append(f"<h2>{escape_text(heading)}</h2>")
-        parts.append(fig.to_html(full_html=False, include_plotlyjs=(i == 0)))
-    parts.append("</body></html>")
-    return "\n".join(parts)
 
 
 def write_study_report(

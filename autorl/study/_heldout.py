@@ -37,7 +37,7 @@ from autorl.study._keep import (
     no_complete_reason,
     top_trials,
 )
-from autorl.study._spec import StudySpec
+from autorl.study._spec import StudySpec, validate_test_seeds
 
 if TYPE_CHECKING:
     from optuna.trial import FrozenTrial
@@ -70,35 +70,6 @@ Vectorization = Literal["auto", "sync", "async"]
 def default_test_seeds() -> tuple[int, ...]:
     """10 seeds from 100 (``100 … 109``): apart from every budget preset's tuning seeds."""
     return tuple(range(DEFAULT_TEST_SEED, DEFAULT_TEST_SEED + DEFAULT_N_TEST_SEEDS))
-
-
-def validate_test_seeds(
-    tuning: EvaluationConfig, test_seeds: Sequence[int], *, field: str = "evaluation.test_seeds"
-) -> tuple[int, ...]:
-    """``test_seeds`` as a tuple, checked: non-empty, distinct integers ≥ 0, none a tuning seed.
-
-    Raises:
-        SpecError: one line naming ``field``, e.g. ``evaluation.test_seeds: must be disjoint
-            from the tuning seeds 0…9, got 5, 100 (5 is a tuning seed)``.
-    """
-    seeds = tuple(test_seeds)
-    if not seeds:
-        raise SpecError(f"{field}: must name at least one seed")
-    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
-    if bad:
-        raise SpecError(f"{field}: must be integers ≥ 0, got {', '.join(map(repr, bad))}")
-    dup = sorted({s for s in seeds if seeds.count(s) > 1})
-    if dup:
-        raise SpecError(f"{field}: must be distinct, got {', '.join(map(str, dup))} more than once")
-    shared = sorted(set(seeds) & set(tuning.seeds))
-    if shared:
-        lo, hi = tuning.seeds[0], tuning.seeds[-1]
-        tuned = f"{lo}…{hi}" if hi != lo else str(lo)
-        raise SpecError(
-            f"{field}: must be disjoint from the tuning seeds {tuned}, got {', '.join(map(str, seeds))} "
-            f"({', '.join(map(str, shared))} {'is a tuning seed' if len(shared) == 1 else 'are tuning seeds'})"
-        )
-    return seeds
 
 
 def tuning_evaluation(spec: StudySpec) -> EvaluationConfig:

@@ -22,22 +22,20 @@ Trial user attrs written here (a public contract, like those of the objective):
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from autorl._optuna_compat import rdb_storage, remove_system_attr, study_id, write_finished_trial_attr
-from autorl._validate import choice, number
 from autorl.errors import AutorlError
 from autorl.latent import resolve_artifact_store
 from autorl.policy import PLASLearner, PolicyConfig
-from autorl.study._spec import StudySpec
+from autorl.study._spec import KeepPolicies, StudySpec
 
 if TYPE_CHECKING:
     from autorl._optuna_compat import ArtifactStore
@@ -138,31 +136,6 @@ def _store(artifact_store: ArtifactStore | str | os.PathLike[str] | None, spec: 
 
 
 # -- policies kept ---------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class KeepPolicies:
-    """Which trials' trained policies a study keeps as artifacts.
-
-    ``all``: every COMPLETE trial's; ``top-k``: those of the ``k`` best COMPLETE trials (a trial
-    that leaves the top k loses its policy); ``none``: no policy is kept. PRUNED and FAILED
-    trials never keep one.
-    """
-
-    mode: Literal["all", "top-k", "none"] = "top-k"
-    k: int = 5
-
-    def __post_init__(self) -> None:
-        choice("KeepPolicies", "mode", self.mode, ("all", "top-k", "none"))
-        number("KeepPolicies", "k", self.k, integer=True, ge=1)
-
-    @property
-    def keeps_any(self) -> bool:
-        """Whether :func:`keep_policy` should be called at all."""
-        return self.mode != "none"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"mode": self.mode, "k": self.k}
-
-
 def keep_policy(
     trial: optuna.Trial,
     learner: PLASLearner,

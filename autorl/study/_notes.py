@@ -161,7 +161,7 @@ def annotate_registry(storage_url: str, artifacts: ArtifactStore | str | os.Path
     """
     import optuna_dashboard
 
-    from autorl._db import open_optuna_storage
+    from autorl._optuna_compat import open_optuna_storage
     from autorl.latent import REGISTRY_STUDY
 
     storage = open_optuna_storage(storage_url)

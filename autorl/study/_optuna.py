@@ -1,24 +1,45 @@
-"""Optuna components by name: samplers and pruners from a spec's ``{name, kwargs}``.
+"""Optuna components by name: samplers and pruners from a ``{name, kwargs}``.
 
-The storage is opened by :func:`autorl._db.open_optuna_storage` (the one factory, with the
-settings measured in DESIGN.md §5).
+The bottom of ``study/``'s spec layer: it takes any object with ``name`` and ``kwargs`` (a spec's
+``sampler``/``pruner`` section, or a :class:`Component`) and imports nothing of the study but the
+workers' seed rule, so the spec (:mod:`autorl.study._spec`) validates its sampler and pruner with it. The storage is opened by
+:func:`autorl._optuna_compat.open_optuna_storage` (the one factory, with the settings measured in DESIGN.md §5).
 """
 
 from __future__ import annotations
 
 import warnings
-from typing import Any, cast
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, cast
 
 import optuna
 
 from autorl.errors import SpecError
-from autorl.study._spec import OptunaComponentSpec
 from autorl.study._workers import worker_seed
 
-__all__ = ["build_pruner", "build_sampler", "uses_wilcoxon"]
+__all__ = ["Component", "ComponentLike", "build_pruner", "build_sampler", "uses_wilcoxon"]
 
 
-def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: Any) -> Any:
+class ComponentLike(Protocol):
+    """An Optuna class name and its keyword arguments (a spec's ``sampler`` or ``pruner``)."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def kwargs(self) -> Mapping[str, Any]: ...
+
+
+@dataclass(frozen=True)
+class Component:
+    """A :class:`ComponentLike` built here (a seeded sampler, a wrapped pruner)."""
+
+    name: str
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+
+def _component(module: Any, kind: str, spec: ComponentLike, **defaults: Any) -> Any:
     cls = getattr(module, spec.name, None)
     base = optuna.samplers.BaseSampler if kind == "sampler" else optuna.pruners.BasePruner
     if not (isinstance(cls, type) and issubclass(cls, base)):
@@ -32,7 +53,7 @@ def _component(module: Any, kind: str, spec: OptunaComponentSpec, **defaults: An
 
 
 def build_sampler(
-    spec: OptunaComponentSpec, *, seed: int | None, worker: int | None = None, concurrent: bool = False
+    spec: ComponentLike, *, seed: int | None, worker: int | None = None, concurrent: bool = False
 ) -> optuna.samplers.BaseSampler:
     """``optuna.samplers.<name>(**kwargs)``, seeded when the sampler takes a seed.
 
@@ -46,7 +67,7 @@ def build_sampler(
     import inspect
 
     if concurrent and spec.name == "TPESampler" and "constant_liar" not in spec.kwargs:
-        spec = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "constant_liar": True})
+        spec = Component(spec.name, {**spec.kwargs, "constant_liar": True})
 
     cls = getattr(optuna.samplers, spec.name, None)
     if not (isinstance(cls, type) and "seed" in inspect.signature(cls).parameters):
@@ -54,31 +75,30 @@ def build_sampler(
     base = spec.kwargs.get("seed", seed)
     if worker is not None and isinstance(base, int) and not isinstance(base, bool):
         base = worker_seed(base, worker)
-    seeded = OptunaComponentSpec(name=spec.name, kwargs={**spec.kwargs, "seed": base})
+    seeded = Component(spec.name, {**spec.kwargs, "seed": base})
     with warnings.catch_warnings():  # constant_liar is "experimental" in Optuna; batched trials rely on it knowingly
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return cast("optuna.samplers.BaseSampler", _component(optuna.samplers, "sampler", seeded))
 
 
-def build_pruner(spec: OptunaComponentSpec) -> optuna.pruners.BasePruner:
-    """``optuna.pruners.<name>(**kwargs)``; ``PatientPruner``'s ``wrapped_pruner`` is itself a spec."""
+def build_pruner(spec: ComponentLike) -> optuna.pruners.BasePruner:
+    """``optuna.pruners.<name>(**kwargs)``; ``PatientPruner``'s ``wrapped_pruner`` is itself a ``{name, kwargs}``."""
     kwargs = dict(spec.kwargs)
     if spec.name == "PatientPruner":
         wrapped = kwargs.pop("wrapped_pruner", None)
+        needs = "PatientPruner needs {name: ..., kwargs: {...}}"
         if not isinstance(wrapped, dict):
-            raise SpecError("pruner.kwargs.wrapped_pruner: PatientPruner needs {name: ..., kwargs: {...}}")
-        try:
-            inner = build_pruner(OptunaComponentSpec(**wrapped))
-        except (TypeError, ValueError) as exc:
-            raise SpecError(f"pruner.kwargs.wrapped_pruner: {exc}") from None
-        kwargs["wrapped_pruner"] = inner
-    pruner: optuna.pruners.BasePruner = _component(
-        optuna.pruners, "pruner", OptunaComponentSpec(name=spec.name, kwargs=kwargs)
-    )
+            raise SpecError(f"pruner.kwargs.wrapped_pruner: {needs}")
+        extra = sorted(set(wrapped) - {"name", "kwargs"})
+        if extra or not isinstance(wrapped.get("name"), str) or not isinstance(wrapped.get("kwargs", {}), dict):
+            why = f"unknown key {extra[0]!r}" if extra else needs
+            raise SpecError(f"pruner.kwargs.wrapped_pruner: {why}")
+        kwargs["wrapped_pruner"] = build_pruner(Component(wrapped["name"], wrapped.get("kwargs", {})))
+    pruner: optuna.pruners.BasePruner = _component(optuna.pruners, "pruner", Component(spec.name, kwargs))
     return pruner
 
 
-def uses_wilcoxon(spec: OptunaComponentSpec) -> bool:
+def uses_wilcoxon(spec: ComponentLike) -> bool:
     """WilcoxonPruner compares per-episode rewards, so the objective reports those instead."""
     if spec.name == "WilcoxonPruner":
         return True

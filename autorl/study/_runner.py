@@ -30,7 +30,8 @@ import optuna
 import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl._db import open_optuna_storage, set_connect_timeout
+from autorl._db import set_connect_timeout
+from autorl._optuna_compat import open_optuna_storage
 from autorl._redact import redact_text, redact_url
 from autorl.data import OfflineDataset, save_dataset
 from autorl.errors import AutorlError, RegistryError, SpecError

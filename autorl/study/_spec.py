@@ -10,20 +10,22 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
 from autorl._db import HeartbeatSettings
+from autorl._validate import choice, number
 from autorl.data import HoldoutSplit, resolve_task
 from autorl.distill import DistillConfig
 from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig, CVAENetworkConfig
-from autorl.policy import OPEConfig, PolicyConfig
+from autorl.policy import EvaluationConfig, OPEConfig, PolicyConfig
 from autorl.run import DatasetRef
 from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
+from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._space import ParamValue, is_searched, space_section
 
 __all__ = [
@@ -33,12 +35,14 @@ __all__ = [
     "CoupledSpec",
     "DatasetSpec",
     "EvaluationSpec",
+    "KeepPolicies",
     "ObjectiveSpec",
     "OptunaComponentSpec",
     "StorageSpec",
     "StudySpec",
     "load_spec",
     "parse_spec",
+    "validate_test_seeds",
 ]
 
 BUDGET_PRESETS: dict[str, dict[str, Any]] = {
@@ -168,17 +172,69 @@ class StorageSpec(_Spec):
 
     @property
     def heartbeat(self) -> HeartbeatSettings:
-        """The trial heartbeat settings :func:`autorl._db.open_optuna_storage` takes."""
+        """The trial heartbeat settings :func:`autorl._optuna_compat.open_optuna_storage` takes."""
         return HeartbeatSettings(
             interval=self.heartbeat_interval, grace_period=self.grace_period, max_retry=self.max_retry
         )
 
     @property
-    def keep(self) -> Any:
-        """The :class:`~autorl.study.KeepPolicies` of ``keep_policies`` / ``keep_top_k``."""
-        from autorl.study._keep import KeepPolicies
-
+    def keep(self) -> KeepPolicies:
+        """The :class:`KeepPolicies` of ``keep_policies`` / ``keep_top_k``."""
         return KeepPolicies(mode=self.keep_policies, k=self.keep_top_k)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class KeepPolicies:
+    """Which trials' trained policies a study keeps as artifacts.
+
+    ``all``: every COMPLETE trial's; ``top-k``: those of the ``k`` best COMPLETE trials (a trial
+    that leaves the top k loses its policy); ``none``: no policy is kept. PRUNED and FAILED
+    trials never keep one.
+    """
+
+    mode: Literal["all", "top-k", "none"] = "top-k"
+    k: int = 5
+
+    def __post_init__(self) -> None:
+        choice("KeepPolicies", "mode", self.mode, ("all", "top-k", "none"))
+        number("KeepPolicies", "k", self.k, integer=True, ge=1)
+
+    @property
+    def keeps_any(self) -> bool:
+        """Whether :func:`keep_policy` should be called at all."""
+        return self.mode != "none"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mode": self.mode, "k": self.k}
+
+
+def validate_test_seeds(
+    tuning: EvaluationConfig, test_seeds: Sequence[int], *, field: str = "evaluation.test_seeds"
+) -> tuple[int, ...]:
+    """``test_seeds`` as a tuple, checked: non-empty, distinct integers ≥ 0, none a tuning seed.
+
+    Raises:
+        SpecError: one line naming ``field``, e.g. ``evaluation.test_seeds: must be disjoint
+            from the tuning seeds 0…9, got 5, 100 (5 is a tuning seed)``.
+    """
+    seeds = tuple(test_seeds)
+    if not seeds:
+        raise SpecError(f"{field}: must name at least one seed")
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int) or s < 0]
+    if bad:
+        raise SpecError(f"{field}: must be integers ≥ 0, got {', '.join(map(repr, bad))}")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise SpecError(f"{field}: must be distinct, got {', '.join(map(str, dup))} more than once")
+    shared = sorted(set(seeds) & set(tuning.seeds))
+    if shared:
+        lo, hi = tuning.seeds[0], tuning.seeds[-1]
+        tuned = f"{lo}…{hi}" if hi != lo else str(lo)
+        raise SpecError(
+            f"{field}: must be disjoint from the tuning seeds {tuned}, got {', '.join(map(str, seeds))} "
+            f"({', '.join(map(str, shared))} {'is a tuning seed' if len(shared) == 1 else 'are tuning seeds'})"
+        )
+    return seeds
 
 
 class CoupledSpec(_Spec):
@@ -248,9 +304,6 @@ class StudySpec(_Spec):
 
     @model_validator(mode="after")
     def _test_seeds(self) -> StudySpec:
-        from autorl.policy import EvaluationConfig
-        from autorl.study._heldout import validate_test_seeds
-
         tuning = EvaluationConfig(n_seeds=int(self.budget.resolved("eval_seeds")), n_episodes=1, seed=self.seed)
         try:
             validate_test_seeds(tuning, self.evaluation.test_seeds)
@@ -320,8 +373,6 @@ class StudySpec(_Spec):
 
     @model_validator(mode="after")
     def _components(self) -> StudySpec:
-        from autorl.study._optuna import build_pruner, build_sampler
-
         try:
             build_sampler(self.sampler, seed=self.seed)
             build_pruner(self.pruner)

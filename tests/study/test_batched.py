@@ -14,7 +14,7 @@ from autorl.study._batched import optimize_batched
 
 
 def _study(spec: Any, **kwargs: Any) -> optuna.Study:
-    from autorl._db import open_optuna_storage
+    from autorl._optuna_compat import open_optuna_storage
     from autorl.study import Ledger
 
     Ledger(spec.storage_url).dispose()
@@ -143,7 +143,7 @@ def test_a_killed_batched_workers_trials_are_failed_and_retried(spec_data: Any, 
 
     import yaml
 
-    from autorl._db import open_optuna_storage
+    from autorl._optuna_compat import open_optuna_storage
 
     url = f"sqlite:///{tmp_path / 'k.db'}"
     data = spec_data(

@@ -3,7 +3,7 @@
 The study runs on a private cluster (``private_postgres``); a thread restarts it as soon as both
 workers have a trial RUNNING: a fast shutdown (every session is terminated), 3 s down
 (connections refused: heartbeats, reports, registry statements all fail meanwhile), start. Every storage call of a running trial retries the blip
-(``autorl._db.RetryingRDBStorage``, its heartbeat included), the registry retries its own
+(``autorl._optuna_compat.RetryingRDBStorage``, its heartbeat included), the registry retries its own
 statements, and our engines retry reconnecting, so the study finishes with every trial
 COMPLETE or PRUNED (none FAILed by the blip, none FAILed as stale while alive) and each CVAE
 key trained exactly once.

@@ -21,8 +21,8 @@ import pytest
 import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl._db import HeartbeatSettings, open_optuna_storage
-from autorl._optuna_compat import study_id, study_storage
+from autorl._db import HeartbeatSettings
+from autorl._optuna_compat import open_optuna_storage, study_id, study_storage
 from autorl.study import mark_study, reap_orphans
 
 DIST = optuna.distributions.FloatDistribution(0.0, 1.0)

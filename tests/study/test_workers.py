@@ -16,7 +16,7 @@ import sqlalchemy as sa
 import yaml
 from optuna.trial import TrialState
 
-from autorl._db import open_optuna_storage
+from autorl._optuna_compat import open_optuna_storage
 from autorl.study import compute_report, parse_spec, run_study
 
 pytestmark = pytest.mark.slow

@@ -7,11 +7,13 @@ Each is wrapped here once, by a small typed function whose docstring names the p
 and the Optuna version it was checked against, and ``tests/test_optuna_compat.py`` has one
 test per name, so an Optuna upgrade that moves one breaks exactly one test, not a study.
 
-One exception lives in :mod:`autorl._db`, which sits below this module: its
-``RetryingRDBStorage`` overrides the private ``RDBStorage`` methods that ``_CachedStorage`` calls on
-its backend (``_create_new_trial``, ``_get_trials``, ``_set_trial_param``, ``_get_best_trial_id``,
-``_get_stale_trial_ids``), so that they retry database blips; it imports no private module, and
-``tests/test_optuna_compat.py`` checks that ``_CachedStorage`` still reaches each of them.
+The Optuna storage autorl opens lives here too (:mod:`autorl._optuna_compat._storage`):
+:func:`open_optuna_storage` returns a ``RetryingRDBStorage``, which overrides the private
+``RDBStorage`` methods that ``_CachedStorage`` calls on its backend (``_create_new_trial``,
+``_get_trials``, ``_set_trial_param``, ``_get_best_trial_id``, ``_get_stale_trial_ids``) so that
+they retry database blips; ``tests/test_optuna_compat.py`` checks that ``_CachedStorage`` still
+reaches each of them, and ``tests/test_layout.py`` that no class outside this package overrides
+an underscore method of an Optuna class.
 
 Optuna and its private modules are imported inside the functions (and :data:`ArtifactStore` /
 :data:`ARTIFACTS_ATTR_PREFIX` on first use), so a moved name breaks only what uses it.
@@ -44,20 +46,27 @@ from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 
+from autorl._optuna_compat._storage import CREATE_TOKEN_ATTR, open_optuna_storage
+
 if TYPE_CHECKING:  # Optuna is imported on first use: `import autorl.latent` stays light
     import optuna
     from optuna.artifacts._protocol import ArtifactStore as ArtifactStore
     from optuna.study._frozen import FrozenStudy  # not exported publicly (Optuna 4.9.0)
+
+    from autorl._optuna_compat._storage import RetryingRDBStorage as RetryingRDBStorage
 
     ARTIFACTS_ATTR_PREFIX: str
 
 __all__ = [
     "ARTIFACTS_ATTR_PREFIX",
     "CHECKED_OPTUNA_VERSION",
+    "CREATE_TOKEN_ATTR",
     "ArtifactStore",
+    "RetryingRDBStorage",
     "cache_alembic_scripts",
     "filesystem_store_root",
     "heartbeat_trial_ids",
+    "open_optuna_storage",
     "rdb_engine",
     "rdb_storage",
     "remove_system_attr",
@@ -72,8 +81,9 @@ CHECKED_OPTUNA_VERSION = "4.9.0"
 
 
 def __getattr__(name: str) -> Any:
-    """``ArtifactStore`` (``optuna.artifacts._protocol.ArtifactStore``) and ``ARTIFACTS_ATTR_PREFIX``
-    (``optuna.artifacts._upload.ARTIFACTS_ATTR_PREFIX``), imported on first use; Optuna 4.9.0."""
+    """``ArtifactStore`` (``optuna.artifacts._protocol.ArtifactStore``), ``ARTIFACTS_ATTR_PREFIX``
+    (``optuna.artifacts._upload.ARTIFACTS_ATTR_PREFIX``) and ``RetryingRDBStorage``, imported on
+    first use; Optuna 4.9.0."""
     if name == "ArtifactStore":
         from optuna.artifacts._protocol import ArtifactStore
 
@@ -82,6 +92,10 @@ def __getattr__(name: str) -> Any:
         from optuna.artifacts._upload import ARTIFACTS_ATTR_PREFIX
 
         return ARTIFACTS_ATTR_PREFIX
+    if name == "RetryingRDBStorage":  # defined on first use: Optuna is imported lazily
+        from autorl._optuna_compat import _storage
+
+        return _storage.RetryingRDBStorage
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
