@@ -267,7 +267,11 @@ def _private_overrides(root: Path, *, allowed: str) -> list[str]:
                 continue
             for item in node.body:
                 dunder = item.name.startswith("__") and item.name.endswith("__") if hasattr(item, "name") else True
-                if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef)) and item.name.startswith("_") and not dunder:
+                if (
+                    isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef))
+                    and item.name.startswith("_")
+                    and not dunder
+                ):
                     offenders.append(f"{rel}:{item.lineno} {node.name}.{item.name}")
     return sorted(offenders)
 
