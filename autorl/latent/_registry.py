@@ -42,20 +42,19 @@ and takeovers (a claim that committed although its call failed is recognised by 
 token on the next read), lease renewals (:class:`._claims.Lease`), the publish ``UPDATE`` (a
 refusal is double-checked against the row before the upload is removed), and use records.
 
-**Deletion.** ``delete``/``gc`` remove a payload only if its artifact id is an Optuna uuid *and*
-an artifact of the registry study (:meth:`CVAERegistry._discard_payload`); gc refuses a minimum
-age below the lease, and its ``DELETE`` re-checks, by the database's clock, that the row has no
-live lease, was not used within that age, and (when ready) has no recorded use.
+**Deletion.** ``delete`` removes a payload only if its artifact id is an Optuna uuid *and* an
+artifact of the registry study (:meth:`CVAERegistry._discard_payload`); ``gc`` (its own module,
+:mod:`autorl.latent._gc`) removes through the same path.
 
-**Size.** This module is over the 600-line guide on purpose: it is one class whose build, wait,
-publish and clean-up paths share the protocol's invariants (generation, owner token, the
-order "bytes first, then the row"), and each SQL step already lives in :mod:`._claims`;
-splitting the orchestration would put the two halves of one invariant in two files.
+**Size.** Over the 600-line guide (about 730 lines, half of them docstrings) on purpose: what is
+left is one concept, the build-once protocol (claim, wait, take over, build, publish, load), whose
+paths share its invariants (generation, owner token, "bytes first, then the row"). Its other jobs
+live beside it: garbage collection in :mod:`._gc`, each SQL step in :mod:`._claims`, the settings
+and the environment in :mod:`._settings`, the byte format in :mod:`._payload`.
 """
 
 from __future__ import annotations
 
-import builtins
 import contextlib
 import functools
 import json
@@ -99,8 +98,10 @@ from autorl.latent._claims import (
 )
 from autorl.latent._config import CVAEConfig
 from autorl.latent._db import ensure_tables
+from autorl.latent._gc import TRIAL_ATTR_CVAE_KEY, RegistryGC
 from autorl.latent._key import cvae_key, key_document, validate_key
 from autorl.latent._results import GCReport, RegistryEntry, RegistryResult, RegistryUse, entry_from_row
+from autorl.latent._settings import RegistrySettings
 from autorl.latent._store import describe_store, resolve_artifact_store, validate_artifact_id
 
 if TYPE_CHECKING:
@@ -123,44 +124,10 @@ T = TypeVar("T")
 REGISTRY_STUDY = "autorl-cvae-registry"
 """Optuna study that holds every CVAE payload (never a user study, so deleting one is safe)."""
 
-TRIAL_ATTR_CVAE_KEY = "cvae_key"
-"""Trial user attribute through which a trial references its CVAE (read by :meth:`CVAERegistry.gc`)."""
-
-DEFAULT_LEASE_SECONDS = 60.0
-DEFAULT_POLL_SECONDS = 1.0
-DEFAULT_WAIT_TIMEOUT = 24 * 3600.0
-DEFAULT_MAX_FAILED_BUILDS = 3
-
-
-def _check_min_age(min_age_seconds: object, lease_seconds: float) -> float:
-    """gc's minimum age: a number of seconds ≥ the lease."""
-    if isinstance(min_age_seconds, bool) or not isinstance(min_age_seconds, (int, float)):
-        raise RegistryError(f"min_age_seconds: must be a number of seconds, got {min_age_seconds!r}")
-    value = float(min_age_seconds)
-    if not value >= lease_seconds:  # also refuses NaN
-        raise RegistryError(
-            f"min_age_seconds: must be at least the lease ({lease_seconds:g} s; AUTORL_CVAE_LEASE_SECONDS), "
-            f"got {min_age_seconds!r}: a younger artifact may be in use or a live build merely slow to renew"
-        )
-    return value
-
-
-def _env_float(name: str, default: float) -> float:
-    raw = os.environ.get(name)
-    if raw is None or raw == "":
-        return default
-    try:
-        value = float(raw)
-    except ValueError:
-        raise RegistryError(f"{name}={raw!r}: expected a number of seconds") from None
-    if not value > 0:
-        raise RegistryError(f"{name}={raw!r}: must be > 0")
-    return value
-
 
 # -- the registry --------------------------------------------------------------------------
-class CVAERegistry:
-    """Content-addressed store of trained CVAEs with exactly-once training.
+class CVAERegistry(RegistryGC):
+    """Content-addressed store of trained CVAEs with exactly-once training (``gc``: :class:`~autorl.latent._gc.RegistryGC`).
 
     Args:
         storage: SQLAlchemy URL of the database (the same one as the Optuna storage), e.g.
@@ -168,15 +135,9 @@ class CVAERegistry:
         artifacts: Where payload bytes go: a directory (``FileSystemArtifactStore``), an
             ``s3://bucket`` URL, or any Optuna ``ArtifactStore``. May be None for read-only
             row queries (``list``/``show``).
-        lease_seconds: Lease of a build (default 60, or ``AUTORL_CVAE_LEASE_SECONDS``); a
-            build whose trainer stops renewing for this long is taken over.
-        poll_seconds: How often waiters re-read the row (default 1, or
-            ``AUTORL_CVAE_POLL_SECONDS``).
-        wait_timeout: Seconds a caller waits for another worker's build before giving up
-            (default 24 h, or ``AUTORL_CVAE_WAIT_TIMEOUT``).
-        max_failed_builds: Failed (or killed) builds of one key after which callers get an
-            error instead of another attempt.
-        renew_seconds: Interval of lease renewals (default a quarter of the lease).
+        lease_seconds, poll_seconds, wait_timeout, max_failed_builds, renew_seconds: the
+            :class:`~autorl.latent._settings.RegistrySettings` (None: ``AUTORL_CVAE_*`` from the
+            environment, else the defaults: a 60 s lease, 1 s polls, 24 h waits, 3 failed builds).
         study_name: Optuna study that holds the payloads.
 
     Example:
@@ -201,7 +162,7 @@ class CVAERegistry:
         lease_seconds: float | None = None,
         poll_seconds: float | None = None,
         wait_timeout: float | None = None,
-        max_failed_builds: int = DEFAULT_MAX_FAILED_BUILDS,
+        max_failed_builds: int | None = None,
         renew_seconds: float | None = None,
         study_name: str = REGISTRY_STUDY,
     ) -> None:
@@ -210,27 +171,18 @@ class CVAERegistry:
         self.storage_url = storage
         self._engine = create_engine(storage)
         self._store: ArtifactStore | None = None if artifacts is None else resolve_artifact_store(artifacts)
-        self.lease_seconds = (
-            float(lease_seconds)
-            if lease_seconds is not None
-            else _env_float("AUTORL_CVAE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS)
+        self.settings = RegistrySettings.from_environment(
+            lease_seconds=lease_seconds,
+            poll_seconds=poll_seconds,
+            wait_timeout=wait_timeout,
+            max_failed_builds=max_failed_builds,
+            renew_seconds=renew_seconds,
         )
-        self.poll_seconds = (
-            float(poll_seconds)
-            if poll_seconds is not None
-            else _env_float("AUTORL_CVAE_POLL_SECONDS", DEFAULT_POLL_SECONDS)
-        )
-        self.wait_timeout = (
-            float(wait_timeout)
-            if wait_timeout is not None
-            else _env_float("AUTORL_CVAE_WAIT_TIMEOUT", DEFAULT_WAIT_TIMEOUT)
-        )
-        self.renew_seconds = float(renew_seconds) if renew_seconds is not None else max(0.05, self.lease_seconds / 4)
-        if self.lease_seconds <= 0 or self.poll_seconds <= 0 or self.wait_timeout <= 0 or self.renew_seconds <= 0:
-            raise RegistryError("lease_seconds, poll_seconds, wait_timeout and renew_seconds must be > 0")
-        if not isinstance(max_failed_builds, int) or max_failed_builds < 1:
-            raise RegistryError(f"max_failed_builds: must be an integer ≥ 1, got {max_failed_builds!r}")
-        self.max_failed_builds = max_failed_builds
+        self.lease_seconds = float(self.settings.lease_seconds)
+        self.poll_seconds = float(self.settings.poll_seconds)
+        self.wait_timeout = float(self.settings.wait_timeout)
+        self.renew_seconds = self.settings.renew_every
+        self.max_failed_builds = self.settings.max_failed_builds
         self.study_name = study_name
         self._tables_ready = False
         self._optuna: Any = None
@@ -485,54 +437,6 @@ class CVAERegistry:
         self._ensure_tables()
         row = self._db(f"CVAE {key[:12]}: reading its row", lambda: read_row(self._engine, key))
         return row is not None and self._drop(row)
-
-    def gc(self, *, dry_run: bool = False, min_age_seconds: float = 3600.0) -> GCReport:
-        """Remove failed rows, long-abandoned builds, unreferenced artifacts and stray payloads.
-
-        A ready artifact is *referenced* when a row of ``autorl_cvae_uses`` names it, or a
-        trial of any study in the storage has the user attribute ``cvae_key`` (see
-        :data:`TRIAL_ATTR_CVAE_KEY`) equal to it. Kept, by the database's clock: artifacts
-        published or loaded (``last_used_at``) less than ``min_age_seconds`` ago (their
-        consumer may not have recorded its use yet), builds whose lease expired less than that
-        long ago, and every row with a live lease. The ``DELETE`` re-checks all of it, so a use
-        recorded after gc read the rows still wins.
-
-        Raises:
-            RegistryError: ``min_age_seconds`` is below the lease (a build that is alive but
-                slow to renew, or an artifact being loaded, could be removed).
-        """
-        min_age = _check_min_age(min_age_seconds, self.lease_seconds)
-        self._ensure_tables()
-        rows = self._db("gc: reading the registry", lambda: read_rows(self._engine))
-        referenced = set(self._db("gc: reading the uses", lambda: uses_by_key(self._engine))) | self._trial_references()
-        groups: dict[str, list[dict[str, Any]]] = {"failed": [], "abandoned": [], "unreferenced": []}
-        for row in rows:
-            cutoff = float(row["db_now"]) - min_age
-            idle = float(row["last_used_at"] or 0.0) < cutoff
-            if row["status"] == FAILED:
-                if idle:
-                    groups["failed"].append(row)
-            elif row["status"] == TRAINING and float(row["lease_expires"] or 0.0) < cutoff:
-                groups["abandoned"].append(row)
-            elif (
-                row["status"] == READY
-                and row["key"] not in referenced
-                and float(row["ready_at"] if row["ready_at"] is not None else row["db_now"]) < cutoff
-                and idle
-            ):
-                groups["unreferenced"].append(row)
-        removed = {
-            name: tuple(str(r["key"]) for r in group if dry_run or self._drop(r, idle_seconds=min_age))
-            for name, group in groups.items()
-        }
-        orphans = self._orphan_payloads(remove=not dry_run)
-        return GCReport(
-            failed=removed["failed"],
-            abandoned=removed["abandoned"],
-            unreferenced=removed["unreferenced"],
-            orphan_payloads=tuple(orphans),
-            dry_run=dry_run,
-        )
 
     # -- claim / build / publish -------------------------------------------------------------
     @staticmethod
@@ -817,53 +721,6 @@ class CVAERegistry:
         if row["artifact_id"] and self._store is not None:
             self._discard_payload(row["artifact_id"])
         return True
-
-    def _trial_references(self) -> set[str]:
-        """Keys named by the ``cvae_key`` user attribute of any trial in any study."""
-        try:
-            storage = self._optuna_storage()
-            keys: set[str] = set()
-            for study in storage.get_all_studies():
-                if study.study_name == self.study_name:
-                    continue
-                for trial in storage.get_all_trials(study_id(study), deepcopy=False):
-                    value = trial.user_attrs.get(TRIAL_ATTR_CVAE_KEY)
-                    if isinstance(value, str):
-                        keys.add(value)
-            return keys
-        except RegistryError:
-            raise
-        except Exception as exc:  # never delete anything on a failed scan
-            raise RegistryError(f"gc: cannot scan trials for CVAE references ({root_cause(exc)})") from exc
-
-    def _orphan_payloads(self, *, remove: bool) -> builtins.list[str]:
-        """Registry-study artifacts that no row points to (uploads of refused builds)."""
-        from autorl._optuna_compat import ARTIFACTS_ATTR_PREFIX
-
-        if self._store is None:
-            return []
-        study = self._registry_study()
-        # attributes first, rows second: an upload seen here belongs to a row read below
-        attrs = study_storage(study).get_study_system_attrs(study_id(study))
-        rows = {str(r["key"]): r for r in self._db("gc: reading the registry", lambda: read_rows(self._engine))}
-        live = {str(r["artifact_id"]) for r in rows.values() if r["artifact_id"]}
-        orphans = []
-        for attr, raw in attrs.items():
-            if not attr.startswith(ARTIFACTS_ATTR_PREFIX):
-                continue
-            meta = json.loads(raw) if isinstance(raw, str) else raw
-            if not isinstance(meta, dict):
-                continue  # a tombstone
-            artifact_id = str(meta.get("artifact_id", ""))
-            if artifact_id in live or attr != ARTIFACTS_ATTR_PREFIX + artifact_id:
-                continue
-            key = str(meta.get("filename", "")).removeprefix("cvae-").removesuffix(".pt")
-            if rows.get(key, {}).get("status") == TRAINING:
-                continue  # a build may be between its upload and its publish
-            if remove and not self._discard_payload(artifact_id, study=study):
-                continue
-            orphans.append(artifact_id)
-        return orphans
 
 
 @contextlib.contextmanager
