@@ -23,16 +23,8 @@ Example:
 
 from __future__ import annotations
 
-from autorl.policy._batched import (
-    GROUP_FIELDS,
-    BatchedPLAS,
-    MemberLosses,
-    Precision,
-    PrecisionChoice,
-    batch_group,
-    measure_policy_step_seconds,
-    resolve_precision,
-)
+from autorl.policy._batched import GROUP_FIELDS, BatchedPLAS, MemberLosses, batch_group
+from autorl.policy._checkpoint import CHECKPOINT_NAME, CheckpointInfo, TrainedPolicy, evaluate_checkpoint, load_policy
 from autorl.policy._config import (
     CONFIG_SCHEMA_VERSION,
     CoupledCVAEConfig,
@@ -59,17 +51,8 @@ from autorl.policy._evaluate import (
     evaluate_policy,
 )
 from autorl.policy._ope import OfflineEvaluator, OPEConfig, OPEResult, fqe_score
-from autorl.policy._train import (
-    CHECKPOINT_NAME,
-    CheckpointInfo,
-    EvalCallback,
-    EvaluationRecord,
-    TrainedPolicy,
-    TrainResult,
-    evaluate_checkpoint,
-    load_policy,
-    train_policy,
-)
+from autorl.policy._precision import Precision, PrecisionChoice, measure_policy_step_seconds, resolve_precision
+from autorl.policy._train import EvalCallback, EvaluationRecord, TrainResult, train_policy
 
 __all__ = [
     "ACTION_HIGH",

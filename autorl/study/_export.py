@@ -235,8 +235,8 @@ def export_trial(
     """
     import torch
 
+    from autorl.policy._checkpoint import D3_NAME, MODEL_CARD_NAME
     from autorl.policy._d3rlpy import load_d3
-    from autorl.policy._train import D3_NAME, MODEL_CARD_NAME
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

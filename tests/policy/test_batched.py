@@ -161,13 +161,13 @@ def test_members_must_share_the_group(data: tuple[Any, CVAEArtifact]) -> None:
 def test_auto_precision_takes_bf16_only_where_the_hardware_runs_it(
     data: tuple[Any, CVAEArtifact], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from autorl.policy import _batched
+    from autorl.policy import _precision
 
     assert resolve_precision("fp32") == "fp32" and resolve_precision("bf16") == "bf16"
     with pytest.raises(TrainingError, match="precision must be auto, fp32 or bf16, got 'fp16'"):
         resolve_precision("fp16")
     for native, expected in ((True, "bf16"), (False, "fp32")):
-        monkeypatch.setattr(_batched, "_cpu_has_native_bf16", lambda native=native: native)
+        monkeypatch.setattr(_precision, "_cpu_has_native_bf16", lambda native=native: native)
         assert resolve_precision("auto", "cpu") == expected
         ds, art = data
         b = BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=1, precision="auto")
@@ -187,7 +187,7 @@ def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
     import d3rlpy
 
     from autorl.policy import load_policy
-    from autorl.policy._train import _save_checkpoint
+    from autorl.policy._checkpoint import write_checkpoint
 
     ds, art = data
     cfg = PolicyConfig(**SMALL)
@@ -212,7 +212,7 @@ def test_export_loads_in_autorl_and_d3rlpy_with_the_same_actions(
         "dataset_fingerprint": None,
         "seed": 1,
     }
-    _save_checkpoint(ckpt, learner, meta, policy_steps=20)
+    write_checkpoint(ckpt, learner, meta, policy_steps=20)
     np.testing.assert_allclose(load_policy(ckpt).predict(x), expected, atol=1e-6)
     learner.save_d3(tmp_path / "member.d3")
     stock = d3rlpy.load_learnable(str(tmp_path / "member.d3"))

@@ -251,7 +251,7 @@ def test_load_d3_refuses_another_algorithm(tmp_path: Path) -> None:
 def test_load_policy_and_evaluate_checkpoint_read_an_exported_d3(
     reach_dataset: OfflineDataset, artifact: CVAEArtifact, small_config: PolicyConfig, tmp_path: Path
 ) -> None:
-    from autorl.policy._train import D3_NAME, MODEL_CARD_NAME
+    from autorl.policy._checkpoint import D3_NAME, MODEL_CARD_NAME
 
     r = train_policy(reach_dataset, latent=artifact, steps=6, config=small_config, evaluation=TINY_EVAL)
     assert r.learner is not None and r.final_eval is not None
