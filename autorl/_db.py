@@ -76,6 +76,7 @@ __all__ = [
     "retrying",
     "root_cause",
     "set_connect_timeout",
+    "sqlite_file",
 ]
 
 _log = logging.getLogger("autorl.db")
@@ -338,6 +339,17 @@ def check_url(url: str) -> sa.URL:
         except OSError as exc:
             raise RegistryError(f"storage: cannot create the folder of {db!r} ({exc})") from None
     return u
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The database file of a ``sqlite:///…`` URL (None for other backends or a non-URL)."""
+    try:
+        u = sa.make_url(url)
+    except (sa.exc.ArgumentError, ValueError):
+        return None
+    if u.get_backend_name() != "sqlite" or not u.database or u.database == ":memory:":
+        return None
+    return Path(u.database).expanduser()
 
 
 def _set_sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:

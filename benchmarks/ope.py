@@ -91,7 +91,7 @@ def _rescore(study: Any, spec: Any, rows: list[dict[str, Any]], settings: list[s
     """Re-fit FQE with each ``STEPS:LR:CRITICS`` on every row's kept policy; adds ``rows[i][key]``."""
     from autorl.policy import OPEConfig, fqe_score
     from autorl.run import DatasetCache
-    from autorl.study._keep import load_kept_policy
+    from autorl.study import load_kept_policy
 
     heldout = DatasetCache().heldout(spec.dataset_ref)
     replay = heldout.to_d3rlpy()
@@ -198,12 +198,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
 
-    from autorl.run._sections import read_yaml
+    import yaml
+
     from autorl.study import parse_spec, run_study
 
     work = (args.work or args.out / "work").resolve()
     work.mkdir(parents=True, exist_ok=True)
-    _path, data = read_yaml(args.spec, what="study spec")
+    data = yaml.safe_load(Path(args.spec).read_text(encoding="utf-8"))  # parse_spec names what is wrong in it
     spec = parse_spec(_overrides(data, args, work), source=str(args.spec), base_dir=".")
     previous = args.out / "ope.json"
     if args.rescore and previous.is_file() and (work / "ope.db").is_file():  # the trials exist: only re-fit FQE

@@ -51,13 +51,14 @@ from autorl.data import (
 from autorl.policy import (
     CoupledCVAEConfig,
     EvaluationConfig,
+    PLASLearner,
     PolicyConfig,
     PolicyEvaluator,
+    TransitionSampler,
     build_coupled,
     build_decoupled,
     episode_reset_seed,
 )
-from autorl.policy._d3rlpy import PLASLearner, TransitionSampler
 
 
 # -- 1. gradient steps/s ---------------------------------------------------------------------
@@ -173,8 +174,7 @@ def _cpu_seconds(pids: list[int]) -> float:
 def bench_evaluation(task: str, learner: PLASLearner, *, n_envs: list[int]) -> None:
     import d3rlpy
 
-    from autorl.policy import default_n_envs
-    from autorl.policy._evaluate import usable_cores
+    from autorl.policy import default_n_envs, usable_cores
 
     cores = usable_cores()
     default = default_n_envs(100, cores)

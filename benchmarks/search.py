@@ -168,9 +168,7 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
     """The best trial over wall time, its held-out test reward, trial counts and ledger figures."""
     import optuna
 
-    from autorl.study import compute_report, load_spec
-    from autorl.study._heldout import evaluate_on_seeds
-    from autorl.study._keep import load_kept_policy
+    from autorl.study import compute_report, evaluate_kept_policy, load_spec
 
     run = work / f"{arm}-s{seed}"
     cached = run / "replay.json"
@@ -200,11 +198,11 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
         if t.state != optuna.trial.TrialState.COMPLETE or t.value is None or t.value <= best:
             continue
         best = t.value
-        learner = load_kept_policy(t, artifact_store=spec.artifacts_dir)
-        r = evaluate_on_seeds(
-            learner.predict,
-            spec.task,
-            spec.evaluation.test_seeds,
+        r = evaluate_kept_policy(
+            t,
+            task=spec.task,
+            seeds=spec.evaluation.test_seeds,
+            artifact_store=spec.artifacts_dir,
             n_episodes=spec.evaluation.test_episodes,
             vectorization="sync",
         )
@@ -324,10 +322,16 @@ def _fmt(d: dict[str, Any], digits: int = 2) -> str:
     return f"{d['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
 
 
+def atomic_write_text(path: Path, text: str) -> None:
+    """``path`` replaced whole (temp file + rename): an interrupted write leaves the old file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
 def write_outputs(
     out: Path, summary: dict[str, Any], results: dict[tuple[str, int], dict[str, Any]], meta: dict[str, Any]
 ) -> None:
-    from autorl._fs import atomic_write_text
     from autorl.report import write_pngs
 
     out.mkdir(parents=True, exist_ok=True)

@@ -301,3 +301,79 @@ if __name__ == "__main__":  # the import circles of autorl/, one per line (exit 
         print("circle: " + " -> ".join(circle))
     print(f"{len(found)} import circles among the modules of {ROOT}")
     raise SystemExit(1 if found else 0)
+
+
+STUDY_LAYERS = [
+    ("spec", {"_spec", "_space", "_optuna", "_identity", "_trials", "_checks", "_ledger", "_workers"}),
+    ("outputs", {"outputs"}),
+    ("runner", {"_objective", "_batched", "_reaper", "_runner"}),
+]
+"""``study/`` in three layers, lowest first: what a study *is* (its spec, search space, Optuna components,
+identity, the runs its trials make, pre-start checks, its tables), what it *leaves behind* (kept
+policies, held-out tests, export, retraining, notes), and *running* it."""
+
+
+def _study_layer(module: str) -> int | None:
+    parts = module.split(".")
+    if parts[:2] != ["autorl", "study"] or len(parts) < 3:
+        return None
+    return next(i for i, (_, members) in enumerate(STUDY_LAYERS) if parts[2] in members)
+
+
+def test_study_is_three_layers_and_the_outputs_are_reached_through_their_package() -> None:
+    study = ROOT / "study"
+    tops = {p.relative_to(study).parts[0].removesuffix(".py") for p in study.rglob("*.py")} - {"__init__"}
+    assert sorted(tops - set().union(*(m for _, m in STUDY_LAYERS))) == [], "add the new module to STUDY_LAYERS"
+    upward, private = [], []
+    for path in study.rglob("*.py"):
+        rel = path.relative_to(ROOT).as_posix()
+        if path == study / "__init__.py":
+            continue
+        own = _study_layer("autorl." + ".".join(path.relative_to(ROOT).with_suffix("").parts))
+        assert own is not None
+        for module in _imports(path):
+            other = _study_layer(module)
+            if other is not None and other > own:
+                upward.append(f"{rel} ({STUDY_LAYERS[own][0]}) imports {module} ({STUDY_LAYERS[other][0]})")
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith("study/outputs/"):
+            continue
+        private += [f"{rel} imports {m}" for m in _imports(path) if m.startswith("autorl.study.outputs._")]
+    assert upward == []
+    assert private == []
+
+
+def test_trimmed_study_names_still_work_with_a_deprecation_warning() -> None:
+    import warnings
+
+    import autorl.study as study
+    from autorl.study.outputs import keep_policy
+
+    for name in study._DEPRECATED:
+        assert name not in study.__all__
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert study.keep_policy is keep_policy
+    assert [str(w.message).split(";")[0] for w in seen] == [
+        "autorl.study.keep_policy is deprecated and leaves the public API in the next release"
+    ]
+    assert all(w.category is DeprecationWarning for w in seen)
+
+
+def test_the_cli_and_benchmarks_import_public_names_of_the_stages() -> None:
+    """Stage-private modules (``autorl.<stage>._x``, ``autorl.study.outputs._x``) are the stages' own;
+    the house's bottom modules (``autorl._fs``, ``_redact``, ``_quiet``, ``_db``, ``_optuna_compat``) serve everyone."""
+    bench = ROOT.parent / "benchmarks"
+    offenders = []
+    for path in [*(ROOT / "cli").rglob("*.py"), *bench.glob("*.py")]:
+        for module in _imports(path) if path.is_relative_to(ROOT) else _imports_under(path, bench):
+            parts = module.split(".")
+            if (
+                parts[0] == "autorl"
+                and len(parts) > 2
+                and parts[1] != "cli"
+                and any(p.startswith("_") for p in parts[2:])
+            ):
+                offenders.append(f"{path.relative_to(ROOT.parent)} imports {module}")
+    assert offenders == []

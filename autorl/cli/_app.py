@@ -33,6 +33,19 @@ app = typer.Typer(
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+@app.callback()
+def _options(
+    verbose: bool = typer.Option(False, "--verbose", help="Show Optuna's INFO lines (study created, trial finished)."),
+) -> None:
+    """AutoRL for offline RL in a latent action space: PLAS with a decoupled, adaptive CVAE."""
+    import logging
+
+    import optuna
+
+    # our own progress lines say what a study does; Optuna's INFO lines repeat it on the first screen
+    optuna.logging.set_verbosity(logging.INFO if verbose else logging.WARNING)
+
+
 def fail(message: str, code: int = 2) -> typer.Exit:
     """Print ``error: message`` on stderr (passwords in URLs masked) and return the Exit to raise."""
     typer.echo(f"error: {redact_text(message)}", err=True)

@@ -22,7 +22,7 @@ def sqlite_path(url: str | None) -> Path | None:
     """The database file of a ``sqlite:///…`` URL (None for another backend, or no URL)."""
     if not url:
         return None
-    from autorl.study._checks import sqlite_file
+    from autorl._db import sqlite_file
 
     return sqlite_file(url)
 

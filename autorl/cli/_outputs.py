@@ -2,9 +2,9 @@
 
 Each command opens the study, takes its spec from the study's stored ``spec`` user attr (what
 ``autorl optimize`` records; its storage URL is the ``--storage`` given here, its artifact root
-``--artifacts`` when given) or from ``--spec FILE``, and calls one function of
-:mod:`autorl.study._heldout`, :mod:`autorl.study._export` or :mod:`autorl.study._retrain`
-(and :mod:`autorl.study._notes` for the dashboard note).
+``--artifacts`` when given) or from ``--spec FILE`` (:func:`autorl.study.open_study`), and calls one function of
+:mod:`autorl.study.outputs._heldout`, :mod:`autorl.study.outputs._export` or :mod:`autorl.study.outputs._retrain`
+(and :mod:`autorl.study.outputs._notes` for the dashboard note).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Annotated, Any
 import typer
 
 from autorl.cli._app import app, cli_errors, print_json
+from autorl.study import open_study
 
 StorageOpt = Annotated[str, typer.Option(help="SQLAlchemy URL of the study database.")]
 ArtifactsOpt = Annotated[
@@ -73,44 +74,6 @@ def _vectorization(value: str) -> Any:
     return value
 
 
-def open_study(study_name: str, storage: str, artifacts: Path | None, spec_file: Path | None) -> tuple[Any, Any]:
-    """The study and the spec to act on (see the module docstring).
-
-    Raises:
-        AutorlError: no database file, no such study, or no stored spec and no ``--spec``.
-    """
-    import optuna
-
-    from autorl._optuna_compat import open_optuna_storage
-    from autorl._redact import redact_url
-    from autorl.cli._data import sqlite_path
-    from autorl.errors import AutorlError
-    from autorl.study import load_spec, parse_spec
-    from autorl.study._checks import check_storage
-
-    db = sqlite_path(storage)
-    if db is not None and not db.is_file():  # opening it would create an empty database
-        raise AutorlError(f"--storage {redact_url(storage)}: no such database file {db}")
-    check_storage(storage)  # unreachable, wrong scheme, no driver: one line
-    try:
-        study = optuna.load_study(study_name=study_name, storage=open_optuna_storage(storage))
-    except KeyError:
-        raise AutorlError(f"no study {study_name!r} in {redact_url(storage)}") from None
-    if spec_file is not None:
-        spec = load_spec(spec_file)
-    else:
-        stored = study.user_attrs.get("spec")
-        if not isinstance(stored, dict):
-            raise AutorlError(
-                f"study {study_name!r} stores no spec (it was not created by `autorl optimize`); pass --spec FILE"
-            )
-        spec = parse_spec(stored, source=f"the spec stored in study {study_name!r}")
-    update: dict[str, Any] = {"url": storage}
-    if artifacts is not None:
-        update["artifacts"] = str(artifacts)
-    return study, spec.model_copy(update={"storage": spec.storage.model_copy(update=update)})
-
-
 @app.command("test")
 @cli_errors
 def held_out_test(
@@ -132,10 +95,9 @@ def held_out_test(
 
     Example: autorl test quickstart --top-k 5 --seeds 100-109 --storage sqlite:///studies/quickstart.db
     """
-    from autorl.study._heldout import summarize_tests, test_trials
-    from autorl.study._notes import annotate_study
+    from autorl.study.outputs import annotate_study, summarize_tests, test_trials
 
-    s, sp = open_study(study, storage, artifacts, spec)
+    s, sp = open_study(study, storage=storage, artifacts=artifacts, spec_file=spec)
     results = test_trials(
         s,
         sp,
@@ -169,7 +131,12 @@ def held_out_test(
     Console().print(table)
     seeds_used = results[0].result.seeds if results else ()
     typer.echo(f"test seeds {', '.join(map(str, seeds_used))} × {episodes} episodes")
-    typer.echo(f"best on the test seeds: trial {summary.best_on_test}")
+    chosen = next((r for r in summary.rows if r.trial == summary.best_on_tuning), None)
+    if chosen is not None:  # the trial tuning picks; picking by test score would tune on the test seeds
+        typer.echo(
+            f"test score of the tuning-chosen trial {chosen.trial}: {chosen.test_reward_mean:.3f} "
+            f"(tuning {chosen.tuning_value:.3f})"
+        )
 
 
 @app.command("export")
@@ -194,10 +161,10 @@ def export_command(
     Example: autorl export quickstart --best --out exports/quickstart-best
     """
     from autorl.cli._data import refuse_overwrite, sqlite_path
-    from autorl.study._export import export_trial
+    from autorl.study.outputs import export_trial
 
     refuse_overwrite({"--out": out}, {"--storage": sqlite_path(storage), "--artifacts": artifacts, "--spec": spec})
-    s, sp = open_study(study, storage, artifacts, spec)
+    s, sp = open_study(study, storage=storage, artifacts=artifacts, spec_file=spec)
     refuse_overwrite({"--out": out}, {"the artifact store": sp.artifacts_dir})
     path = export_trial(s, sp, trial=trial, best=best, out_dir=out, force=force)
     card = (path / "model_card.json").read_text(encoding="utf-8")
@@ -236,10 +203,9 @@ def retrain_command(
     Example: autorl retrain quickstart --trial 3 --train-seeds 5 --workers 2
     """
     from autorl.report import write_retrain_figure
-    from autorl.study._notes import annotate_study
-    from autorl.study._retrain import retrain_trial
+    from autorl.study.outputs import annotate_study, retrain_trial
 
-    s, sp = open_study(study, storage, artifacts, spec)
+    s, sp = open_study(study, storage=storage, artifacts=artifacts, spec_file=spec)
     log = None if json_out else (lambda m: typer.echo(m, err=True))
     result = retrain_trial(
         s,

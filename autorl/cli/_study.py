@@ -30,15 +30,19 @@ def _print_summary(summary: dict[str, Any]) -> None:
         "best params",
         ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary["best_params"].items()),
     )
+    ratio = c["cost_ratio_vs_coupled"]
+    table.add_row(
+        "seconds: this study vs the same trials as stock PLAS",
+        f"{c['actual_seconds']:.1f} vs {c['coupled_equivalent_seconds']:.1f}"
+        + ("" if ratio is None else f" (cost ratio {ratio:.3f})"),
+    )
     table.add_row(
         "CVAE trainings / reuses", f"{c['cvae_trainings']} / {c['cvae_reuses']} ({c['distinct_cvae_keys']} keys)"
     )
-    table.add_row("CVAE seconds trained / saved", f"{c['cvae_seconds_trained']:.1f} / {c['cvae_seconds_saved']:.1f}")
     table.add_row(
-        "actual vs coupled-equivalent seconds", f"{c['actual_seconds']:.1f} vs {c['coupled_equivalent_seconds']:.1f}"
+        "CVAE seconds trained / not retrained (reused)",
+        f"{c['cvae_seconds_trained']:.1f} / {c['cvae_seconds_saved']:.1f}",
     )
-    ratio = c["cost_ratio_vs_coupled"]
-    table.add_row("cost ratio vs coupled PLAS", "-" if ratio is None else f"{ratio:.3f}")
     tests = summary.get("tests") or {}
     show_success = data.get("success_term", True)  # Hopper has no success to report
     for row in tests.get("trials", []):
@@ -54,8 +58,9 @@ def _print_summary(summary: dict[str, Any]) -> None:
             f"{row['tuning_value']:.4f} / {row['test_reward_mean']:.4f} (gap {row['gap']:+.4f}"
             + (f", {success})" if success else ")"),
         )
-    if tests.get("best_on_test") is not None:
-        table.add_row("best on held-out test seeds", f"trial {tests['best_on_test']}")
+    chosen = next((r for r in tests.get("trials", []) if r["trial"] == tests.get("best_on_tuning")), None)
+    if chosen is not None:  # what tuning picked, scored on test seeds (never a pick by test score)
+        table.add_row(f"test score of the tuning-chosen trial {chosen['trial']}", f"{chosen['test_reward_mean']:.4f}")
     Console().print(table)
 
 

@@ -35,6 +35,7 @@ from autorl.policy._d3rlpy import (
     ACTION_HIGH,
     ACTION_LOW,
     PLASLearner,
+    TransitionSampler,
     build_coupled,
     build_decoupled,
     expected_architecture,
@@ -49,6 +50,7 @@ from autorl.policy._evaluate import (
     default_n_envs,
     episode_reset_seed,
     evaluate_policy,
+    usable_cores,
 )
 from autorl.policy._ope import OfflineEvaluator, OPEConfig, OPEResult, fqe_score
 from autorl.policy._precision import Precision, PrecisionChoice, measure_policy_step_seconds, resolve_precision
@@ -81,6 +83,7 @@ __all__ = [
     "PrecisionChoice",
     "TrainResult",
     "TrainedPolicy",
+    "TransitionSampler",
     "batch_group",
     "build_coupled",
     "build_decoupled",
@@ -95,4 +98,5 @@ __all__ = [
     "resolve_precision",
     "to_plas_config",
     "train_policy",
+    "usable_cores",
 ]

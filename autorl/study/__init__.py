@@ -7,9 +7,10 @@
 * :func:`compute_report` — the ledger's per-trial and total compute (``autorl compute``).
 * :func:`reap_orphans` — fail and re-queue trials whose worker died before its first heartbeat
   (database time); :func:`spec_hash` — what a study refuses to be resumed with a different one of.
-* What a study leaves behind: kept policies (:func:`keep_policy`, :func:`prune_policies`),
-  held-out test scores (:func:`test_trials`, :func:`summarize_tests`), :func:`export_trial`,
-  :func:`retrain_trial`, dashboard notes (:func:`annotate_study`, :func:`annotate_registry`).
+* What a study leaves behind (:mod:`autorl.study.outputs`): kept policies (:func:`load_kept_policy`,
+  :func:`evaluate_kept_policy`), held-out test scores (:func:`test_trials`, :func:`summarize_tests`),
+  :func:`export_trial`, :func:`retrain_trial`, the dashboard note (:func:`annotate_study`).
+* :func:`open_study` — a study and the spec it stored (``autorl test``, ``export``, ``retrain``).
 """
 
 from __future__ import annotations
@@ -18,49 +19,36 @@ from typing import Any
 
 import optuna
 
-from autorl.study._checks import MAX_WORKERS
-from autorl.study._export import export_trial, rebuild_run_spec
-from autorl.study._heldout import (
+from autorl.study._identity import open_study, spec_hash
+from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
+from autorl.study._objective import Objective, SearchSpace
+from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
+from autorl.study._space import suggest
+from autorl.study._spec import StudySpec, load_spec, parse_spec
+from autorl.study.outputs import (
+    KeepPolicies,
+    RetrainResult,
+    RetrainRun,
     TestResult,
     TestRow,
     TestSummary,
-    default_test_seeds,
+    annotate_study,
+    evaluate_kept_policy,
+    export_trial,
+    fresh_trials,
+    load_kept_policy,
+    no_complete_reason,
+    rebuild_run_spec,
+    retrain_trial,
     summarize_tests,
     test_trials,
-    validate_test_seeds,
 )
-from autorl.study._identity import spec_hash, spec_identity
-from autorl.study._keep import (
-    KeepPolicies,
-    PolicyPruner,
-    fresh_trials,
-    keep_policy,
-    no_complete_reason,
-    prune_policies,
-    top_trials,
-)
-from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_report
-from autorl.study._notes import annotate_registry, annotate_study
-from autorl.study._objective import Objective, SearchSpace
-from autorl.study._optuna import build_pruner, build_sampler
-from autorl.study._reaper import mark_study
-from autorl.study._retrain import RetrainResult, RetrainRun, retrain_trial
-from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
-from autorl.study._space import CategoricalParam, FloatParam, IntParam, space_section, suggest
-from autorl.study._spec import BUDGET_PRESETS, LATENT_PARAMS, StudySpec, load_spec, parse_spec
 
 __all__ = [
-    "BUDGET_PRESETS",
-    "LATENT_PARAMS",
-    "MAX_WORKERS",
-    "CategoricalParam",
     "ComputeReport",
-    "FloatParam",
-    "IntParam",
     "KeepPolicies",
     "Ledger",
     "Objective",
-    "PolicyPruner",
     "RetrainResult",
     "RetrainRun",
     "SearchSpace",
@@ -70,36 +58,28 @@ __all__ = [
     "TestRow",
     "TestSummary",
     "TrialCompute",
-    "annotate_registry",
     "annotate_study",
-    "build_pruner",
-    "build_sampler",
     "compute_report",
-    "default_test_seeds",
+    "evaluate_kept_policy",
     "export_trial",
     "fresh_trials",
     "join_study",
-    "keep_policy",
+    "load_kept_policy",
     "load_spec",
-    "mark_study",
     "no_complete_reason",
+    "open_study",
     "optimize",
     "parse_spec",
     "prepare_dataset",
-    "prune_policies",
     "reap_orphans",
     "rebuild_run_spec",
     "retrain_trial",
     "run_study",
-    "space_section",
     "spec_hash",
-    "spec_identity",
     "suggest",
     "summarize_study",
     "summarize_tests",
     "test_trials",
-    "top_trials",
-    "validate_test_seeds",
 ]
 
 
@@ -142,3 +122,43 @@ def optimize(
         workers=workers,
         **kwargs,
     )
+
+
+_DEPRECATED: dict[str, str] = {
+    "BUDGET_PRESETS": "autorl.study._spec",
+    "LATENT_PARAMS": "autorl.study._spec",
+    "MAX_WORKERS": "autorl.study._checks",
+    "CategoricalParam": "autorl.study._space",
+    "FloatParam": "autorl.study._space",
+    "IntParam": "autorl.study._space",
+    "space_section": "autorl.study._space",
+    "build_pruner": "autorl.study._optuna",
+    "build_sampler": "autorl.study._optuna",
+    "mark_study": "autorl.study._reaper",
+    "spec_identity": "autorl.study._identity",
+    "annotate_registry": "autorl.study.outputs",
+    "default_test_seeds": "autorl.study.outputs",
+    "validate_test_seeds": "autorl.study._spec",
+    "PolicyPruner": "autorl.study.outputs",
+    "keep_policy": "autorl.study.outputs",
+    "prune_policies": "autorl.study.outputs",
+    "top_trials": "autorl.study.outputs",
+}
+"""Names this package exported before 0.2 that nothing outside it used; each still works, with a
+``DeprecationWarning`` naming where it lives, for one release."""
+
+
+def __getattr__(name: str) -> Any:
+    module = _DEPRECATED.get(name)
+    if module is None:
+        raise AttributeError(f"module 'autorl.study' has no attribute {name!r}")
+    import importlib
+    import warnings
+
+    warnings.warn(
+        f"autorl.study.{name} is deprecated and leaves the public API in the next release; "
+        f"it is internal ({module}.{name})",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return getattr(importlib.import_module(module), name)

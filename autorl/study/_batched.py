@@ -42,8 +42,8 @@ from optuna.trial import TrialState
 from autorl._optuna_compat import study_storage, trial_id
 from autorl.policy import PrecisionChoice
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
-from autorl.study._keep import FAIL_REASON_ATTR, PolicyPruner
 from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
+from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
 
 __all__ = ["optimize_batched"]
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from autorl._db import check_url, connect_timeout, create_engine, root_cause
+from autorl._db import check_url, connect_timeout, create_engine, root_cause, sqlite_file
 from autorl.data import OfflineDataset, check_split, import_source, load_dataset
 from autorl.errors import DatasetError, RegistryError, SpecError
 from autorl.study._spec import StudySpec
@@ -132,17 +132,6 @@ def check_artifacts(root: str | os.PathLike[str]) -> None:
         for d in reversed(created):
             with contextlib.suppress(OSError):
                 d.rmdir()
-
-
-def sqlite_file(url: str) -> Path | None:
-    """The database file of a ``sqlite:///…`` URL (None for other backends or a non-URL)."""
-    try:
-        u = sa.make_url(url)
-    except (sa.exc.ArgumentError, ValueError):
-        return None
-    if u.get_backend_name() != "sqlite" or not u.database or u.database == ":memory:":
-        return None
-    return Path(u.database).expanduser()
 
 
 def check_storage(url: str) -> None:

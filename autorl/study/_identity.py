@@ -21,6 +21,7 @@ to the ``spec_changes`` user attr and the new spec becomes the study's.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping
 from datetime import datetime, timezone
 from typing import Any
@@ -38,6 +39,7 @@ __all__ = [
     "SPEC_ATTR",
     "SPEC_HASH_ATTR",
     "dataset_change",
+    "open_study",
     "record_identity",
     "redacted_spec",
     "spec_change",
@@ -183,3 +185,46 @@ def record_identity(
     study.set_user_attr(SPEC_HASH_ATTR, new_hash)
     study.set_user_attr(SPEC_ATTR, redacted_spec(spec))
     study.set_user_attr(DATASET_ATTR, fingerprint)
+
+
+def open_study(
+    study_name: str,
+    *,
+    storage: str,
+    artifacts: str | os.PathLike[str] | None = None,
+    spec_file: str | os.PathLike[str] | None = None,
+) -> tuple[optuna.Study, StudySpec]:
+    """A finished (or running) study and the spec to act on it with: ``spec_file`` when given, else
+    the spec the study stored when ``autorl optimize`` created it; its storage URL is ``storage``,
+    its artifact root ``artifacts`` when given (``autorl test``, ``export``, ``retrain``).
+
+    Raises:
+        AutorlError: no such database file, an unreachable storage, no such study, or no stored
+            spec and no ``spec_file``.
+    """
+    from autorl._optuna_compat import open_optuna_storage
+    from autorl.errors import AutorlError
+    from autorl.study._checks import check_storage, sqlite_file
+    from autorl.study._spec import load_spec
+
+    db = sqlite_file(storage)
+    if db is not None and not db.is_file():  # opening it would create an empty database
+        raise AutorlError(f"--storage {redact_url(storage)}: no such database file {db}")
+    check_storage(storage)  # unreachable, wrong scheme, no driver: one line
+    try:
+        study = optuna.load_study(study_name=study_name, storage=open_optuna_storage(storage))
+    except KeyError:
+        raise AutorlError(f"no study {study_name!r} in {redact_url(storage)}") from None
+    if spec_file is not None:
+        spec = load_spec(spec_file)
+    else:
+        stored = study.user_attrs.get(SPEC_ATTR)
+        if not isinstance(stored, dict):
+            raise AutorlError(
+                f"study {study_name!r} stores no spec (it was not created by `autorl optimize`); pass --spec FILE"
+            )
+        spec = parse_spec(stored, source=f"the spec stored in study {study_name!r}")
+    update: dict[str, Any] = {"url": storage}
+    if artifacts is not None:
+        update["artifacts"] = str(artifacts)
+    return study, spec.model_copy(update={"storage": spec.storage.model_copy(update=update)})

@@ -5,7 +5,8 @@ CONVENTIONS.md habit 6: the objective only orchestrates. Each trial
 1. suggests the latent settings (δ, W, P, α and any other ``latent`` key; fixed ones pass
    through) and the policy/critic parameters (the spec's space, or a user
    ``search_space(trial) -> dict``);
-2. builds the trial's :class:`~autorl.run.RunSpec` from them (:meth:`Objective.run_spec`);
+2. builds the trial's :class:`~autorl.run.RunSpec` from them (:func:`~autorl.study._trials.build_run_spec`,
+   which export, retraining and held-out tests share);
 3. runs it with the worker's registry and evaluator (:func:`autorl.run.run`: D′ cached by key,
    the CVAE trained once per key and reused frozen, decoupled PLAS on D_full), reporting every
    evaluation to Optuna (``trial.report`` + ``trial.should_prune``) from ``on_eval``;
@@ -15,7 +16,6 @@ CONVENTIONS.md habit 6: the objective only orchestrates. Each trial
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -23,9 +23,8 @@ import optuna
 from optuna.trial import TrialState
 
 from autorl._redact import redact_text
-from autorl.latent import CVAEConfig, CVAERegistry
+from autorl.latent import CVAERegistry
 from autorl.policy import (
-    CoupledCVAEConfig,
     EvaluationConfig,
     EvaluationResult,
     OfflineEvaluator,
@@ -33,11 +32,11 @@ from autorl.policy import (
     PolicyEvaluator,
 )
 from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
-from autorl.study._keep import FAIL_REASON_ATTR, keep_policy
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
-from autorl.study._space import suggest
-from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
+from autorl.study._spec import StudySpec
+from autorl.study._trials import SearchSpace, build_run_spec, suggest_trial, tuning_evaluation
+from autorl.study.outputs import FAIL_REASON_ATTR, keep_policy
 
 __all__ = ["Objective", "SearchSpace", "TrialReporter", "fail_reason", "spent_trials"]
 
@@ -57,10 +56,6 @@ def spent_trials(study: optuna.Study) -> int:
     worker's trial (FAIL without a reason) is retried as a new trial, and does not count."""
     trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))
     return sum(1 for t in trials if t.state != TrialState.FAIL or FAIL_REASON_ATTR in t.user_attrs)
-
-
-SearchSpace = Callable[[optuna.Trial], dict[str, Any]]
-"""A user's policy/critic space: returns ``PolicyConfig`` keyword arguments for a trial."""
 
 
 class Objective:
@@ -121,13 +116,8 @@ class Objective:
 
     @property
     def evaluation(self) -> EvaluationConfig:
-        b = self.spec.budget
-        return EvaluationConfig(
-            n_seeds=int(b.resolved("eval_seeds")),
-            n_episodes=int(b.resolved("eval_episodes")),
-            seed=self.spec.seed,
-            vectorization=self.vectorization,
-        )
+        """The tuning evaluation (:func:`~autorl.study._trials.tuning_evaluation`)."""
+        return tuning_evaluation(self.spec, vectorization=self.vectorization)
 
     @property
     def evaluator(self) -> PolicyEvaluator | OfflineEvaluator:
@@ -160,54 +150,12 @@ class Objective:
 
     # -- the trial -------------------------------------------------------------------------
     def suggest(self, trial: optuna.Trial) -> tuple[dict[str, Any], PolicyConfig]:
-        """The trial's latent settings and policy config."""
-        latent = {n: suggest(trial, n, self.spec.latent[n]) for n in self.spec.latent_order()}
-        if self.search_space is not None:
-            params = dict(self.search_space(trial))
-        else:
-            params = {n: suggest(trial, n, v) for n, v in self.spec.policy.items()}
-        return latent, PolicyConfig(**params)
+        """The trial's latent settings and policy config (:func:`~autorl.study._trials.suggest_trial`)."""
+        return suggest_trial(self.spec, trial, search_space=self.search_space)
 
     def run_spec(self, latent: dict[str, Any], policy: PolicyConfig) -> RunSpec:
-        """The run of one trial: the spec's data, D′ with the trial's α, its CVAE and policy.
-
-        A coupled study's run is stock PLAS: no D′, the CVAE trained in a warm-up of
-        ``warmup_fraction`` of the total steps, then ``policy_steps`` policy steps.
-        """
-        spec, budget = self.spec, self.spec.budget
-        policy_steps = int(budget.resolved("policy_steps"))
-        if spec.coupled is not None:  # stock PLAS: the warm-up comes on top of the policy steps
-            network: dict[str, Any] = {
-                k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k in COUPLED_LATENT_FIELDS
-            }
-            fraction = spec.coupled.warmup_fraction
-            warmup = round(policy_steps * fraction / (1.0 - fraction))
-            return RunSpec(
-                dataset=spec.dataset_ref,
-                distill=None,
-                cvae=CoupledCVAEConfig(**network, warmup_fraction=fraction, warmup_steps=warmup),
-                policy=policy,
-                evaluation=self.evaluation,
-                steps=warmup + policy_steps,
-                eval_every=int(budget.resolved("eval_every")),
-                seed=spec.seed,
-            )
-        cvae_fields: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k != "alpha"
-        }
-        distill = spec.distill
-        if distill is not None and "alpha" in latent:
-            distill = dataclasses.replace(distill, alpha=float(latent["alpha"]))
-        return RunSpec(
-            dataset=spec.dataset_ref,
-            distill=distill,
-            cvae=CVAEConfig(**cvae_fields),
-            policy=policy,
-            evaluation=self.evaluation,
-            steps=policy_steps,
-            eval_every=int(budget.resolved("eval_every")),
-            seed=spec.seed,
-        )
+        """The run of one trial (:func:`~autorl.study._trials.build_run_spec`)."""
+        return build_run_spec(self.spec, latent, policy, vectorization=self.vectorization)
 
     def __call__(self, trial: optuna.Trial) -> float:
         try:

@@ -45,7 +45,6 @@ from autorl.study._checks import (
     existing_dataset,
     sqlite_file,
 )
-from autorl.study._heldout import summarize_tests, test_trials
 from autorl.study._identity import (
     DATASET_ATTR,
     SPEC_HASH_ATTR,
@@ -56,14 +55,22 @@ from autorl.study._identity import (
     spec_changed_message,
     spec_hash,
 )
-from autorl.study._keep import PolicyPruner, failure_cause, no_complete_reason
 from autorl.study._ledger import Ledger, compute_report
-from autorl.study._notes import annotate_registry, annotate_study
 from autorl.study._objective import Objective, SearchSpace, spent_trials
 from autorl.study._optuna import build_pruner, build_sampler
 from autorl.study._reaper import mark_study, reap_orphans
 from autorl.study._spec import StudySpec
 from autorl.study._workers import register_worker
+from autorl.study.outputs import (
+    PolicyPruner,
+    annotate_registry,
+    annotate_study,
+    failure_cause,
+    no_complete_reason,
+    removed_policies_line,
+    summarize_tests,
+    test_trials,
+)
 
 __all__ = ["StudySummary", "join_study", "prepare_dataset", "reap_orphans", "run_study", "summarize_study"]
 
@@ -207,6 +214,72 @@ def _existing_study(storage: optuna.storages.BaseStorage, name: str) -> optuna.S
         return None
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Prestart:
+    """What the pre-start step found: the storage, the study if it exists, and how the spec and the
+    dataset compare with the ones it was created with."""
+
+    storage: optuna.storages.BaseStorage
+    existing: optuna.Study | None
+    attrs: dict[str, Any]
+    diff: Any
+    fingerprint: str
+    data_attrs: dict[str, Any]
+    data_change: Any
+
+
+def _prestart(
+    spec: StudySpec,
+    url: str,
+    name: str,
+    *,
+    n_trials: int | None,
+    workers: int | None,
+    join: bool,
+    allow_spec_change: bool,
+    progress: bool,
+) -> _Prestart:
+    """Everything that can reject the input, before anything is written: ``run_study`` and ``join_study``
+    share it. The arguments, the sampler and pruner, the dataset (when its file exists), the artifact
+    root, the storage (one connection, within the connect timeout); then the study (``join``: it must
+    exist) and a spec or dataset that differs from its own (refused unless ``allow_spec_change``);
+    the dataset is collected (or converted) last, once nothing else can fail."""
+    check_counts(n_trials=n_trials, workers=workers)
+    set_connect_timeout(spec.storage.connect_timeout)
+    build_sampler(spec.sampler, seed=spec.seed)
+    build_pruner(spec.pruner)
+    dataset = existing_dataset(spec)
+    check_artifacts(spec.artifacts_dir)
+    missing = f"no study {name!r} in {redact_url(url)}; start it with `autorl optimize` first"
+    db_file = sqlite_file(url)
+    if join and db_file is not None and not db_file.is_file():  # opening it would create an empty database
+        raise AutorlError(missing)
+    check_storage(url)
+    optuna_storage = open_optuna_storage(url, heartbeat=spec.storage.heartbeat)
+    existing = _existing_study(optuna_storage, name)
+    if join and existing is None:
+        raise AutorlError(missing)
+    attrs: dict[str, Any] = dict(existing.user_attrs) if existing is not None else {}
+    diff = spec_change(attrs, spec) if existing is not None else None
+    if diff and not allow_spec_change:
+        raise SpecError(spec_changed_message(diff))
+    full = _keep_conversion(spec, dataset) if dataset is not None else prepare_dataset(spec, progress=progress)
+    fingerprint, data_attrs = full.fingerprint(), _data_attrs(spec, full)
+    del dataset, full  # the objective loads its own copy
+    data_change = dataset_change(attrs, fingerprint)
+    if data_change and not allow_spec_change:
+        raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
+    return _Prestart(
+        storage=optuna_storage,
+        existing=existing,
+        attrs=attrs,
+        diff=diff,
+        fingerprint=fingerprint,
+        data_attrs=data_attrs,
+        data_change=data_change,
+    )
+
+
 def run_study(
     spec: StudySpec,
     *,
@@ -241,35 +314,24 @@ def run_study(
     """
     if search_space is not None and workers != 1:
         raise SpecError("workers: a Python search_space callable runs in-process only; use workers=1")
-    check_counts(n_trials=n_trials, workers=workers)
-    set_connect_timeout(spec.storage.connect_timeout)
     url = storage or spec.storage_url
     name = study_name or spec.name
+    pre = _prestart(
+        spec, url, name, n_trials=n_trials, workers=workers, join=False, allow_spec_change=allow_spec_change,
+        progress=progress,
+    )  # fmt: skip
     total = int(n_trials if n_trials is not None else spec.budget.resolved("n_trials"))
-    # everything that can reject the input runs before anything is written
-    build_sampler(spec.sampler, seed=spec.seed)
-    build_pruner(spec.pruner)
-    dataset = existing_dataset(spec)
-    check_artifacts(spec.artifacts_dir)
-    check_storage(url)
-    optuna_storage = open_optuna_storage(url, heartbeat=spec.storage.heartbeat)
-    existing = _existing_study(optuna_storage, name)
-    attrs: dict[str, Any] = dict(existing.user_attrs) if existing is not None else {}
-    diff = spec_change(attrs, spec) if existing is not None else None
-    if diff and not allow_spec_change:
-        raise SpecError(spec_changed_message(diff))
-    full = _keep_conversion(spec, dataset) if dataset is not None else prepare_dataset(spec, progress=progress)
-    fingerprint, data_attrs = full.fingerprint(), _data_attrs(spec, full)
-    del dataset, full  # the objective loads its own copy
-    data_change = dataset_change(attrs, fingerprint)
-    if data_change and not allow_spec_change:
-        raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
-    study = _make_study(spec, name, optuna_storage, worker=None, create=True)
+    study = _make_study(spec, name, pre.storage, worker=None, create=True)
     Ledger(url).dispose()  # our tables exist before any worker starts
     record_identity(
-        study, spec, fingerprint, diff=diff, data_change=data_change, previous_hash=attrs.get(SPEC_HASH_ATTR)
+        study,
+        spec,
+        pre.fingerprint,
+        diff=pre.diff,
+        data_change=pre.data_change,
+        previous_hash=pre.attrs.get(SPEC_HASH_ATTR),
     )
-    study.set_user_attr(DATA_ATTR, data_attrs)
+    study.set_user_attr(DATA_ATTR, pre.data_attrs)
     mark_study(study, spec.storage.heartbeat)
     reap_orphans(study, spec.storage.grace_period, max_retry=spec.storage.max_retry)
     if workers == 1:
@@ -326,6 +388,9 @@ def finish_study(
             n_episodes=ev.test_episodes,
             artifact_store=spec.artifacts_dir,
         )
+    removed = removed_policies_line(study)
+    if removed is not None:
+        say(removed)
     annotate_study(study, storage_url=storage_url, top_k=max(ev.test_top_k, 1))
     annotate_registry(storage_url, spec.artifacts_dir)
 
@@ -344,30 +409,13 @@ def join_study(
     creates it) and have been created with the same spec and dataset unless
     ``allow_spec_change``.
     """
-    check_counts(n_trials=n_trials)
-    set_connect_timeout(spec.storage.connect_timeout)
     name = study_name or spec.name
-    missing = f"no study {name!r} in {redact_url(storage)}; start it with `autorl optimize` first"
-    dataset = existing_dataset(spec)
-    check_artifacts(spec.artifacts_dir)
-    db_file = sqlite_file(storage)
-    if db_file is not None and not db_file.is_file():  # opening it would create an empty database
-        raise AutorlError(missing)
-    check_storage(storage)
-    study = _existing_study(open_optuna_storage(storage, heartbeat=spec.storage.heartbeat), name)
-    if study is None:
-        raise AutorlError(missing)
-    attrs = dict(study.user_attrs)
-    diff = spec_change(attrs, spec)
-    if diff and not allow_spec_change:
-        raise SpecError(spec_changed_message(diff))
-    fingerprint = (
-        _keep_conversion(spec, dataset) if dataset is not None else prepare_dataset(spec, progress=False)
-    ).fingerprint()
-    del dataset  # the objective loads its own copy
-    data_change = dataset_change(attrs, fingerprint)
-    if data_change and not allow_spec_change:
-        raise SpecError(dataset_changed_message(data_change, str(spec.dataset_path)))
+    pre = _prestart(
+        spec, storage, name, n_trials=n_trials, workers=None, join=True, allow_spec_change=allow_spec_change,
+        progress=False,
+    )  # fmt: skip
+    assert pre.existing is not None
+    study, attrs, diff, fingerprint, data_change = pre.existing, pre.attrs, pre.diff, pre.fingerprint, pre.data_change
     if attrs.get(SPEC_HASH_ATTR) != spec_hash(spec) or attrs.get(DATASET_ATTR) != fingerprint:  # adopted or allowed
         record_identity(
             study, spec, fingerprint, diff=diff, data_change=data_change, previous_hash=attrs.get(SPEC_HASH_ATTR)

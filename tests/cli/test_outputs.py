@@ -23,7 +23,7 @@ from autorl.latent import InMemoryArtifactStore
 from autorl.run import RunRecord
 from autorl.study import Objective, StudySpec
 from autorl.study._identity import redacted_spec
-from autorl.study._keep import keep_policy
+from autorl.study.outputs._keep import keep_policy
 
 
 class KeepingObjective(Objective):

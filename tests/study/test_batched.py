@@ -97,7 +97,7 @@ def test_batched_member_equals_the_single_trial_path(spec_data: Any, tmp_path: P
 
 
 def test_tpe_asked_k_at_a_time_uses_constant_liar() -> None:
-    from autorl.study import build_sampler
+    from autorl.study._optuna import build_sampler
     from autorl.study._spec import OptunaComponentSpec
 
     tpe = OptunaComponentSpec(name="TPESampler", kwargs={"seed": 0})

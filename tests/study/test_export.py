@@ -1,4 +1,4 @@
-"""Export (autorl.study._export): rebuilding a trial's run, and what export refuses before writing.
+"""Export (autorl.study.outputs._export): rebuilding a trial's run, and what export refuses before writing.
 
 The whole export path (policy, CVAE, model card) runs in the slow test of :mod:`tests.study.test_outputs`.
 """
@@ -15,7 +15,7 @@ from autorl.errors import AutorlError, SpecError
 from autorl.latent import InMemoryArtifactStore
 from autorl.policy import PolicyConfig
 from autorl.study import Objective, StudySpec
-from autorl.study._export import export_trial, rebuild_run_spec
+from autorl.study.outputs._export import export_trial, rebuild_run_spec
 from tests.study.test_keep import _study
 
 

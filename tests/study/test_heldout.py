@@ -1,4 +1,4 @@
-"""Held-out test seeds (autorl.study._heldout): seeds, the protocol on any seeds, testing, the summary.
+"""Held-out test seeds (autorl.study.outputs._heldout): seeds, the protocol on any seeds, testing, the summary.
 
 The fast tests build studies with ``optuna`` directly (see :mod:`tests.study.test_keep`).
 """
@@ -18,10 +18,10 @@ from autorl.errors import AutorlError, SpecError
 from autorl.latent import InMemoryArtifactStore
 from autorl.policy import EvaluationConfig, EvaluationResult
 from autorl.study import StudySpec
-from autorl.study import _heldout as heldout
-from autorl.study._heldout import default_test_seeds, evaluate_on_seeds, summarize_tests, validate_test_seeds
-from autorl.study._heldout import test_trials as run_tests
-from autorl.study._keep import KeepPolicies, fresh_trials, prune_policies
+from autorl.study.outputs import _heldout as heldout
+from autorl.study.outputs._heldout import default_test_seeds, evaluate_on_seeds, summarize_tests, validate_test_seeds
+from autorl.study.outputs._heldout import test_trials as run_tests
+from autorl.study.outputs._keep import KeepPolicies, fresh_trials, prune_policies
 from tests.study.test_keep import _study
 
 
@@ -151,7 +151,7 @@ def test_test_trials_rank_again_when_another_worker_removes_a_policy_mid_test(
     from optuna.trial import TrialState
 
     from autorl.policy import PolicyConfig, _d3rlpy
-    from autorl.study._keep import keep_policy
+    from autorl.study.outputs._keep import keep_policy
     from tests.study.test_keep import FakeLearner
 
     store = InMemoryArtifactStore()

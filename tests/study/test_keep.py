@@ -1,4 +1,4 @@
-"""Policies kept as trial artifacts (autorl.study._keep): keep, top-k pruning, the pruner callback.
+"""Policies kept as trial artifacts (autorl.study.outputs._keep): keep, top-k pruning, the pruner callback.
 
 The tests build studies with ``optuna`` directly, with policy artifacts from a stand-in learner
 that writes bytes (:class:`FakeLearner`, :func:`_study`: the other output modules' tests use them too).
@@ -16,7 +16,7 @@ from autorl import _optuna_compat as compat
 from autorl.errors import ConfigError
 from autorl.latent import InMemoryArtifactStore
 from autorl.policy import PolicyConfig
-from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, keep_policy, prune_policies
+from autorl.study.outputs._keep import KeepPolicies, PolicyPruner, fresh_trials, keep_policy, prune_policies
 
 
 class FakeLearner:

@@ -1,4 +1,4 @@
-"""Dashboard notes (autorl.study._notes): the registry note.
+"""Dashboard notes (autorl.study.outputs._notes): the registry note.
 
 The study note runs in the slow test of :mod:`tests.study.test_outputs`.
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 import optuna
 import pytest
 
-from autorl.study._notes import annotate_registry
+from autorl.study.outputs._notes import annotate_registry
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """What a study leaves behind, end to end: keep → prune → test → export → evaluate → retrain → annotate.
 
 The ``slow`` test runs a tiny real study through :class:`~autorl.study.Objective` on the
-conftest's tiny spec and goes through every output module in turn (:mod:`autorl.study._keep`,
+conftest's tiny spec and goes through every output module in turn (:mod:`autorl.study.outputs._keep`,
 ``_heldout``, ``_export``, ``_retrain``, ``_notes``); each module's own tests are in
 ``tests/study/test_<module>.py``.
 """
@@ -22,12 +22,12 @@ from autorl.errors import AutorlError, SpecError
 from autorl.policy import EvaluationConfig, evaluate_checkpoint
 from autorl.run import RunRecord
 from autorl.study import Objective, StudySpec
-from autorl.study._export import export_trial
-from autorl.study._heldout import evaluate_on_seeds, summarize_tests
-from autorl.study._heldout import test_trials as run_tests
-from autorl.study._keep import KeepPolicies, PolicyPruner, fresh_trials, top_trials
-from autorl.study._notes import annotate_registry, annotate_study
-from autorl.study._retrain import retrain_trial
+from autorl.study.outputs._export import export_trial
+from autorl.study.outputs._heldout import evaluate_on_seeds, summarize_tests
+from autorl.study.outputs._heldout import test_trials as run_tests
+from autorl.study.outputs._keep import KeepPolicies, PolicyPruner, fresh_trials, top_trials
+from autorl.study.outputs._notes import annotate_registry, annotate_study
+from autorl.study.outputs._retrain import retrain_trial
 
 
 # -- the whole path on a tiny real study ---------------------------------------------------------
@@ -131,7 +131,9 @@ def test_keep_prune_test_export_evaluate_retrain_annotate(tiny_spec: StudySpec, 
         for t in fresh_trials(study):
             assert t.user_attrs["cvae_artifact_id"] == registry.show(t.user_attrs["cvae_key"]).artifact_id
     assert optuna_dashboard.get_note(study) == note
-    assert "CVAE trainings / reuses" in note and f"Best on the test seeds: **trial {summary.best_on_test}**" in note
+    assert "CVAE trainings / reuses" in note
+    assert f"Test score of the tuning-chosen trial: **trial {summary.best_on_tuning}**" in note
+    assert "Best on the test seeds" not in note  # no pick by test score is offered
     assert "left the top 2" not in note  # only the top 2 are listed, both kept
     reg_note = annotate_registry(spec.storage_url, spec.artifacts_dir)
     assert reg_note is not None and best.user_attrs["cvae_key"][:12] in reg_note

@@ -23,7 +23,8 @@ from optuna.trial import TrialState
 
 from autorl._db import HeartbeatSettings
 from autorl._optuna_compat import open_optuna_storage, study_id, study_storage
-from autorl.study import mark_study, reap_orphans
+from autorl.study import reap_orphans
+from autorl.study._reaper import mark_study
 
 DIST = optuna.distributions.FloatDistribution(0.0, 1.0)
 

@@ -1,4 +1,4 @@
-"""Retraining (autorl.study._retrain): what it refuses before training.
+"""Retraining (autorl.study.outputs._retrain): what it refuses before training.
 
 The whole retraining path runs in the slow test of :mod:`tests.study.test_outputs`.
 """
@@ -12,7 +12,7 @@ import pytest
 from autorl.errors import AutorlError, SpecError
 from autorl.latent import InMemoryArtifactStore
 from autorl.study import StudySpec
-from autorl.study._retrain import retrain_trial
+from autorl.study.outputs._retrain import retrain_trial
 from tests.study.test_keep import _study
 
 

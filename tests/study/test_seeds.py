@@ -10,7 +10,7 @@ import optuna
 import pytest
 import sqlalchemy as sa
 
-from autorl.study import build_sampler
+from autorl.study._optuna import build_sampler
 from autorl.study._spec import OptunaComponentSpec
 from autorl.study._workers import register_worker, worker_seed
 

@@ -12,7 +12,9 @@ import pytest
 import yaml
 
 from autorl.errors import SpecError
-from autorl.study import BUDGET_PRESETS, CategoricalParam, FloatParam, load_spec, parse_spec
+from autorl.study import load_spec, parse_spec
+from autorl.study._space import CategoricalParam, FloatParam
+from autorl.study._spec import BUDGET_PRESETS
 
 BASE: dict[str, Any] = {"name": "t", "task": "FetchReachDense"}
 

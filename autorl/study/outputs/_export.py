@@ -1,14 +1,14 @@
 """Export: a trial's policy, CVAE and model card, written as files that outlive the study.
 
 This module owns getting a trial back out of the study. :func:`rebuild_run_spec` rebuilds the
-exact :class:`~autorl.run.RunSpec` a trial ran (retraining, :mod:`autorl.study._retrain`, reruns
+exact :class:`~autorl.run.RunSpec` a trial ran (retraining, :mod:`autorl.study.outputs._retrain`, reruns
 it), and :func:`export_trial` writes a trial's kept ``policy.d3`` (``d3rlpy.load_learnable`` and
 ``autorl evaluate`` read it), its CVAE weights and metadata, and a ``model_card.json`` with its
 tuning, held-out test and retraining scores.
 
-It writes no trial user attrs; it reads those of :mod:`autorl.study._keep`,
-:mod:`autorl.study._heldout` and the ``retrain_*`` ones (:data:`RETRAIN_ATTRS`, defined here for
-the model card and written by :func:`~autorl.study._retrain.retrain_trial`), reading the trials
+It writes no trial user attrs; it reads those of :mod:`autorl.study.outputs._keep`,
+:mod:`autorl.study.outputs._heldout` and the ``retrain_*`` ones (:data:`RETRAIN_ATTRS`, defined here for
+the model card and written by :func:`~autorl.study.outputs._retrain.retrain_trial`), reading the trials
 fresh from the database.
 """
 
@@ -31,25 +31,29 @@ from autorl.errors import AutorlError, ConfigError, SpecError
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import PolicyConfig
 from autorl.run import RunSpec
-from autorl.study._heldout import TEST_ATTRS, tuning_evaluation
-from autorl.study._keep import (
+from autorl.study._spec import StudySpec
+from autorl.study._trials import build_run_spec, suggest_trial, tuning_evaluation
+from autorl.study.outputs._heldout import TEST_ATTRS
+from autorl.study.outputs._keep import (
     POLICY_CONFIG_ATTR,
-    _kept,
-    _store,
+    artifact_store_for,
     fresh_trials,
+    kept_policy_id,
     load_kept_policy,
     no_complete_reason,
     top_trials,
 )
-from autorl.study._spec import StudySpec
 
 if TYPE_CHECKING:
     from autorl._optuna_compat import ArtifactStore
 
 __all__ = [
     "RETRAIN_ATTRS",
+    "cvae_key_of",
     "export_trial",
+    "pick_trial",
     "rebuild_run_spec",
+    "registry_for",
 ]
 
 RETRAIN_ATTRS = (
@@ -62,7 +66,7 @@ RETRAIN_ATTRS = (
     "retrain_test_seeds",
     "retrain_episodes",
 )
-"""Trial user attrs written by :func:`~autorl.study._retrain.retrain_trial` (rewards: mean test reward per
+"""Trial user attrs written by :func:`~autorl.study.outputs._retrain.retrain_trial` (rewards: mean test reward per
 training seed); defined here because the model card reads them."""
 MODEL_CARD_SCHEMA = 1
 
@@ -81,7 +85,7 @@ def _config_of(trial: FrozenTrial) -> PolicyConfig | None:
 def rebuild_run_spec(spec: StudySpec, trial: FrozenTrial) -> RunSpec:
     """The trial's :class:`~autorl.run.RunSpec`, rebuilt as the objective built it.
 
-    :meth:`Objective.suggest` is replayed on the finished trial (a ``FrozenTrial`` answers
+    :func:`~autorl.study._trials.suggest_trial` is replayed on the finished trial (a ``FrozenTrial`` answers
     each ``suggest_*`` with its recorded value, and refuses a name or range it does not hold);
     the fixed values come from ``spec``. The policy config is the trial's ``policy_config``
     user attr when it has one (also a Python ``search_space``'s), else the spec's policy space.
@@ -89,17 +93,14 @@ def rebuild_run_spec(spec: StudySpec, trial: FrozenTrial) -> RunSpec:
     Raises:
         SpecError: the trial's params do not fit the spec (another spec: pass the study's).
     """
-    from autorl.study._objective import Objective
-
     config = _config_of(trial)
     space = None
     if config is not None:
         fixed = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
         space = lambda _t: dict(fixed)  # noqa: E731
-    objective = Objective(spec, search_space=space)
     try:
-        latent, policy = objective.suggest(cast(optuna.Trial, trial))
-        return objective.run_spec(latent, policy)
+        latent, policy = suggest_trial(spec, cast(optuna.Trial, trial), search_space=space)
+        return build_run_spec(spec, latent, policy)
     except (ValueError, TypeError, ConfigError) as exc:
         raise SpecError(
             f"trial {trial.number}: its params do not fit this spec's search space ({exc}); "
@@ -107,11 +108,11 @@ def rebuild_run_spec(spec: StudySpec, trial: FrozenTrial) -> RunSpec:
         ) from None
 
 
-def _registry(spec: StudySpec, store: ArtifactStore | None = None) -> CVAERegistry:
+def registry_for(spec: StudySpec, store: ArtifactStore | None = None) -> CVAERegistry:
     return CVAERegistry(storage=spec.storage_url, artifacts=store if store is not None else spec.artifacts_dir)
 
 
-def _cvae_key_of(spec: StudySpec, run_spec: RunSpec, registry: CVAERegistry) -> str:
+def cvae_key_of(spec: StudySpec, run_spec: RunSpec, registry: CVAERegistry) -> str:
     """The CVAE key ``run_spec`` gives (distilling through the spec's cache; nothing is trained)."""
     from autorl.distill import distill_dataset
     from autorl.run import DatasetCache
@@ -152,7 +153,7 @@ def _trial(study: optuna.Study, number: int) -> FrozenTrial:
     raise AutorlError(f"study {study.study_name!r} has no trial {number}")
 
 
-def _pick(study: optuna.Study, trial: int | None, best: bool) -> FrozenTrial:
+def pick_trial(study: optuna.Study, trial: int | None, best: bool) -> FrozenTrial:
     if (trial is None) == (not best):
         raise SpecError("give exactly one of --trial N or --best")
     if best:
@@ -243,9 +244,9 @@ def export_trial(
         raise SpecError(f"--out {out}: is a file; give a directory")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise SpecError(f"--out {out}: is not empty; choose another directory or pass --force")
-    t = _pick(study, trial, best)
-    store = _store(artifact_store, spec)
-    aid = _kept(t)
+    t = pick_trial(study, trial, best)
+    store = artifact_store_for(artifact_store, spec)
+    aid = kept_policy_id(t)
     if aid is None:
         load_kept_policy(t, artifact_store=store)  # raises with the reason
     assert aid is not None
@@ -275,7 +276,7 @@ def export_trial(
             raise AutorlError(f"trial {t.number}: its policy artifact {aid} cannot be read ({exc})") from None
         learner = load_d3(d3_tmp)  # refuse to export what cannot be loaded
         policy_bytes = d3_tmp.read_bytes()
-    with _registry(spec, store) as registry:
+    with registry_for(spec, store) as registry:
         artifact = registry.load(key)
         entry = registry.show(key)
     buf = io.BytesIO()

@@ -2,12 +2,12 @@
 
 This module owns the check that a trial's score was not its training seed's luck:
 :func:`retrain_trial` reruns a COMPLETE trial's exact :class:`~autorl.run.RunSpec`
-(:func:`~autorl.study._export.rebuild_run_spec`) with fresh training seeds on the same registry
-CVAE, evaluates each run on the held-out test seeds (:mod:`autorl.study._heldout`) and reports
+(:func:`~autorl.study.outputs._export.rebuild_run_spec`) with fresh training seeds on the same registry
+CVAE, evaluates each run on the held-out test seeds (:mod:`autorl.study.outputs._heldout`) and reports
 mean ± 95 % CI (:class:`RetrainResult`, one :class:`RetrainRun` per seed).
 
 Trial user attrs written here (a public contract, like those of the objective): ``retrain_*``
-(:data:`~autorl.study._export.RETRAIN_ATTRS`), through
+(:data:`~autorl.study.outputs._export.RETRAIN_ATTRS`), through
 :func:`autorl._optuna_compat.write_finished_trial_attr`.
 """
 
@@ -26,8 +26,9 @@ from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.policy import EvaluationResult
 from autorl.run import RunSpec
-from autorl.study._export import _cvae_key_of, _pick, _registry, rebuild_run_spec
-from autorl.study._heldout import (
+from autorl.study._spec import StudySpec
+from autorl.study.outputs._export import cvae_key_of, pick_trial, rebuild_run_spec, registry_for
+from autorl.study.outputs._heldout import (
     DEFAULT_TEST_EPISODES,
     Vectorization,
     _positive,
@@ -36,8 +37,7 @@ from autorl.study._heldout import (
     tuning_evaluation,
     validate_test_seeds,
 )
-from autorl.study._keep import _write
-from autorl.study._spec import StudySpec
+from autorl.study.outputs._keep import write_trial_attrs
 
 __all__ = [
     "RetrainResult",
@@ -187,7 +187,7 @@ def retrain_trial(
     """Rerun a COMPLETE trial's exact run with ``train_seeds`` fresh training seeds.
 
     The :class:`~autorl.run.RunSpec` is rebuilt from the trial's params
-    (:func:`~autorl.study._export.rebuild_run_spec`) with training seed ``spec.seed + 1000 + i``;
+    (:func:`~autorl.study.outputs._export.rebuild_run_spec`) with training seed ``spec.seed + 1000 + i``;
     its CVAE key must be the trial's ``cvae_key`` (checked before anything trains), so every run
     loads that CVAE from the registry. Each run is evaluated on the held-out seeds; the trial
     gets the ``retrain_*`` user attrs.
@@ -207,14 +207,14 @@ def retrain_trial(
     say = log or (lambda _m: None)
     tuning = tuning_evaluation(spec)
     test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
-    t = _pick(study, trial, False)
+    t = pick_trial(study, trial, False)
     stored_key = t.user_attrs.get("cvae_key")
     if not isinstance(stored_key, str):
         raise AutorlError(f"trial {trial} records no CVAE key; only decoupled autorl trials can be retrained")
     run_spec = rebuild_run_spec(spec, t)
     assert isinstance(run_spec.cvae, CVAEConfig)  # a study's runs are decoupled
-    with _registry(spec) as registry:
-        key = _cvae_key_of(spec, run_spec, registry)
+    with registry_for(spec) as registry:
+        key = cvae_key_of(spec, run_spec, registry)
     if key != stored_key:
         raise AutorlError(
             f"trial {trial}: its params rebuild CVAE key {key[:12]}, but the trial used {stored_key[:12]} "
@@ -265,5 +265,5 @@ def retrain_trial(
         test_seeds=test_seeds,
         n_episodes=n_episodes,
     )
-    _write(study, t, result.attrs())
+    write_trial_attrs(study, t, result.attrs())
     return result

@@ -24,8 +24,14 @@ from optuna.trial import FrozenTrial, TrialState
 from autorl._optuna_compat import write_finished_trial_attr
 from autorl.errors import AutorlError
 from autorl.latent import CVAERegistry
-from autorl.study._heldout import summarize_tests
-from autorl.study._keep import POLICY_ARTIFACT_ATTR, POLICY_REMOVED_ATTR, _kept, fresh_trials, top_trials
+from autorl.study.outputs._heldout import summarize_tests
+from autorl.study.outputs._keep import (
+    POLICY_ARTIFACT_ATTR,
+    POLICY_REMOVED_ATTR,
+    fresh_trials,
+    kept_policy_id,
+    top_trials,
+)
 
 if TYPE_CHECKING:
     from autorl._optuna_compat import ArtifactStore
@@ -109,17 +115,17 @@ def _study_note(study: optuna.Study, trials: list[FrozenTrial], totals: dict[str
         _table(
             ("", ""),
             [
+                (
+                    "seconds: this study vs the same trials as stock PLAS",
+                    f"{_num(totals.get('actual_seconds'), '.1f')} vs {_num(totals.get('coupled_equivalent_seconds'), '.1f')}",
+                ),
+                ("cost ratio vs stock PLAS", _num(ratio)),
                 ("CVAE trainings / reuses", f"{totals.get('cvae_trainings', 0)} / {totals.get('cvae_reuses', 0)}"),
                 ("distinct CVAE keys", str(totals.get("distinct_cvae_keys", 0))),
                 (
-                    "CVAE seconds trained / saved",
+                    "CVAE seconds trained / not retrained (reused)",
                     f"{_num(totals.get('cvae_seconds_trained'), '.1f')} / {_num(totals.get('cvae_seconds_saved'), '.1f')}",
                 ),
-                (
-                    "actual vs coupled-equivalent seconds",
-                    f"{_num(totals.get('actual_seconds'), '.1f')} vs {_num(totals.get('coupled_equivalent_seconds'), '.1f')}",
-                ),
-                ("cost ratio vs coupled PLAS", _num(ratio)),
             ],
         ),
         "",
@@ -139,16 +145,18 @@ def _study_note(study: optuna.Study, trials: list[FrozenTrial], totals: dict[str
                 _num(gap, "+.3f"),
                 _num(a.get("test_success_rate"), ".2f"),
                 _md(str(a.get("cvae_key", "–"))[:12]),
-                _md(a.get(POLICY_ARTIFACT_ATTR, "–") if _kept(t) else a.get(POLICY_REMOVED_ATTR, "not kept")),
+                _md(a.get(POLICY_ARTIFACT_ATTR, "–") if kept_policy_id(t) else a.get(POLICY_REMOVED_ATTR, "not kept")),
             )
         )
     header = ("trial", "tuning reward", "test reward", "gap", "test success", "CVAE", "policy artifact")
     parts.append(_table(header, rows) if rows else "No COMPLETE trial yet.")
     summary = summarize_tests(study)
-    if summary.best_on_test is not None:
+    chosen = next((r for r in summary.rows if r.trial == summary.best_on_tuning), None)
+    if chosen is not None:
         parts += [
             "",
-            f"Best on the test seeds: **trial {summary.best_on_test}** (best tuning score: trial {summary.best_on_tuning}).",
+            f"Test score of the tuning-chosen trial: **trial {chosen.trial}**, {chosen.test_reward_mean:.3f} "
+            f"(tuning {chosen.tuning_value:.3f}).",
         ]
     return "\n".join(parts) + "\n"
 

@@ -3,7 +3,7 @@
 A trial's score is its mean reward on the *tuning* seeds (``seed … seed + eval_seeds − 1``),
 the seeds Optuna selected on, so the best score is optimistic. This module owns the check:
 :func:`test_trials` re-evaluates the top-k COMPLETE trials' kept policies
-(:mod:`autorl.study._keep`) on seeds disjoint from the tuning seeds (:func:`validate_test_seeds`,
+(:mod:`autorl.study.outputs._keep`) on seeds disjoint from the tuning seeds (:func:`validate_test_seeds`,
 :func:`spec_test_seeds`, default :func:`default_test_seeds`: 100 … 109, 10 episodes each) with
 the study's protocol (:func:`tuning_evaluation`, :func:`evaluate_on_seeds`), and
 :func:`summarize_tests` sets tuning against test score (:class:`TestSummary`).
@@ -28,16 +28,17 @@ import optuna
 from autorl.data import resolve_task
 from autorl.errors import AutorlError, SpecError
 from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator
-from autorl.study._keep import (
+from autorl.study._spec import StudySpec, validate_test_seeds
+from autorl.study._trials import tuning_evaluation
+from autorl.study.outputs._keep import (
     POLICY_REMOVED_ATTR,
-    _kept,
-    _store,
-    _write,
+    artifact_store_for,
+    kept_policy_id,
     load_kept_policy,
     no_complete_reason,
     top_trials,
+    write_trial_attrs,
 )
-from autorl.study._spec import StudySpec, validate_test_seeds
 
 if TYPE_CHECKING:
     from optuna.trial import FrozenTrial
@@ -50,6 +51,7 @@ __all__ = [
     "TestRow",
     "TestSummary",
     "default_test_seeds",
+    "evaluate_kept_policy",
     "evaluate_on_seeds",
     "spec_test_seeds",
     "summarize_tests",
@@ -70,13 +72,6 @@ Vectorization = Literal["auto", "sync", "async"]
 def default_test_seeds() -> tuple[int, ...]:
     """10 seeds from 100 (``100 … 109``): apart from every budget preset's tuning seeds."""
     return tuple(range(DEFAULT_TEST_SEED, DEFAULT_TEST_SEED + DEFAULT_N_TEST_SEEDS))
-
-
-def tuning_evaluation(spec: StudySpec) -> EvaluationConfig:
-    """The evaluation the study's trials were scored with (``budget.eval_seeds`` from ``seed``)."""
-    from autorl.study._objective import Objective
-
-    return Objective(spec).evaluation
 
 
 def spec_test_seeds(spec: StudySpec) -> tuple[int, ...]:
@@ -154,6 +149,28 @@ def evaluate_on_seeds(
         return evaluate(policy)
 
 
+def evaluate_kept_policy(
+    trial: optuna.trial.FrozenTrial,
+    *,
+    task: str,
+    seeds: Sequence[int],
+    artifact_store: ArtifactStore | str | os.PathLike[str],
+    n_episodes: int = DEFAULT_TEST_EPISODES,
+    vectorization: Vectorization = "auto",
+    n_envs: int | None = None,
+) -> EvaluationResult:
+    """A trial's kept policy (:func:`~autorl.study.outputs.load_kept_policy`) evaluated on ``seeds`` ×
+    ``n_episodes`` with the study's protocol (:func:`evaluate_on_seeds`); nothing is written to the trial.
+
+    Raises:
+        AutorlError: the trial kept no policy (never kept, or removed).
+    """
+    learner = load_kept_policy(trial, artifact_store=artifact_store)
+    return evaluate_on_seeds(
+        learner.predict, task, seeds, n_episodes=n_episodes, vectorization=vectorization, n_envs=n_envs
+    )
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True, eq=False)
 class TestResult:
     """One trial re-evaluated on the held-out seeds."""
@@ -223,7 +240,7 @@ def test_trials(
     _positive("n_episodes", n_episodes)
     tuning = tuning_evaluation(spec)
     test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
-    store = _store(artifact_store, spec)
+    store = artifact_store_for(artifact_store, spec)
     nothing = no_complete_reason(study)
     if nothing is not None:  # before any bar or evaluator starts
         raise AutorlError(f"{nothing}: nothing to test")
@@ -261,7 +278,7 @@ def test_trials(
                     d = row.to_dict()
                     if not has_success:  # e.g. Hopper: no success to report, not a success rate of 0
                         d["test_success_rate"] = None
-                    _write(study, t, {k: d[k] for k in TEST_ATTRS})
+                    write_trial_attrs(study, t, {k: d[k] for k in TEST_ATTRS})
                     tested[t.number] = row
                     if bar is not None:
                         bar.update(1)
@@ -277,7 +294,7 @@ def _top_with_policies(study: optuna.Study, top_k: int) -> list[FrozenTrial]:
     top = top_trials(study, top_k)
     if not top:
         raise AutorlError(f"{no_complete_reason(study)}: nothing to test")
-    missing = [i for i, t in enumerate(top) if _kept(t) is None]
+    missing = [i for i, t in enumerate(top) if kept_policy_id(t) is None]
     if missing:
         first = top[missing[0]]
         why = first.user_attrs.get(POLICY_REMOVED_ATTR) or "never kept"

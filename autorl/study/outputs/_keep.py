@@ -8,9 +8,9 @@ that left the top k (:class:`KeepPolicies`), and of trials that ended PRUNED or 
 :func:`load_kept_policy` downloads a kept policy and rebuilds its PLAS. PRUNED trials keep
 nothing: the objective calls :func:`keep_policy` only on its COMPLETE path.
 
-It is the lowest of the study's output modules (held-out tests :mod:`autorl.study._heldout`,
-export :mod:`autorl.study._export`, retraining :mod:`autorl.study._retrain`, dashboard notes
-:mod:`autorl.study._notes`), so it also holds the helpers they share: :func:`fresh_trials` and
+It is the lowest of the study's output modules (held-out tests :mod:`autorl.study.outputs._heldout`,
+export :mod:`autorl.study.outputs._export`, retraining :mod:`autorl.study.outputs._retrain`, dashboard notes
+:mod:`autorl.study.outputs._notes`), so it also holds the helpers they share: :func:`fresh_trials` and
 :func:`top_trials` read the trials fresh from the database (another process may have written),
 and attrs of finished trials go through :func:`autorl._optuna_compat.write_finished_trial_attr`
 (Optuna refuses them otherwise).
@@ -47,13 +47,17 @@ __all__ = [
     "POLICY_REMOVED_ATTR",
     "KeepPolicies",
     "PolicyPruner",
+    "artifact_store_for",
     "failure_cause",
     "fresh_trials",
     "keep_policy",
+    "kept_policy_id",
     "load_kept_policy",
     "no_complete_reason",
     "prune_policies",
+    "removed_policies_line",
     "top_trials",
+    "write_trial_attrs",
 ]
 
 POLICY_ARTIFACT_ATTR = "policy_artifact_id"
@@ -122,12 +126,15 @@ def failure_cause(trials: Sequence[FrozenTrial]) -> str | None:
     return max(reasons, key=reasons.count) if reasons else None
 
 
-def _write(study: optuna.Study, trial: FrozenTrial, attrs: dict[str, Any]) -> None:
+def write_trial_attrs(study: optuna.Study, trial: FrozenTrial, attrs: dict[str, Any]) -> None:
+    """Set user attrs of a trial that may have finished (:func:`autorl._optuna_compat.write_finished_trial_attr`)."""
     for key, value in attrs.items():
         write_finished_trial_attr(study, trial, key, value)
 
 
-def _store(artifact_store: ArtifactStore | str | os.PathLike[str] | None, spec: StudySpec | None) -> ArtifactStore:
+def artifact_store_for(
+    artifact_store: ArtifactStore | str | os.PathLike[str] | None, spec: StudySpec | None
+) -> ArtifactStore:
     if artifact_store is None:
         if spec is None:
             raise AutorlError("an artifact store is needed (--artifacts)")
@@ -173,7 +180,7 @@ def keep_policy(
     return artifact_id
 
 
-def _kept(trial: FrozenTrial) -> str | None:
+def kept_policy_id(trial: FrozenTrial) -> str | None:
     """The trial's kept policy artifact id (None: never kept, or removed)."""
     aid = trial.user_attrs.get(POLICY_ARTIFACT_ATTR)
     if not isinstance(aid, str) or POLICY_REMOVED_ATTR in trial.user_attrs:
@@ -212,7 +219,7 @@ def prune_policies(
     removed: list[int] = []
     for t in trials:
         _drop_tombstones(study, t)
-        aid = _kept(t)
+        aid = kept_policy_id(t)
         if t.number not in reasons or aid is None:
             continue
         with contextlib.suppress(ArtifactNotFound):  # removed already (another worker, a dashboard user)
@@ -237,7 +244,8 @@ def _drop_tombstones(study: optuna.Study, trial: FrozenTrial) -> None:
 
 class PolicyPruner:
     """``study.optimize(..., callbacks=[PolicyPruner(store, keep)])``: :func:`prune_policies`
-    after each finished trial (a storage error is reported on ``log``, never fails the study)."""
+    after each finished trial (a storage error is reported on ``log``, never fails the study;
+    removals are not logged one by one: :func:`removed_policies_line` says them once at the end)."""
 
     def __init__(
         self,
@@ -249,15 +257,26 @@ class PolicyPruner:
         self.store = resolve_artifact_store(artifact_store)
         self.keep = keep
         self.log = log or (lambda _m: None)
+        self.removed: list[int] = []
+        """Trials whose policy this pruner removed (the study's end says so in one line: :func:`removed_policies_line`)."""
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         try:
-            removed = prune_policies(study, artifact_store=self.store, keep=self.keep)
+            self.removed += prune_policies(study, artifact_store=self.store, keep=self.keep)
         except Exception as exc:  # a blip must not stop the study; the next trial prunes again
             self.log(f"keeping policies: {type(exc).__name__}: {exc}")
-            return
-        if removed:
-            self.log(f"policies removed: trials {', '.join(map(str, removed))}")
+
+
+def removed_policies_line(study: optuna.Study) -> str | None:
+    """One line naming the trials whose kept policy was removed, by reason (None: none was)."""
+    by: dict[str, list[int]] = {}
+    for t in fresh_trials(study):
+        why = t.user_attrs.get(POLICY_REMOVED_ATTR)
+        if isinstance(why, str) and t.user_attrs.get(POLICY_ARTIFACT_ATTR):
+            by.setdefault(why, []).append(t.number)
+    if not by:
+        return None
+    return "policies removed: " + "; ".join(f"trials {', '.join(map(str, n))} ({why})" for why, n in sorted(by.items()))
 
 
 def load_kept_policy(trial: FrozenTrial, *, artifact_store: ArtifactStore | str | os.PathLike[str]) -> PLASLearner:
@@ -271,7 +290,7 @@ def load_kept_policy(trial: FrozenTrial, *, artifact_store: ArtifactStore | str 
     from autorl.latent._store import validate_artifact_id
     from autorl.policy._d3rlpy import load_d3
 
-    aid = _kept(trial)
+    aid = kept_policy_id(trial)
     if aid is None:
         why = trial.user_attrs.get(POLICY_REMOVED_ATTR)
         raise AutorlError(

@@ -1,0 +1,99 @@
+"""What one trial of a study runs, from the spec alone: its suggestions and its :class:`~autorl.run.RunSpec`.
+
+The spec layer's bridge to the run layer. The objective (:class:`~autorl.study.Objective`), the
+held-out tests, export and retraining all call these functions, so none of them builds an
+objective to learn what a trial ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, Literal
+
+import optuna
+
+from autorl.latent import CVAEConfig
+from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
+from autorl.run import RunSpec
+from autorl.study._space import suggest
+from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
+
+__all__ = ["SearchSpace", "build_run_spec", "suggest_trial", "tuning_evaluation"]
+
+SearchSpace = Callable[[optuna.Trial], dict[str, Any]]
+"""A user's policy/critic space: returns ``PolicyConfig`` keyword arguments for a trial."""
+
+
+def tuning_evaluation(spec: StudySpec, *, vectorization: Literal["auto", "sync", "async"] = "auto") -> EvaluationConfig:
+    """The evaluation a study's trials are scored with: ``budget.eval_seeds`` × ``eval_episodes`` from ``seed``."""
+    b = spec.budget
+    return EvaluationConfig(
+        n_seeds=int(b.resolved("eval_seeds")),
+        n_episodes=int(b.resolved("eval_episodes")),
+        seed=spec.seed,
+        vectorization=vectorization,
+    )
+
+
+def suggest_trial(
+    spec: StudySpec, trial: optuna.Trial, *, search_space: SearchSpace | None = None
+) -> tuple[dict[str, Any], PolicyConfig]:
+    """A trial's latent settings (δ, W, P, α and any other ``latent`` key, in :meth:`StudySpec.latent_order`)
+    and its policy config (the spec's policy space, or ``search_space(trial)``).
+
+    Replayed on a ``FrozenTrial`` (export, retraining) it answers each ``suggest_*`` with the
+    recorded value."""
+    latent = {n: suggest(trial, n, spec.latent[n]) for n in spec.latent_order()}
+    if search_space is not None:
+        params = dict(search_space(trial))
+    else:
+        params = {n: suggest(trial, n, v) for n, v in spec.policy.items()}
+    return latent, PolicyConfig(**params)
+
+
+def build_run_spec(
+    spec: StudySpec,
+    latent: dict[str, Any],
+    policy: PolicyConfig,
+    *,
+    vectorization: Literal["auto", "sync", "async"] = "auto",
+) -> RunSpec:
+    """The run of one trial: the spec's data, D′ with the trial's α, its CVAE and policy.
+
+    A coupled study's run is stock PLAS: no D′, the CVAE trained in a warm-up of
+    ``warmup_fraction`` of the total steps, then ``policy_steps`` policy steps.
+    """
+    budget = spec.budget
+    evaluation = tuning_evaluation(spec, vectorization=vectorization)
+    policy_steps = int(budget.resolved("policy_steps"))
+    if spec.coupled is not None:  # stock PLAS: the warm-up comes on top of the policy steps
+        network: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k in COUPLED_LATENT_FIELDS
+        }
+        fraction = spec.coupled.warmup_fraction
+        warmup = round(policy_steps * fraction / (1.0 - fraction))
+        return RunSpec(
+            dataset=spec.dataset_ref,
+            distill=None,
+            cvae=CoupledCVAEConfig(**network, warmup_fraction=fraction, warmup_steps=warmup),
+            policy=policy,
+            evaluation=evaluation,
+            steps=warmup + policy_steps,
+            eval_every=int(budget.resolved("eval_every")),
+            seed=spec.seed,
+        )
+    cvae_fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k != "alpha"}
+    distill = spec.distill
+    if distill is not None and "alpha" in latent:
+        distill = dataclasses.replace(distill, alpha=float(latent["alpha"]))
+    return RunSpec(
+        dataset=spec.dataset_ref,
+        distill=distill,
+        cvae=CVAEConfig(**cvae_fields),
+        policy=policy,
+        evaluation=evaluation,
+        steps=policy_steps,
+        eval_every=int(budget.resolved("eval_every")),
+        seed=spec.seed,
+    )
