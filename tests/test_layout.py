@@ -54,25 +54,9 @@ def _stage(module: str) -> str | None:
 
 
 def _imports(path: Path) -> set[str]:
-    """Every module ``path`` imports, absolute: relative imports are resolved, and
-    ``from autorl import data`` counts as importing ``autorl.data``."""
-    tree = ast.parse(path.read_text())
-    parts = list(path.relative_to(ROOT.parent).with_suffix("").parts)
-    package = parts[:-1]  # the package a relative import starts from (``autorl/x/__init__.py`` → autorl.x)
-    out: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            out.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = package[: len(package) - (node.level - 1)]
-                module = ".".join([*base, *([node.module] if node.module else [])])
-            else:
-                module = node.module or ""
-            out.add(module)
-            if module == "autorl" or module.startswith("autorl."):
-                out.update(f"{module}.{alias.name}" for alias in node.names)
-    return out
+    """Every module ``path`` (under ``autorl/``) imports, absolute: relative imports are resolved, and
+    ``from autorl import data`` counts as importing ``autorl.data`` (:func:`_imports_under`)."""
+    return _imports_under(path, ROOT)
 
 
 def test_no_stage_imports_a_later_stage() -> None:
@@ -204,7 +188,8 @@ def _circles(root: Path) -> list[list[str]]:
 
 
 def _imports_under(path: Path, root: Path) -> set[str]:
-    """:func:`_imports` for a package anywhere (``root``), package imports counted as their modules."""
+    """Every module ``path`` imports, for a package anywhere (``root``): relative imports resolved, and
+    each imported name counted as a module too (``from pkg import mod`` imports ``pkg.mod``)."""
     tree = ast.parse(path.read_text())
     package = _module_name(path, root).split(".")
     if path.name != "__init__.py":
