@@ -67,6 +67,7 @@ __all__ = [
     "connect_timeout",
     "create_engine",
     "db_now",
+    "describe_error",
     "engine_kwargs_for",
     "insert_ignore",
     "is_transient",
@@ -101,7 +102,8 @@ def root_cause(exc: BaseException) -> BaseException:
         exc = nxt
 
 
-def _describe(exc: BaseException) -> str:
+def describe_error(exc: BaseException) -> str:
+    """``Type: first line`` of the error that really happened (:func:`root_cause`), URL passwords masked."""
     cause = root_cause(exc)
     text = str(cause).strip().splitlines()
     first = redact_text(text[0]) if text else ""  # a driver's message may quote the URL
@@ -128,11 +130,11 @@ def retrying(what: str, fn: Callable[[], T], *, attempts: int = 8, base_delay: f
             raise  # a programming error: retrying cannot help
         except Exception as exc:
             last = exc
-        _log.debug("%s: attempt %d failed (%s); retrying", what, attempt + 1, _describe(last))
+        _log.debug("%s: attempt %d failed (%s); retrying", what, attempt + 1, describe_error(last))
         if attempt + 1 < attempts:
             time.sleep(base_delay * (2**attempt) * (0.5 + random.random()))
     assert last is not None
-    raise RegistryError(f"{what} failed after {attempts} attempts: {_describe(last)}") from last
+    raise RegistryError(f"{what} failed after {attempts} attempts: {describe_error(last)}") from last
 
 
 # -- transient errors (database blips) ----------------------------------------------------------
@@ -256,12 +258,14 @@ def retry_transient(
             attempt += 1
             left = deadline - time.monotonic()
             if left <= 0:
-                _log.warning("%s: still failing after %.0f s (%s); giving up", what, budget, _describe(exc))
+                _log.warning("%s: still failing after %.0f s (%s); giving up", what, budget, describe_error(exc))
                 raise
             if attempt == 1:
-                _log.warning("%s: database unavailable (%s); retrying for up to %.0f s", what, _describe(exc), budget)
+                _log.warning(
+                    "%s: database unavailable (%s); retrying for up to %.0f s", what, describe_error(exc), budget
+                )
             else:
-                _log.debug("%s: attempt %d failed (%s)", what, attempt, _describe(exc))
+                _log.debug("%s: attempt %d failed (%s)", what, attempt, describe_error(exc))
             time.sleep(min(left, delay * (0.5 + random.random())))
             delay = min(max_delay, delay * 2)
 

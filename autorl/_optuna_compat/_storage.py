@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from autorl._db import (
     HeartbeatSettings,
-    _describe,
     create_engine,
+    describe_error,
     engine_kwargs_for,
     is_transient,
     retry_reconnects,
@@ -144,7 +144,9 @@ def _define_retrying_storage() -> type[optuna.storages.RDBStorage]:
                 if not is_transient(exc):
                     raise
                 # the thread beats again after its interval; raising would end it for good
-                _log.warning("trial %d: heartbeat not recorded (%s); trying again next beat", trial_id, _describe(exc))
+                _log.warning(
+                    "trial %d: heartbeat not recorded (%s); trying again next beat", trial_id, describe_error(exc)
+                )
 
         def _get_stale_trial_ids(self, study_id: int) -> list[int]:
             stale = super()._get_stale_trial_ids

@@ -56,8 +56,10 @@ class RegistryGC:
     if TYPE_CHECKING:  # provided by CVAERegistry
         _engine: sa.Engine
         _store: ArtifactStore | None
-        lease_seconds: float
         study_name: str
+
+        @property
+        def lease_seconds(self) -> float: ...
 
         def _db(self, what: str, fn: Callable[[], T]) -> T: ...
         def _ensure_tables(self) -> None: ...

@@ -46,7 +46,7 @@ refusal is double-checked against the row before the upload is removed), and use
 artifact of the registry study (:meth:`CVAERegistry._discard_payload`); ``gc`` (its own module,
 :mod:`autorl.latent._gc`) removes through the same path.
 
-**Size.** Over the 600-line guide (about 730 lines, half of them docstrings) on purpose: what is
+**Size.** Over the 600-line guide (about 750 lines, half of them docstrings) on purpose: what is
 left is one concept, the build-once protocol (claim, wait, take over, build, publish, load), whose
 paths share its invariants (generation, owner token, "bytes first, then the row"). Its other jobs
 live beside it: garbage collection in :mod:`._gc`, each SQL step in :mod:`._claims`, the settings
@@ -178,15 +178,31 @@ class CVAERegistry(RegistryGC):
             max_failed_builds=max_failed_builds,
             renew_seconds=renew_seconds,
         )
-        self.lease_seconds = float(self.settings.lease_seconds)
-        self.poll_seconds = float(self.settings.poll_seconds)
-        self.wait_timeout = float(self.settings.wait_timeout)
-        self.renew_seconds = self.settings.renew_every
-        self.max_failed_builds = self.settings.max_failed_builds
         self.study_name = study_name
         self._tables_ready = False
         self._optuna: Any = None
         self._lock = threading.Lock()
+
+    # -- settings (read-only views of :attr:`settings`) ----------------------------------------
+    @property
+    def lease_seconds(self) -> float:
+        return float(self.settings.lease_seconds)
+
+    @property
+    def poll_seconds(self) -> float:
+        return float(self.settings.poll_seconds)
+
+    @property
+    def wait_timeout(self) -> float:
+        return float(self.settings.wait_timeout)
+
+    @property
+    def renew_seconds(self) -> float:
+        return self.settings.renew_every
+
+    @property
+    def max_failed_builds(self) -> int:
+        return self.settings.max_failed_builds
 
     # -- plumbing ---------------------------------------------------------------------------
     def __enter__(self) -> CVAERegistry:

@@ -43,11 +43,9 @@ __all__ = ["Objective", "SearchSpace", "TrialReporter", "fail_reason", "spent_tr
 
 def fail_reason(exc: BaseException, *, storage_url: str | None = None) -> str:
     """The one line a trial that failed with ``exc`` records as its ``fail_reason`` (passwords masked)."""
-    from autorl._db import root_cause
+    from autorl._db import describe_error
 
-    cause = root_cause(exc)
-    lines = str(cause).strip().splitlines()
-    return redact_text(f"{type(cause).__name__}: {lines[0] if lines else ''}".rstrip(": "), [storage_url or ""])
+    return redact_text(describe_error(exc), [storage_url or ""])
 
 
 def spent_trials(study: optuna.Study) -> int:
