@@ -5,7 +5,9 @@ Lives at the bottom of the house (imports only the stdlib, SQLAlchemy, Optuna an
 reports open their databases the same way. It owns:
 
 * :func:`create_engine` — a SQLAlchemy engine (SQLite or PostgreSQL) with the settings below,
-  after :func:`check_url` has refused URLs that cannot be shared;
+  after :func:`check_url` has refused URLs that cannot be shared; on a server, the process's one
+  engine for that URL, whose pool every other engine of the process shares (the connection
+  budget, :func:`connections`), released with :func:`release_engine`, not ``dispose()``;
 * :class:`HeartbeatSettings` — the trial heartbeat settings the Optuna storage takes (the storage
   itself, ``RetryingRDBStorage`` and ``open_optuna_storage``, lives in :mod:`autorl._optuna_compat`:
   it overrides private Optuna methods, and only that package may touch those);
@@ -44,6 +46,7 @@ import math
 import os
 import random
 import sqlite3
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -58,13 +61,20 @@ from autorl._redact import redact_text
 from autorl.errors import ConfigError, RegistryError
 
 __all__ = [
+    "APPLICATION_NAME",
+    "CONNECTIONS_PER_PROCESS",
     "CONNECT_TIMEOUT_S",
+    "POOL_WAIT_S",
     "SQLITE_BUSY_TIMEOUT_MS",
     "SQLITE_CONNECT_TIMEOUT_S",
     "TRANSIENT_RETRY_SECONDS",
     "HeartbeatSettings",
+    "ShortLivedPool",
+    "adopt_pool",
     "check_url",
+    "close_pools",
     "connect_timeout",
+    "connections",
     "create_engine",
     "db_now",
     "describe_error",
@@ -72,11 +82,16 @@ __all__ = [
     "insert_ignore",
     "is_transient",
     "read_db_now",
+    "release_engine",
     "retry_seconds",
     "retry_transient",
     "retrying",
     "root_cause",
+    "server_engine_kwargs",
     "set_connect_timeout",
+    "set_connections",
+    "set_pool_mode",
+    "shares_pool",
     "sqlite_file",
 ]
 
@@ -115,11 +130,15 @@ def retrying(what: str, fn: Callable[[], T], *, attempts: int = 8, base_delay: f
 
     Retries SQLAlchemy/DB-API errors and the ``UnboundLocalError`` / ``AssertionError`` that
     Optuna raises in place of them; gives up with a :class:`RegistryError` naming the root
-    cause. A :class:`RegistryError` from ``fn`` and programming errors (``TypeError``,
-    ``AttributeError``, ``NameError``) propagate at once.
+    cause. A database that is unavailable (:func:`is_transient`: "too many clients", a restart)
+    is waited for beyond ``attempts``, for up to :func:`retry_seconds`. A :class:`RegistryError`
+    from ``fn`` and programming errors (``TypeError``, ``AttributeError``, ``NameError``)
+    propagate at once.
     """
     last: BaseException | None = None
-    for attempt in range(attempts):
+    deadline = time.monotonic() + retry_seconds()
+    attempt = 0
+    while True:
         try:
             return fn()
         except RegistryError:
@@ -130,11 +149,13 @@ def retrying(what: str, fn: Callable[[], T], *, attempts: int = 8, base_delay: f
             raise  # a programming error: retrying cannot help
         except Exception as exc:
             last = exc
-        _log.debug("%s: attempt %d failed (%s); retrying", what, attempt + 1, describe_error(last))
-        if attempt + 1 < attempts:
-            time.sleep(base_delay * (2**attempt) * (0.5 + random.random()))
-    assert last is not None
-    raise RegistryError(f"{what} failed after {attempts} attempts: {describe_error(last)}") from last
+        attempt += 1
+        waiting = is_transient(last) and time.monotonic() < deadline
+        if attempt >= attempts and not waiting:
+            break
+        _log.debug("%s: attempt %d failed (%s); retrying", what, attempt, describe_error(last))
+        time.sleep(min(2.0, base_delay * (2 ** min(attempt - 1, 10))) * (0.5 + random.random()))
+    raise RegistryError(f"{what} failed after {attempt} attempts: {describe_error(last)}") from last
 
 
 # -- transient errors (database blips) ----------------------------------------------------------
@@ -227,6 +248,10 @@ def is_transient(exc: BaseException) -> bool:
             return False
         if type(e).__module__.split(".")[0] in ("sqlite3", "psycopg", "psycopg2") and _transient_dbapi(e):
             return True
+        if type(e).__module__.split(".")[0] == "grpc" and callable(getattr(e, "code", None)):
+            # the gRPC storage proxy restarting or overloaded (grpc.RpcError); nothing else of gRPC's
+            code = getattr(e.code(), "name", "")
+            return code in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "RESOURCE_EXHAUSTED")
     return False
 
 
@@ -308,15 +333,219 @@ def read_db_now(engine: sa.Engine) -> float:
     return retry_transient("reading the database clock", read)
 
 
+# -- the connection budget ----------------------------------------------------------------------
+CONNECTIONS_PER_PROCESS = 2
+"""Database connections one process holds at most, at its peak, per server URL (``storage.connections``,
+``AUTORL_DB_CONNECTIONS``): Optuna's storage, its heartbeat thread, the registry, the ledger and
+the reaper all draw on this one pool (DESIGN.md §5, issue 28). A study of N worker processes
+needs at most ``connections × (N + 1)`` server connections (the ``+ 1`` is ``autorl optimize``'s
+own process, which starts the study and runs the held-out tests)."""
+
+POOL_WAIT_S = 120.0
+"""How long a thread waits for one of the process's pooled connections before the wait fails as a
+transient error (then :func:`retry_transient` keeps trying); statements are short, so a wait of
+more than a second means something holds a connection it should not."""
+
+_connections: int | None = None
+
+
+def _check_connections(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError("storage", "connections", f"must be an integer ≥ 1 ({where})", value)
+    return value
+
+
+def set_connections(n: int | None) -> None:
+    """This process's connection budget (a spec's ``storage.connections``); None: back to
+    ``AUTORL_DB_CONNECTIONS`` / :data:`CONNECTIONS_PER_PROCESS`. Pools created afterwards use it."""
+    global _connections
+    _connections = None if n is None else _check_connections(n, "storage.connections")
+
+
+def connections() -> int:
+    """The connection budget in force: :func:`set_connections`, else ``AUTORL_DB_CONNECTIONS`` when
+    set, else :data:`CONNECTIONS_PER_PROCESS`."""
+    if _connections is not None:
+        return _connections
+    raw = os.environ.get("AUTORL_DB_CONNECTIONS", "")
+    if not raw:
+        return CONNECTIONS_PER_PROCESS
+    try:
+        value = int(raw)
+    except ValueError:
+        raise RegistryError(f"AUTORL_DB_CONNECTIONS={raw!r}: expected a whole number of connections (≥ 1)") from None
+    if value < 1:
+        raise RegistryError(f"AUTORL_DB_CONNECTIONS={raw!r}: must be ≥ 1")
+    return value
+
+
+class ShortLivedPool(sa.pool.NullPool):
+    """A pool that keeps no idle connection: each checkout opens one, each check-in closes it, and at
+    most ``size`` are open at once (the others wait up to ``timeout`` s). For a worker behind the gRPC
+    storage proxy (:func:`set_pool_mode`): its own writes are rare, so it holds no connection at rest."""
+
+    def __init__(
+        self, creator: Any, pool_size: int = CONNECTIONS_PER_PROCESS, timeout: float = 120.0, **kwargs: Any
+    ) -> None:
+        super().__init__(creator, **kwargs)
+        self._size, self._timeout = pool_size, timeout
+        self._open = 0
+        self._cond = threading.Condition()
+
+    def _do_get(self) -> Any:
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._open < self._size, timeout=self._timeout):
+                raise sa.exc.TimeoutError(
+                    f"no database connection free within {self._timeout:g} s ({self._size} in use)"
+                )
+            self._open += 1
+        try:
+            return super()._do_get()
+        except BaseException:
+            self._release()
+            raise
+
+    def _do_return_conn(self, record: Any) -> None:
+        try:
+            super()._do_return_conn(record)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._cond:
+            self._open = max(0, self._open - 1)
+            self._cond.notify()
+
+    def status(self) -> str:
+        return f"ShortLivedPool: {self._open} of {self._size} open"
+
+    def recreate(self) -> ShortLivedPool:
+        return self.__class__(
+            self._creator,
+            pool_size=self._size,
+            timeout=self._timeout,
+            recycle=self._recycle,
+            echo=self.echo,
+            logging_name=self._orig_logging_name,
+            reset_on_return=self._reset_on_return,
+            pre_ping=self._pre_ping,
+            _dispatch=self.dispatch,
+            dialect=self._dialect,
+        )
+
+
+_pool_mode = "pooled"
+
+
+def set_pool_mode(mode: str) -> None:
+    """``pooled`` (default): the process keeps up to :func:`connections` connections open; ``short-lived``:
+    it opens one per use and closes it after (:class:`ShortLivedPool`; a worker behind the gRPC storage
+    proxy, whose Optuna calls hold no connection of its own). Pools created afterwards use it."""
+    global _pool_mode
+    if mode not in ("pooled", "short-lived"):
+        raise ValueError(f"pool mode {mode!r}: expected 'pooled' or 'short-lived'")
+    _pool_mode = mode
+
+
+_POOLS: dict[tuple[int, str], sa.Engine] = {}
+"""The process's engine per server URL, keyed by (pid, URL): a forked child starts its own."""
+_POOLS_LOCK = threading.Lock()
+
+
+APPLICATION_NAME = "autorl pid {pid}"
+"""PostgreSQL's ``application_name`` of every connection autorl opens: ``pg_stat_activity`` then
+tells which process holds which connection (``benchmarks/workers.py`` counts them so)."""
+
+
+def server_engine_kwargs(url: str) -> dict[str, Any]:
+    """The settings of a process's server engine (:func:`create_engine`): a pool of :func:`connections`
+    connections and no overflow, a wait of :data:`POOL_WAIT_S` for a free one, pre-ping (the pool
+    survives a server restart), the connect timeout (:func:`connect_timeout`; libpq and the MySQL
+    drivers take whole seconds) and, on PostgreSQL, :data:`APPLICATION_NAME`."""
+    connect_args: dict[str, Any] = {"connect_timeout": max(1, math.ceil(connect_timeout()))}
+    u = sa.make_url(url)
+    if u.get_backend_name() == "postgresql":
+        connect_args["application_name"] = APPLICATION_NAME.format(pid=os.getpid())
+        with contextlib.suppress(Exception):  # an unknown driver fails later, with its own message
+            if u.get_dialect().driver == "psycopg":
+                # no server-side prepared statements (psycopg 3 prepares a query run 5 times): they are
+                # session state that PgBouncer's transaction pooling breaks ("prepared statement does not exist")
+                connect_args["prepare_threshold"] = None
+    return {
+        "pool_size": connections(),
+        "max_overflow": 0,
+        "pool_timeout": POOL_WAIT_S,
+        "pool_pre_ping": True,
+        "connect_args": connect_args,
+    }
+
+
+def _process_engine(url: str) -> sa.Engine:
+    """The one engine of this process for server ``url``: a ``QueuePool`` of :func:`connections`
+    connections and no overflow, pre-ping, the connect timeout, reconnects retried."""
+    key = (os.getpid(), url)
+    with _POOLS_LOCK:
+        engine = _POOLS.get(key)
+        if engine is None:
+            u = sa.make_url(url)
+            kwargs = server_engine_kwargs(url)
+            if _pool_mode == "short-lived":
+                del kwargs["max_overflow"], kwargs["pool_pre_ping"]  # a fresh connection needs no ping
+                kwargs["poolclass"] = ShortLivedPool
+            try:
+                engine = sa.create_engine(u, **kwargs)
+            except (sa.exc.ArgumentError, sa.exc.NoSuchModuleError, ImportError) as exc:
+                raise RegistryError(f"storage: cannot open {u.render_as_string(hide_password=True)} ({exc})") from None
+            retry_reconnects(engine)
+            _POOLS[key] = engine
+        return engine
+
+
+def shares_pool(engine: sa.Engine) -> bool:
+    """Whether ``engine`` draws on one of the process's budgeted pools (then never ``dispose()`` it)."""
+    with _POOLS_LOCK:
+        return any(e.pool is engine.pool for (pid, _u), e in _POOLS.items() if pid == os.getpid())
+
+
+def adopt_pool(engine: sa.Engine) -> None:
+    """Make an engine created with ``pool=`` one of the process's pools (Optuna's storage engine)
+    usable: its dialect is initialised now. SQLAlchemy initialises a dialect on its pool's first new
+    connection, and a shared pool may never open one for it."""
+    if engine.dialect.name == "sqlite" or getattr(engine.dialect, "server_version_info", 1) is not None:
+        return
+    with engine.connect() as conn:
+        engine.dialect.initialize(conn)
+        conn.rollback()
+
+
+def release_engine(engine: sa.Engine) -> None:
+    """Done with ``engine``: a SQLite engine is disposed; one on the process's budgeted pool is left as it
+    is (the pool and its idle connections stay for the process's other users: :func:`close_pools`).
+    ``dispose()`` would be wrong there: it closes the idle connections, and ``dispose(close=False)``
+    gives the engine a new pool of its own, leaving the old one's connections open until collected."""
+    if not shares_pool(engine):
+        engine.dispose()
+
+
+def close_pools(url: str | None = None) -> None:
+    """Close this process's pooled server connections (of ``url``, or all) and forget the pools;
+    engines still holding one reconnect on their next use."""
+    with _POOLS_LOCK:
+        keys = [k for k in _POOLS if k[0] == os.getpid() and (url is None or k[1] == url)]
+        engines = [_POOLS.pop(k) for k in keys]
+    for engine in engines:
+        engine.dispose()
+
+
 # -- engines --------------------------------------------------------------------------------
 def engine_kwargs_for(url: str) -> dict[str, Any]:
     """Engine settings measured in DESIGN.md §5: SQLite timeout 60 s (a lock wait: the file is
-    local); for servers pre-ping and a connect timeout (:func:`connect_timeout`) on every connection."""
+    local); for servers the process's budgeted pool (:func:`connections`; it carries pre-ping and
+    the connect timeout, :func:`connect_timeout`). Optuna's ``RDBStorage`` takes these."""
     backend = sa.make_url(url).get_backend_name()
     if backend == "sqlite":
         return {"connect_args": {"timeout": SQLITE_CONNECT_TIMEOUT_S}}
-    # libpq (psycopg, psycopg2) and the MySQL drivers take whole seconds
-    return {"pool_pre_ping": True, "connect_args": {"connect_timeout": max(1, math.ceil(connect_timeout()))}}
+    return {"pool": _process_engine(url).pool}
 
 
 def check_url(url: str) -> sa.URL:
@@ -368,20 +597,21 @@ def _set_sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 
 
 def create_engine(url: str) -> sa.Engine:
-    """A SQLAlchemy engine for ``url`` with the DESIGN.md §5 settings (WAL on SQLite).
+    """A SQLAlchemy engine for ``url`` with the DESIGN.md §5 settings: on SQLite a new engine (WAL);
+    on a server the process's one engine for ``url`` (its budgeted pool: :func:`connections`).
+    Give it back with :func:`release_engine`, never ``dispose()``.
 
     Raises:
         RegistryError: the URL is refused by :func:`check_url` or names a missing driver.
     """
     u = check_url(url)
+    if u.get_backend_name() != "sqlite":
+        return _process_engine(url)
     try:
         engine = sa.create_engine(u, **engine_kwargs_for(url))
     except (sa.exc.ArgumentError, sa.exc.NoSuchModuleError, ImportError) as exc:
         raise RegistryError(f"storage: cannot open {u.render_as_string(hide_password=True)} ({exc})") from None
-    if u.get_backend_name() == "sqlite":
-        event.listen(engine, "connect", _set_sqlite_pragmas)
-    else:
-        retry_reconnects(engine)
+    event.listen(engine, "connect", _set_sqlite_pragmas)
     return engine
 
 

@@ -6,10 +6,7 @@ because tests/study/ and tests/cli/ (``autorl compute`` / ``report``) both use t
 
 from __future__ import annotations
 
-import contextlib
 import os
-import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,6 +15,7 @@ import pytest
 
 from autorl.data import OfflineDataset, collect_dataset, make_synthetic_dataset, save_dataset, scripted_behaviours
 from autorl.study import StudySpec, parse_spec
+from autorl.testing import PrivateCluster, postgres_bindir
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -84,156 +82,7 @@ def postgres_url() -> str:
     engine.dispose()
 
 
-# -- a private PostgreSQL cluster (fault tests: restart it, kill -9 it) ----------------------------
-def _postgres_bindir() -> Path | None:
-    """Where initdb/pg_ctl live: ``AUTORL_PG_BINDIR``, else the newest /usr/lib/postgresql/*/bin."""
-    import glob
-
-    explicit = os.environ.get("AUTORL_PG_BINDIR")
-    candidates = [Path(explicit)] if explicit else []
-    candidates += sorted(
-        (Path(p) for p in glob.glob("/usr/lib/postgresql/*/bin")),
-        key=lambda p: int(p.parent.name) if p.parent.name.isdigit() else 0,
-        reverse=True,
-    )
-    for d in candidates:
-        if (d / "initdb").exists() and (d / "pg_ctl").exists():
-            return d
-    return None
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def _children(pid: int) -> list[int]:
-    """Pids whose parent is ``pid`` (from /proc)."""
-    out = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if len(fields) > 1 and fields[1] == str(pid):
-            out.append(int(stat.parent.name))
-    return out
-
-
-class PrivateCluster:
-    """A throw-away PostgreSQL cluster of this test alone, on its own port (trust auth).
-
-    ``start()``/``stop()``/``restart()`` (``pg_ctl``, fast shutdown), ``kill9()`` (SIGKILL the
-    postmaster, as a crash would), ``create_database(name)`` → URL. As root, the server runs
-    as the ``postgres`` user (initdb refuses root).
-    """
-
-    def __init__(self, bindir: Path) -> None:
-        import pwd
-        import shutil
-        import tempfile
-
-        self.bindir = bindir
-        self.root = Path(tempfile.mkdtemp(prefix="autorl-pg-"))  # short: the socket path is limited
-        self.data = self.root / "data"
-        self.sock = self.root / "sock"
-        self.log = self.root / "server.log"
-        self.sock.mkdir()
-        self.port = _free_port()
-        self._as: list[str] = []
-        if os.geteuid() == 0:
-            user = pwd.getpwnam("postgres")
-            for path in (self.root, self.sock):
-                os.chown(path, user.pw_uid, user.pw_gid)
-            runuser = shutil.which("runuser")
-            if runuser is None:
-                raise RuntimeError("running as root without runuser: cannot start PostgreSQL as postgres")
-            self._as = [runuser, "-u", "postgres", "--"]
-        self._run("initdb", "-D", str(self.data), "-A", "trust", "-U", "postgres", "--no-sync", "-E", "UTF8")
-        self.admin_url = f"postgresql+psycopg2://postgres@127.0.0.1:{self.port}/postgres"
-
-    def _run(self, tool: str, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-        cmd = [*self._as, str(self.bindir / tool), *args]
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        if check and res.returncode != 0:
-            raise RuntimeError(f"{tool} failed ({res.returncode}): {res.stderr.strip()[-2000:]}\n{self.log_tail()}")
-        return res
-
-    def log_tail(self, n: int = 3000) -> str:
-        try:
-            return self.log.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
-
-    @property
-    def pid(self) -> int | None:
-        """The postmaster's pid (first line of postmaster.pid), None when not running."""
-        try:
-            return int((self.data / "postmaster.pid").read_text().splitlines()[0])
-        except (OSError, ValueError, IndexError):
-            return None
-
-    def start(self, *, attempts: int = 75) -> None:
-        opts = f"-p {self.port} -k {self.sock} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=100"
-        for i in range(attempts):  # after kill -9 the old backends may hold shared memory a moment
-            res = self._run("pg_ctl", "-D", str(self.data), "-o", opts, "-l", str(self.log), "-w", "start", check=False)
-            if res.returncode == 0:
-                return
-            if i + 1 == attempts:
-                raise RuntimeError(f"pg_ctl start failed: {res.stderr.strip()}\n{self.log_tail()}")
-            time.sleep(0.2)
-
-    def stop(self, mode: str = "fast") -> None:
-        self._run("pg_ctl", "-D", str(self.data), "-m", mode, "-w", "stop", check=False)
-
-    def restart(self) -> None:
-        self.stop()
-        self.start()
-
-    def kill9(self) -> None:
-        """SIGKILL the postmaster (its backends notice and exit); ``start()`` recovers the cluster.
-
-        Returns once the postmaster and its children are gone (reaped), so that a ``start()``
-        finds neither a live lock file nor shared memory in use.
-        """
-        import signal
-
-        pid = self.pid
-        if pid is None:
-            return
-        pids = [pid, *_children(pid)]
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in pids):
-            time.sleep(0.05)
-
-    def create_database(self, name: str) -> str:
-        import sqlalchemy as sa
-
-        engine = sa.create_engine(self.admin_url, isolation_level="AUTOCOMMIT")
-        try:
-            with engine.connect() as conn:
-                conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
-        finally:
-            engine.dispose()
-        return self.admin_url.rsplit("/", 1)[0] + f"/{name}"
-
-    def destroy(self) -> None:
-        import shutil
-
-        self.stop("immediate")
-        pid = self.pid
-        if pid is not None:
-            import signal
-
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        shutil.rmtree(self.root, ignore_errors=True)
+# -- a private PostgreSQL cluster (fault tests: restart it, kill -9 it): autorl.testing.PrivateCluster
 
 
 @pytest.fixture
@@ -243,7 +92,7 @@ def private_postgres() -> Iterator[PrivateCluster]:
     Skips (with the reason) when the PostgreSQL server binaries are missing or cannot be run;
     fails instead under ``AUTORL_REQUIRE_POSTGRES=1``.
     """
-    bindir = _postgres_bindir()
+    bindir = postgres_bindir()
     reason = (
         None if bindir is not None else "PostgreSQL server binaries (initdb, pg_ctl) not found; set AUTORL_PG_BINDIR"
     )

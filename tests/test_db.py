@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import types
+import uuid
 import warnings
 from pathlib import Path
 from typing import Any
@@ -76,14 +78,32 @@ def test_missing_driver_is_a_registry_error() -> None:
 def test_engine_kwargs_measured_settings(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("AUTORL_DB_CONNECT_TIMEOUT", raising=False)
     assert engine_kwargs_for("sqlite:///x.db") == {"connect_args": {"timeout": 60}}
-    expected = {"pool_pre_ping": True, "connect_args": {"connect_timeout": 10}}
-    assert engine_kwargs_for("postgresql+psycopg2://u@h/db") == expected
+    monkeypatch.delenv("AUTORL_DB_CONNECTIONS", raising=False)
+    expected = {
+        "pool_size": 2,
+        "max_overflow": 0,
+        "pool_timeout": db.POOL_WAIT_S,
+        "pool_pre_ping": True,
+        "connect_args": {"connect_timeout": 10},
+    }
+    assert db.server_engine_kwargs("mysql+pymysql://u@h/db") == expected
+    expected["connect_args"]["application_name"] = f"autorl pid {os.getpid()}"  # pg_stat_activity tells who
+    assert db.server_engine_kwargs("postgresql+psycopg2://u@h/db") == expected
+    expected["connect_args"]["prepare_threshold"] = None  # psycopg 3: nothing PgBouncer's transaction pooling breaks
+    assert db.server_engine_kwargs("postgresql://u@h/db") == expected
+    url = f"postgresql+psycopg2://u@h/db_{uuid.uuid4().hex[:8]}"
+    try:
+        pool = engine_kwargs_for(url)["pool"]  # what Optuna's storage gets: the process's pool for the URL
+        assert pool is create_engine(url).pool and pool is engine_kwargs_for(url)["pool"]
+        assert pool.size() == 2 and pool._max_overflow == 0 and pool._pre_ping
+    finally:
+        db.close_pools(url)
 
 
 def test_the_connect_timeout_comes_from_the_spec_then_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("AUTORL_DB_CONNECT_TIMEOUT", "2.5")
     assert db.connect_timeout() == 2.5
-    assert engine_kwargs_for("postgresql://u@h/db")["connect_args"] == {"connect_timeout": 3}  # whole seconds
+    assert db.server_engine_kwargs("mysql://u@h/db")["connect_args"] == {"connect_timeout": 3}  # whole seconds
     try:
         db.set_connect_timeout(7)
         assert db.connect_timeout() == 7

@@ -46,6 +46,7 @@ from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 
+from autorl._optuna_compat._proxy import GRPC_HINT, open_proxy_storage, parse_proxy_address, serve_storage_proxy
 from autorl._optuna_compat._storage import CREATE_TOKEN_ATTR, open_optuna_storage
 
 if TYPE_CHECKING:  # Optuna is imported on first use: `import autorl.latent` stays light
@@ -61,15 +62,19 @@ __all__ = [
     "ARTIFACTS_ATTR_PREFIX",
     "CHECKED_OPTUNA_VERSION",
     "CREATE_TOKEN_ATTR",
+    "GRPC_HINT",
     "ArtifactStore",
     "RetryingRDBStorage",
     "cache_alembic_scripts",
     "filesystem_store_root",
     "heartbeat_trial_ids",
     "open_optuna_storage",
+    "open_proxy_storage",
+    "parse_proxy_address",
     "rdb_engine",
     "rdb_storage",
     "remove_system_attr",
+    "serve_storage_proxy",
     "study_id",
     "study_storage",
     "trial_id",

@@ -25,11 +25,12 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from autorl._db import (
     HeartbeatSettings,
+    adopt_pool,
     create_engine,
     describe_error,
     engine_kwargs_for,
     is_transient,
-    retry_reconnects,
+    release_engine,
     retry_transient,
     retrying,
 )
@@ -122,15 +123,22 @@ def _define_retrying_storage() -> type[optuna.storages.RDBStorage]:
         def __init__(self, url: str, *, retry_seconds: float | None = None, **kwargs: Any) -> None:
             super().__init__(url, **kwargs)
             self.retry_seconds = retry_seconds
-            self._retry_reconnects()
+            self._adopt_pool()
+
+        def __getstate__(self) -> dict[Any, Any]:
+            state = super().__getstate__()  # the process's pool does not travel: the new process has its own
+            state["engine_kwargs"] = {k: v for k, v in state["engine_kwargs"].items() if k != "pool"}
+            return state
 
         def __setstate__(self, state: dict[Any, Any]) -> None:
+            state = {**state, "engine_kwargs": {**state["engine_kwargs"], **engine_kwargs_for(state["url"])}}
             super().__setstate__(state)
-            self._retry_reconnects()
+            self._adopt_pool()
 
-        def _retry_reconnects(self) -> None:
+        def _adopt_pool(self) -> None:
             if self.engine.dialect.name != "sqlite":
-                retry_reconnects(self.engine, connected=True)
+                # the engine draws on the process's budgeted pool, whose own engine retries reconnects
+                adopt_pool(self.engine)
 
         def _retry(self, what: str, fn: Callable[[], T]) -> T:
             return retry_transient(what, fn, seconds=self.retry_seconds)
@@ -351,5 +359,5 @@ def open_optuna_storage(url: str, *, heartbeat: HeartbeatSettings | None = None)
             # engine (whose sqlite3 timeout of 60 s is its busy timeout) inherits it
             retrying("switching the SQLite storage to WAL", lambda: engine.connect().close())
     finally:
-        engine.dispose()
+        release_engine(engine)
     return retrying("opening the Optuna storage", lambda: _open_rdb(url, heartbeat))

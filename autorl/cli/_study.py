@@ -9,6 +9,51 @@ import typer
 
 from autorl.cli._app import app, cli_errors, fail, print_json
 
+_PROXY_HELP = "HOST:PORT of an `autorl storage-proxy` serving --storage: Optuna's calls go through it (storage.proxy)."
+
+
+def _with_proxy(spec: Any, proxy: str | None) -> Any:
+    """``spec`` with ``storage.proxy`` set from ``--storage-proxy`` (validated as the spec field is)."""
+    if proxy is None:
+        return spec
+    from autorl._optuna_compat import parse_proxy_address
+
+    parse_proxy_address(proxy)
+    return spec.model_copy(update={"storage": spec.storage.model_copy(update={"proxy": proxy})})
+
+
+@app.command("storage-proxy")
+@cli_errors
+def storage_proxy(
+    storage: Annotated[str, typer.Option(help="The database to serve, e.g. postgresql://user@host/db.")],
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "0.0.0.0",
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 13000,
+    threads: Annotated[int, typer.Option(help="gRPC threads serving the workers' calls.")] = 16,
+    connections: Annotated[int, typer.Option(help="Database connections this proxy holds at most (its pool).")] = 4,
+) -> None:
+    """Serve a study database to many workers over gRPC (Optuna's storage proxy).
+
+    Workers then take --storage-proxy HOST:PORT beside --storage URL: their Optuna calls go
+    through the proxy, and each opens at most storage.connections short-lived connections of its
+    own (CVAE registry, ledger, heartbeats). Needs `pip install 'autorl[grpc]'`.
+
+    Example: autorl storage-proxy --storage postgresql://autorl@db/autorl --port 13000
+    """
+    from autorl._db import set_connections
+    from autorl._optuna_compat import serve_storage_proxy
+
+    if not 0 < port < 65536:
+        raise fail(f"--port {port}: expected 1–65535")
+    if threads < 1:
+        raise fail(f"--threads {threads}: expected ≥ 1")
+    if connections < 1:
+        raise fail(f"--connections {connections}: expected ≥ 1")
+    set_connections(connections)
+    try:
+        serve_storage_proxy(storage, host=host, port=port, threads=threads, on_ready=lambda m: typer.echo(m))
+    except KeyboardInterrupt:
+        typer.echo("storage proxy stopped")
+
 
 def _print_summary(summary: dict[str, Any]) -> None:
     from rich.console import Console
@@ -80,6 +125,7 @@ def optimize(
         str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
     ] = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
+    storage_proxy: Annotated[str | None, typer.Option(help=_PROXY_HELP)] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
     allow_spec_change: Annotated[
         bool,
@@ -99,7 +145,7 @@ def optimize(
     """
     from autorl.study import load_spec, run_study, summarize_study
 
-    s = load_spec(spec).with_compute(batch=batch, precision=precision, device=device)
+    s = _with_proxy(load_spec(spec).with_compute(batch=batch, precision=precision, device=device), storage_proxy)
     log = None if json_out else (lambda m: typer.echo(m))
     study = run_study(
         s,
@@ -143,6 +189,7 @@ def _nothing_complete(summary: dict[str, Any], pruner: str) -> None:
 def worker(
     spec: Annotated[Path, typer.Argument(help="The study's YAML spec (same file as the first machine's).")],
     storage: Annotated[str, typer.Option(help="Shared storage, e.g. postgresql://user@host/db.")],
+    storage_proxy: Annotated[str | None, typer.Option(help=_PROXY_HELP)] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name (default: the spec's).")] = None,
     artifacts: Annotated[str | None, typer.Option(help="Shared artifact root (default: the spec's).")] = None,
     n_trials: Annotated[int | None, typer.Option(help="Total trials of the study, ≥ 1.")] = None,
@@ -170,7 +217,7 @@ def worker(
     """
     from autorl.study import join_study, load_spec
 
-    s = load_spec(spec).with_compute(batch=batch, precision=precision, device=device)
+    s = _with_proxy(load_spec(spec).with_compute(batch=batch, precision=precision, device=device), storage_proxy)
     if artifacts is not None:
         s = s.model_copy(update={"storage": s.storage.model_copy(update={"artifacts": artifacts})})
     join_study(s, storage=storage, study_name=study_name, n_trials=n_trials, allow_spec_change=allow_spec_change)

@@ -72,7 +72,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import sqlalchemy as sa
 
-from autorl._db import create_engine, retry_seconds, retry_transient, retrying, root_cause
+from autorl._db import create_engine, release_engine, retry_seconds, retry_transient, retrying, root_cause
 from autorl._fs import canonical_json
 from autorl._optuna_compat import open_optuna_storage, rdb_engine, study_id, study_storage
 from autorl.data import OfflineDataset
@@ -213,10 +213,10 @@ class CVAERegistry(RegistryGC):
 
     def close(self) -> None:
         """Release database connections."""
-        self._engine.dispose()
+        release_engine(self._engine)
         if self._optuna is not None:
             with contextlib.suppress(Exception):
-                rdb_engine(self._optuna).dispose()
+                release_engine(rdb_engine(self._optuna))
 
     @property
     def store(self) -> ArtifactStore:

@@ -45,7 +45,7 @@ from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
 from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
 from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
 
-__all__ = ["optimize_batched"]
+__all__ = ["TrialHeartbeats", "optimize_batched"]
 
 
 @dataclass(eq=False)
@@ -57,8 +57,9 @@ class _Asked:
     reporter: TrialReporter
 
 
-class _Heartbeats:
-    """One thread recording a heartbeat for every live trial of this worker (Optuna's, batched)."""
+class TrialHeartbeats:
+    """One thread recording a heartbeat for every live trial of this worker (Optuna's, batched; and
+    behind the gRPC storage proxy, which records none: ``study`` is then the worker's direct study)."""
 
     def __init__(self, study: optuna.Study) -> None:
         self._storage = study_storage(study)
@@ -113,6 +114,7 @@ def optimize_batched(
     precision: PrecisionChoice = "fp32",
     log: Callable[[str], None] | None = None,
     before_ask: Callable[[], None] | None = None,
+    direct: optuna.Study | None = None,
 ) -> None:
     """Run trials K at a time until the study holds ``n_trials`` COMPLETE + PRUNED trials.
 
@@ -126,6 +128,9 @@ def optimize_batched(
         precision: ``auto``, ``fp32`` or ``bf16`` (:func:`~autorl.policy.resolve_precision`).
         log: per-trial progress lines.
         before_ask: called before each ask (the runner reaps orphaned trials there).
+        direct: the same study on the database itself when ``study`` goes through the gRPC storage
+            proxy: heartbeats, stale trials and kept policies use it (the proxy records no heartbeat
+            and caches finished trials).
     """
     import torch
 
@@ -140,7 +145,8 @@ def optimize_batched(
         dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
     )
     say(f"batched training: K = {batch} trials at once, {runner.precision} on {device}")
-    beats = _Heartbeats(study)
+    on_db = direct if direct is not None else study
+    beats = TrialHeartbeats(on_db)
     keep = spec.storage.keep
     pruner = PolicyPruner(objective.registry.store, keep, log=say) if keep.keeps_any else None
     live: dict[int, _Asked] = {}
@@ -157,8 +163,8 @@ def optimize_batched(
             before_ask()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            optuna.storages.fail_stale_trials(study)
-            # "Heartbeat of storage is supposed to be used with Study.optimize": _Heartbeats beats for us
+            optuna.storages.fail_stale_trials(on_db)
+            # "Heartbeat of storage is supposed to be used with Study.optimize": TrialHeartbeats beats for us
             warnings.filterwarnings("ignore", message="Heartbeat of storage", category=UserWarning)
             trial = study.ask()
         beats.add(trial)
@@ -211,7 +217,7 @@ def optimize_batched(
                 else:
                     _tell(study, beats, item.trial, value=value, log=say)
                 if pruner is not None:
-                    pruner(study, item.trial)  # type: ignore[arg-type]
+                    pruner(on_db, item.trial)  # type: ignore[arg-type]
     finally:
         for item in [*live.values(), *waiting]:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):
@@ -222,7 +228,7 @@ def optimize_batched(
 
 def _fail(
     study: optuna.Study,
-    beats: _Heartbeats,
+    beats: TrialHeartbeats,
     trial: optuna.Trial,
     exc: BaseException,
     *,
@@ -238,7 +244,7 @@ def _fail(
 
 def _tell(
     study: optuna.Study,
-    beats: _Heartbeats,
+    beats: TrialHeartbeats,
     trial: optuna.Trial,
     *,
     value: float | None = None,

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import sqlalchemy as sa
 
-from autorl._db import check_url, connect_timeout, create_engine, root_cause, sqlite_file
+from autorl._db import check_url, connect_timeout, create_engine, release_engine, root_cause, sqlite_file
 from autorl.data import OfflineDataset, check_split, import_source, load_dataset
 from autorl.errors import DatasetError, RegistryError, SpecError
 from autorl.study._spec import StudySpec
@@ -154,4 +154,4 @@ def check_storage(url: str) -> None:
             why += f" (no answer within {connect_timeout():g} s: storage.connect_timeout or AUTORL_DB_CONNECT_TIMEOUT)"
         raise RegistryError(f"storage: cannot open {shown}: {why}") from None
     finally:
-        engine.dispose()
+        release_engine(engine)

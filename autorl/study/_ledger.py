@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 
-from autorl._db import create_engine, retrying
+from autorl._db import create_engine, release_engine, retrying
 
 if TYPE_CHECKING:
     from autorl.run import RunRecord
@@ -232,7 +232,7 @@ class Ledger:
             return {r[0] for r in conn.execute(sa.select(trial_compute.c.cvae_key).distinct())}
 
     def dispose(self) -> None:
-        self._engine.dispose()
+        release_engine(self._engine)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -30,13 +30,20 @@ import optuna
 import sqlalchemy as sa
 from optuna.trial import TrialState
 
-from autorl._db import set_connect_timeout
-from autorl._optuna_compat import open_optuna_storage
+from autorl._db import (
+    create_engine,
+    describe_error,
+    retry_transient,
+    set_connect_timeout,
+    set_connections,
+    set_pool_mode,
+)
+from autorl._optuna_compat import open_optuna_storage, open_proxy_storage
 from autorl._redact import redact_text, redact_url
 from autorl.data import OfflineDataset, save_dataset
 from autorl.errors import AutorlError, RegistryError, SpecError
 from autorl.run import ensure_dataset
-from autorl.study._batched import optimize_batched
+from autorl.study._batched import TrialHeartbeats, optimize_batched
 from autorl.study._checks import (
     check_artifacts,
     check_counts,
@@ -133,18 +140,40 @@ def _reap_quietly(study: optuna.Study, spec: StudySpec) -> None:
         print(f"worker: storage error while reaping orphans ({type(exc).__name__}); continuing", file=sys.stderr)
 
 
+def _wait_for_storage(objective: Objective) -> None:
+    """Before a trial is asked for: wait (backoff, up to ``AUTORL_DB_RETRY_SECONDS``) until the database
+    hands this process a working connection, so that an unavailable database ("too many clients", a
+    restart) costs one line per worker and no trial is created only to fail."""
+    engine = create_engine(objective.storage_url)
+
+    def ping() -> None:
+        with engine.connect() as conn:
+            conn.execute(sa.text("SELECT 1"))
+
+    retry_transient("waiting for the database before asking for a trial", ping)
+
+
+def _before_ask(study: optuna.Study, objective: Objective) -> None:
+    _wait_for_storage(objective)
+    _reap_quietly(study, objective.spec)
+
+
 def _optimize(
     study: optuna.Study,
     objective: Objective,
     *,
     n_trials: int,
     timeout: float | None,
+    direct: optuna.Study | None = None,
 ) -> None:
     """Run trials until the study holds ``n_trials`` COMPLETE+PRUNED trials (or the timeout).
 
     With ``budget.batch`` > 1 the trials run K at a time (:func:`~autorl.study._batched.optimize_batched`).
+    ``direct``: the study on the database itself when ``study`` goes through the gRPC storage proxy;
+    the reaper, the heartbeats and the kept policies use it.
     """
     budget = objective.spec.budget
+    on_db = direct if direct is not None else study
     if budget.batch > 1:
         optimize_batched(
             study,
@@ -155,21 +184,52 @@ def _optimize(
             device=budget.device,
             precision=budget.precision,
             log=objective.log,
-            before_ask=lambda: _reap_quietly(study, objective.spec),
+            before_ask=lambda: _before_ask(on_db, objective),
+            direct=direct,
         )
         return
     callbacks: list[Any] = []
     keep = objective.spec.storage.keep
     if keep.keeps_any:
-        callbacks.append(PolicyPruner(objective.registry.store, keep, log=objective.log))
+        callbacks.append(PolicyPruner(objective.registry.store, keep, log=objective.log, study=on_db))
+    run: Callable[[optuna.Trial], float] = objective
+    beats: TrialHeartbeats | None = None
+    if on_db is not study:  # behind the proxy, which records no heartbeat: this worker does
+        beats = TrialHeartbeats(on_db)
+
+        def run(trial: optuna.Trial) -> float:
+            assert beats is not None
+            beats.add(trial)
+            try:
+                return objective(trial)
+            finally:
+                beats.remove(trial)
+
     deadline = None if timeout is None else time.monotonic() + timeout
+    try:
+        _single_loop(study, objective, run, callbacks, n_trials=n_trials, deadline=deadline, on_db=on_db)
+    finally:
+        if beats is not None:
+            beats.close()
+
+
+def _single_loop(
+    study: optuna.Study,
+    objective: Objective,
+    run: Callable[[optuna.Trial], float],
+    callbacks: list[Any],
+    *,
+    n_trials: int,
+    deadline: float | None,
+    on_db: optuna.Study,
+) -> None:
     while spent_trials(study) < n_trials:
         if deadline is not None and time.monotonic() >= deadline:
             break
-        _reap_quietly(study, objective.spec)
+        _before_ask(on_db, objective)
         try:
             study.optimize(
-                objective,
+                run,
                 n_trials=1,
                 callbacks=callbacks,
                 catch=(Exception,),  # a trial's error fails that trial (its fail_reason), as in a batch
@@ -193,18 +253,31 @@ def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: in
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = StudySpec.model_validate_json(spec_json)
     set_connect_timeout(spec.storage.connect_timeout)
-    worker = register_worker(storage_url, study_name)
-    study = _make_study(spec, study_name, storage_url, worker=worker, create=False)
-    objective = Objective(
-        spec,
-        storage_url=storage_url,
-        log=lambda m: print(f"[w{worker}] {m}", flush=True),
-        vectorization="sync" if vectorization == "sync" else "auto",
-    )
+    set_connections(spec.storage.connections)
+    proxy = spec.storage.proxy
+    if proxy is not None:
+        set_pool_mode("short-lived")  # Optuna's calls go through the proxy; ours are rare: none held at rest
+    worker: int | str = "?"
     try:
-        _optimize(study, objective, n_trials=n_trials, timeout=spec.budget.timeout)
-    finally:
-        objective.close()
+        worker = register_worker(storage_url, study_name)
+        direct = _make_study(spec, study_name, storage_url, worker=worker, create=False)
+        study = direct
+        if proxy is not None:
+            study = _make_study(spec, study_name, open_proxy_storage(proxy), worker=worker, create=False)
+        objective = Objective(
+            spec,
+            storage_url=storage_url,
+            log=lambda m: print(f"[w{worker}] {m}", flush=True),
+            vectorization="sync" if vectorization == "sync" else "auto",
+        )
+        try:
+            _optimize(study, objective, n_trials=n_trials, timeout=spec.budget.timeout, direct=direct)
+        finally:
+            objective.close()
+    except (AutorlError, sa.exc.SQLAlchemyError) as exc:  # one line per worker, not a traceback
+        shown = str(exc) if isinstance(exc, AutorlError) else f"storage: {describe_error(exc)}"
+        print(f"worker {worker}: error: {redact_text(shown, [storage_url])}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
 
 
 def _existing_study(storage: optuna.storages.BaseStorage, name: str) -> optuna.Study | None:
@@ -246,6 +319,7 @@ def _prestart(
     the dataset is collected (or converted) last, once nothing else can fail."""
     check_counts(n_trials=n_trials, workers=workers)
     set_connect_timeout(spec.storage.connect_timeout)
+    set_connections(spec.storage.connections)
     build_sampler(spec.sampler, seed=spec.seed)
     build_pruner(spec.pruner)
     dataset = existing_dataset(spec)
@@ -254,7 +328,11 @@ def _prestart(
     db_file = sqlite_file(url)
     if join and db_file is not None and not db_file.is_file():  # opening it would create an empty database
         raise AutorlError(missing)
+    if join and spec.storage.proxy is not None:
+        set_pool_mode("short-lived")  # this process is a worker behind the proxy
     check_storage(url)
+    if spec.storage.proxy is not None:
+        open_proxy_storage(spec.storage.proxy).close()  # answers within the connect timeout, or one line
     optuna_storage = open_optuna_storage(url, heartbeat=spec.storage.heartbeat)
     existing = _existing_study(optuna_storage, name)
     if join and existing is None:
@@ -339,8 +417,12 @@ def run_study(
             spec.sampler, seed=spec.seed, worker=register_worker(url, name), concurrent=spec.budget.batch > 1
         )
         objective = Objective(spec, search_space=search_space, storage_url=url, log=log)
+        loop = study
+        if spec.storage.proxy is not None:
+            loop = _make_study(spec, name, open_proxy_storage(spec.storage.proxy), worker=None, create=False)
+            loop.sampler = study.sampler
         try:
-            _optimize(study, objective, n_trials=total, timeout=spec.budget.timeout)
+            _optimize(loop, objective, n_trials=total, timeout=spec.budget.timeout, direct=study)
         finally:
             objective.close()
     else:

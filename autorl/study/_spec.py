@@ -169,6 +169,29 @@ class StorageSpec(_Spec):
     """Seconds one database connection may take to open (PostgreSQL, MySQL) before it fails: the
     pre-start check then stops with one line, a running worker retries. ``None``:
     ``AUTORL_DB_CONNECT_TIMEOUT``, else 10 s."""
+    connections: int | None = Field(default=None, ge=1)
+    """Database server connections each process (every worker, and ``autorl optimize`` itself) holds
+    at most, at its peak: Optuna's storage, its heartbeats, the registry and the ledger share them.
+    A study of N workers needs at most ``connections × (N + 1)``. ``None``: ``AUTORL_DB_CONNECTIONS``,
+    else 2. Through the gRPC proxy (``storage.proxy``) workers open short-lived connections instead."""
+    proxy: str | None = None
+    """``HOST:PORT`` of an ``autorl storage-proxy`` (Optuna's gRPC storage proxy) serving ``url``:
+    workers' Optuna calls go through it, and each worker opens at most ``connections`` short-lived
+    connections of its own (the registry, the ledger, heartbeats), none at rest. ``url`` still names
+    the database. Needs ``pip install 'autorl[grpc]'``."""
+
+    @field_validator("proxy")
+    @classmethod
+    def _proxy_address(cls, value: str | None) -> str | None:
+        if value is not None:
+            from autorl._optuna_compat import parse_proxy_address
+            from autorl.errors import ConfigError
+
+            try:
+                parse_proxy_address(value)
+            except ConfigError as exc:
+                raise ValueError(exc.problem) from None
+        return value
 
     @property
     def heartbeat(self) -> HeartbeatSettings:

@@ -20,7 +20,7 @@ import time
 import numpy as np
 import sqlalchemy as sa
 
-from autorl._db import create_engine, db_now, root_cause
+from autorl._db import create_engine, db_now, release_engine, root_cause
 from autorl.errors import RegistryError
 from autorl.study._ledger import ensure_tables, study_workers
 
@@ -72,4 +72,4 @@ def register_worker(url: str, study_name: str) -> int:
             + (f": {cause[0]}" if cause else "")
         )
     finally:
-        engine.dispose()
+        release_engine(engine)

@@ -25,7 +25,7 @@ import sqlalchemy as sa
 from autorl.data import make_synthetic_dataset, save_dataset
 from autorl.latent import CVAEConfig, CVAERegistry
 from autorl.latent._db import artifacts_table, uses_table
-from tests.conftest import PrivateCluster
+from autorl.testing import PrivateCluster
 from tests.latent.test_multiprocess import Proc, _args, _rows, _training_row, _wait_for
 
 pytestmark = pytest.mark.slow

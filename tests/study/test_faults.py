@@ -21,7 +21,7 @@ import sqlalchemy as sa
 from optuna.trial import TrialState
 
 from autorl.study import compute_report, parse_spec, run_study
-from tests.conftest import PrivateCluster
+from autorl.testing import PrivateCluster
 
 pytestmark = [pytest.mark.slow, pytest.mark.postgres]
 

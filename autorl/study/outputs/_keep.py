@@ -253,16 +253,21 @@ class PolicyPruner:
         keep: KeepPolicies,
         *,
         log: Callable[[str], None] | None = None,
+        study: optuna.Study | None = None,
     ) -> None:
         self.store = resolve_artifact_store(artifact_store)
         self.keep = keep
         self.log = log or (lambda _m: None)
+        self.study = study
+        """The study to read and write (default: the one the callback is called with); behind the gRPC
+        storage proxy, the same study on the database itself (the proxy caches finished trials)."""
         self.removed: list[int] = []
         """Trials whose policy this pruner removed (the study's end says so in one line: :func:`removed_policies_line`)."""
 
     def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
         try:
-            self.removed += prune_policies(study, artifact_store=self.store, keep=self.keep)
+            on_db = self.study if self.study is not None else study
+            self.removed += prune_policies(on_db, artifact_store=self.store, keep=self.keep)
         except Exception as exc:  # a blip must not stop the study; the next trial prunes again
             self.log(f"keeping policies: {type(exc).__name__}: {exc}")
 
