@@ -1,13 +1,13 @@
 """Many workers on one study: lost or duplicated trials, CVAE trainings per key, storage errors, connections, throughput.
 
     python benchmarks/workers.py [--pg-workers 16] [--modes direct,proxy,pgbouncer] [--sqlite-workers 4]
-                                 [--trials 200] [--policy-steps 5] [--connections 2] [--proxies 1]
+                                 [--trials 200] [--policy-steps 5] [--connections 2] [--proxy-connections 4]
                                  [--pg-admin postgresql://postgres@127.0.0.1:5432/postgres | --private-cluster 30]
                                  [--skip-pg] [--skip-sqlite]
 
 Runs ``autorl optimize SPEC --storage URL --workers N`` as a subprocess: on a fresh PostgreSQL
 database with ``--pg-workers`` processes, once per mode (``direct``: every worker on the server;
-``proxy``: through ``--proxies`` ``autorl storage-proxy`` processes, ``--storage-proxy``;
+``proxy``: through one ``autorl storage-proxy`` process holding ``--proxy-connections``, ``--storage-proxy``;
 ``pgbouncer``: through a PgBouncer in transaction pooling mode), then on a fresh SQLite file with
 ``--sqlite-workers``. ``--private-cluster MAX`` runs the PostgreSQL modes on a throw-away cluster
 with ``max_connections`` MAX instead of ``--pg-admin``'s server. The trials are tiny (``--policy-steps`` policy steps, one evaluation
@@ -121,8 +121,10 @@ def _memory_used() -> int:
 class _Monitor:
     """Samples ``pg_stat_activity`` (connections to ``database``) and the machine's memory every 0.1 s."""
 
-    def __init__(self, admin_url: str | None, database: str | None) -> None:
+    def __init__(self, admin_url: str | None, database: str | None, *, exclude: tuple[int, ...] = ()) -> None:
         self.peak_total = 0
+        self.peak_excluded = 0
+        self._exclude = {f"autorl pid {pid}" for pid in exclude}
         self.peak_per_process = 0
         self.base_memory = _memory_used()
         self.peak_memory = 0
@@ -141,8 +143,9 @@ class _Monitor:
             {"db": self._database},
         ).all()
         self.peak_total = max(self.peak_total, sum(int(n) for _a, n in rows))
-        own = [int(n) for app, n in rows if str(app).startswith("autorl pid ")]
+        own = [int(n) for app, n in rows if str(app).startswith("autorl pid ") and app not in self._exclude]
         self.peak_per_process = max([self.peak_per_process, *own])
+        self.peak_excluded = max(self.peak_excluded, sum(int(n) for app, n in rows if app in self._exclude))
 
     def _loop(self) -> None:
         conn = None
@@ -181,11 +184,13 @@ def _run(
     monitor_url: str | None = None,
     database: str | None = None,
     proxy: str | None = None,
+    exclude: tuple[int, ...] = (),
+    per_process: bool = True,
 ) -> dict[str, Any]:
     out, err = root / f"{name}.out", root / f"{name}.err"
     cmd = [sys.executable, "-m", "autorl.cli", "optimize", str(spec), "--storage", url, "--workers", str(workers)]
     cmd += ["--json"] + (["--storage-proxy", proxy] if proxy else [])
-    monitor = _Monitor(monitor_url, database)
+    monitor = _Monitor(monitor_url, database, exclude=exclude)
     t0 = time.perf_counter()
     with out.open("w") as o, err.open("w") as e:
         rc = subprocess.run(cmd, stdout=o, stderr=e, check=False).returncode
@@ -231,7 +236,9 @@ def _run(
         "storage error lines": sum(1 for line in stderr.splitlines() if STORAGE_ERROR.search(line)),
         "tracebacks": stderr.count("Traceback"),
         "peak connections (db)": monitor.peak_total if monitor_url else "-",
-        "peak per process": monitor.peak_per_process if monitor_url else "-",
+        # through PgBouncer the server's connections are PgBouncer's, shared by every client
+        "peak per process": monitor.peak_per_process if monitor_url and per_process else "-",
+        "peak of the proxies": monitor.peak_excluded if exclude else "-",
         "peak memory GB": round(monitor.peak_memory / 2**30, 2),
         "trials/min": round(len(done) / (wall / 60.0), 1),
         "stderr": str(err),
@@ -301,16 +308,18 @@ def _pg_mode(mode: str, admin_url: str, spec: Path, a: argparse.Namespace, root:
             server = sa.make_url(admin_url)
             bouncer = PgBouncer(server.host or "127.0.0.1", server.port or 5432, pool_size=a.pgbouncer_pool)
             try:
-                return _run(mode, bouncer.url(db), spec, a.pg_workers, a, root, monitor_url=admin_url, database=db)
+                return _run(
+                    mode, bouncer.url(db), spec, a.pg_workers, a, root, monitor_url=admin_url, database=db,
+                    per_process=False,
+                )  # fmt: skip
             finally:
                 bouncer.stop()
         if mode == "proxy":
-            proxies = [StorageProxy(url, connections=a.proxy_connections) for _ in range(a.proxies)]
+            proxies = [StorageProxy(url, connections=a.proxy_connections)]
             try:
-                # the parent process (the study's creator and its tests) talks to the first proxy
                 row = _run(
                     mode, url, spec, a.pg_workers, a, root, monitor_url=admin_url, database=db,
-                    proxy=proxies[0].address,
+                    proxy=proxies[0].address, exclude=tuple(p.proc.pid for p in proxies),
                 )  # fmt: skip
             finally:
                 for p in proxies:
@@ -327,7 +336,6 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=200)
     p.add_argument("--policy-steps", type=int, default=5)
     p.add_argument("--connections", type=int, default=2, help="storage.connections: per process, at most")
-    p.add_argument("--proxies", type=int, default=1, help="autorl storage-proxy processes (proxy mode)")
     p.add_argument("--proxy-connections", type=int, default=4, help="database connections of each proxy")
     p.add_argument("--pgbouncer-pool", type=int, default=20, help="PgBouncer's default_pool_size")
     p.add_argument("--episodes", type=int, default=40, help="episodes of the scripted dataset")

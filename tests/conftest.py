@@ -183,3 +183,13 @@ def spec_data(tmp_path: Path, reach_h5: Path) -> Any:
         return tiny_spec_data(tmp_path, reach_h5, **overrides)
 
     return make
+
+
+@pytest.fixture(autouse=True)
+def _close_db_pools() -> Iterator[None]:
+    """Each test's pooled server connections are closed after it (autorl._db keeps one pool per URL
+    and process for the process's life; a test's database is dropped at its end)."""
+    yield
+    from autorl._db import close_pools
+
+    close_pools()

@@ -330,9 +330,9 @@ def _prestart(
         raise AutorlError(missing)
     if join and spec.storage.proxy is not None:
         set_pool_mode("short-lived")  # this process is a worker behind the proxy
-    check_storage(url)
     if spec.storage.proxy is not None:
         open_proxy_storage(spec.storage.proxy).close()  # answers within the connect timeout, or one line
+    check_storage(url)
     optuna_storage = open_optuna_storage(url, heartbeat=spec.storage.heartbeat)
     existing = _existing_study(optuna_storage, name)
     if join and existing is None:

@@ -1,5 +1,9 @@
 """README "Scaling out → Many machines", exactly as written, with one worker SIGKILLed mid-trial.
 
+Twice: on PostgreSQL directly, and through Optuna's gRPC storage proxy (``autorl storage-proxy``
+in its own process, ``--storage-proxy`` on every command; the killed worker's heartbeats, which
+the proxy does not carry, went through its own short-lived connections).
+
 A fresh PostgreSQL database; ``autorl optimize SPEC --storage postgresql://…`` in its own
 process; two ``autorl worker SPEC --storage postgresql://… --artifacts DIR`` processes (the
 "other machines"); one worker is killed (SIGKILL) while its trial is in policy training. The
@@ -29,6 +33,7 @@ import yaml
 from optuna.trial import TrialState
 
 from autorl.study import compute_report
+from autorl.testing import free_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.postgres]
 
@@ -108,18 +113,41 @@ def _wait_for(what: str, check: Any, timeout: float, procs: list[subprocess.Pope
     pytest.fail(f"timed out waiting for {what}")
 
 
-def test_many_machines_recipe_with_a_worker_killed_mid_trial(postgres_url: str, reach_h5: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["direct", "proxy"])
+def test_many_machines_recipe_with_a_worker_killed_mid_trial(
+    mode: str, postgres_url: str, reach_h5: Path, tmp_path: Path
+) -> None:
     started = time.monotonic()
     url = sa.make_url(postgres_url).set(drivername="postgresql").render_as_string(hide_password=False)
     assert url.startswith("postgresql://")  # the bare URL the README shows
     spec = _spec(tmp_path, reach_h5, url)
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
     shared = str(tmp_path / "shared")
+    via: list[str] = []
+    proxy: subprocess.Popen[str] | None = None
+    if mode == "proxy":  # the proxy machine: autorl storage-proxy --storage URL --port P
+        port = free_port()
+        proxy_log = (tmp_path / "proxy.log").open("w")
+        proxy = subprocess.Popen(
+            [*CLI, "storage-proxy", "--storage", url, "--port", str(port)], env=env, stdout=proxy_log, stderr=proxy_log
+        )
+        _wait_for("the proxy to listen", lambda: "listening on" in (tmp_path / "proxy.log").read_text(), 120, [proxy])
+        via = ["--storage-proxy", f"127.0.0.1:{port}"]
+    try:
+        _recipe(url, spec, env, shared, via, tmp_path, started)
+    finally:
+        if proxy is not None:
+            proxy.terminate()
+            proxy.wait(timeout=30)
 
+
+def _recipe(
+    url: str, spec: Path, env: dict[str, str], shared: str, via: list[str], tmp_path: Path, started: float
+) -> None:
     # machine 1: start the study
     opt_out, opt_err = (tmp_path / "optimize.out").open("w"), (tmp_path / "optimize.err").open("w")
     optimize = subprocess.Popen(
-        [*CLI, "optimize", str(spec), "--storage", url], env=env, stdout=opt_out, stderr=opt_err
+        [*CLI, "optimize", str(spec), "--storage", url, *via], env=env, stdout=opt_out, stderr=opt_err
     )
     engine = sa.create_engine(url)
 
@@ -134,7 +162,7 @@ def test_many_machines_recipe_with_a_worker_killed_mid_trial(postgres_url: str, 
     _wait_for("the study to be created", joined, 300, [optimize])
 
     # machines 2 and 3: join it
-    worker_cmd = [*CLI, "worker", str(spec), "--storage", url, "--artifacts", shared]
+    worker_cmd = [*CLI, "worker", str(spec), "--storage", url, *via, "--artifacts", shared]
     workers = [Worker(worker_cmd, env, tmp_path / f"worker{i}.err") for i in range(2)]
 
     def training() -> tuple[Worker, int] | None:
