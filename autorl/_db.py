@@ -248,10 +248,10 @@ def is_transient(exc: BaseException) -> bool:
             return False
         if type(e).__module__.split(".")[0] in ("sqlite3", "psycopg", "psycopg2") and _transient_dbapi(e):
             return True
-        if type(e).__module__.split(".")[0] == "grpc" and callable(getattr(e, "code", None)):
+        code_of = getattr(e, "code", None)
+        if type(e).__module__.split(".")[0] == "grpc" and callable(code_of):
             # the gRPC storage proxy restarting or overloaded (grpc.RpcError); nothing else of gRPC's
-            code = getattr(e.code(), "name", "")
-            return code in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "RESOURCE_EXHAUSTED")
+            return getattr(code_of(), "name", "") in ("UNAVAILABLE", "DEADLINE_EXCEEDED", "RESOURCE_EXHAUSTED")
     return False
 
 

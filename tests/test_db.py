@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 import types
 import uuid
 import warnings
@@ -575,3 +576,139 @@ def test_the_retry_budget_comes_from_the_environment(monkeypatch: pytest.MonkeyP
         monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", bad)
         with pytest.raises(RegistryError, match="AUTORL_DB_RETRY_SECONDS="):
             db.retry_seconds()
+
+
+# -- the connection budget (issue 28) ------------------------------------------------------------
+def test_retrying_waits_for_an_unavailable_database_beyond_its_attempts(
+    no_sleep: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import psycopg
+
+    monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "30")
+    calls = []
+
+    def crowded() -> str:
+        calls.append(1)
+        if len(calls) < 12:  # more than the 8 attempts that used to give up ("too many clients" at 26 workers)
+            raise _op("x", psycopg.OperationalError("FATAL:  sorry, too many clients already"))
+        return "in"
+
+    assert retrying("creating the study tables", crowded) == "in"
+    assert len(calls) == 12
+    monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "0")  # no budget: the attempts decide, as before
+    calls.clear()
+    with pytest.raises(RegistryError, match="failed after 8 attempts: OperationalError: FATAL:  sorry, too many"):
+        retrying("creating the study tables", crowded)
+
+
+def test_the_budget_comes_from_the_spec_then_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("AUTORL_DB_CONNECTIONS", raising=False)
+    assert db.connections() == db.CONNECTIONS_PER_PROCESS == 2
+    monkeypatch.setenv("AUTORL_DB_CONNECTIONS", "3")
+    assert db.connections() == 3
+    try:
+        db.set_connections(1)
+        assert db.connections() == 1
+    finally:
+        db.set_connections(None)
+    with pytest.raises(ConfigError, match=r"storage\.connections: must be an integer ≥ 1"):
+        db.set_connections(0)
+    for bad in ("two", "0"):
+        monkeypatch.setenv("AUTORL_DB_CONNECTIONS", bad)
+        with pytest.raises(RegistryError, match="AUTORL_DB_CONNECTIONS"):
+            db.connections()
+
+
+def _autorl_connections(admin: sa.Engine, database: str) -> int:
+    with admin.connect() as conn:
+        q = "SELECT count(*) FROM pg_stat_activity WHERE datname = :d AND application_name = :a"
+        return int(conn.execute(sa.text(q), {"d": database, "a": f"autorl pid {os.getpid()}"}).scalar_one())
+
+
+@pytest.mark.postgres
+def test_a_process_holds_at_most_its_budget_whatever_it_opens(postgres_url: str) -> None:
+    """Optuna's storage with heartbeats, a second Optuna storage (the registry's), our engines, from
+    four threads at once: never more than 2 connections in ``pg_stat_activity``, and all of them work."""
+    import threading
+
+    from autorl.study._ledger import Ledger
+
+    database = sa.make_url(postgres_url).database
+    admin = sa.create_engine(postgres_url.rsplit("/", 1)[0] + "/postgres", poolclass=sa.pool.NullPool)
+    study = optuna.create_study(
+        study_name="b",
+        storage=open_optuna_storage(postgres_url, heartbeat=HeartbeatSettings(interval=1)),
+        direction="maximize",
+    )
+    registry_storage = open_optuna_storage(postgres_url)
+    ledger = Ledger(postgres_url)
+    peak, stop, errors = [0], threading.Event(), []
+
+    def watch() -> None:
+        while not stop.wait(0.02):
+            peak[0] = max(peak[0], _autorl_connections(admin, database))
+
+    def work(i: int) -> None:
+        try:
+            for _ in range(15):
+                if i == 0:
+                    study.tell(study.ask(), 1.0)
+                elif i == 1:
+                    registry_storage.get_all_studies()
+                elif i == 2:
+                    ledger.referenced_keys()
+                else:
+                    with create_engine(postgres_url).connect() as conn:
+                        conn.execute(sa.text("SELECT pg_sleep(0.01)"))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    stop.set()
+    watcher.join()
+    ledger.dispose()
+    assert errors == []
+    assert 1 <= peak[0] <= 2
+    assert len(study.trials) == 15
+    db.close_pools(postgres_url)
+    assert _autorl_connections(admin, database) == 0  # close_pools lets them go
+    admin.dispose()
+
+
+@pytest.mark.postgres
+def test_a_short_lived_pool_keeps_no_connection_and_bounds_the_open_ones(postgres_url: str) -> None:
+    import threading
+
+    database = sa.make_url(postgres_url).database
+    admin = sa.create_engine(postgres_url.rsplit("/", 1)[0] + "/postgres", poolclass=sa.pool.NullPool)
+    db.set_pool_mode("short-lived")
+    try:
+        engine = create_engine(postgres_url)
+        assert isinstance(engine.pool, db.ShortLivedPool)
+        seen = []
+
+        def query() -> None:
+            with engine.connect() as conn:
+                conn.execute(sa.text("SELECT pg_sleep(0.3)"))
+
+        threads = [threading.Thread(target=query) for _ in range(5)]
+        for t in threads:
+            t.start()
+        time.sleep(0.15)
+        seen.append(_autorl_connections(admin, database))
+        for t in threads:
+            t.join()
+        assert seen == [2]  # five at once, two open
+        assert _autorl_connections(admin, database) == 0  # none at rest
+    finally:
+        db.set_pool_mode("pooled")
+        db.close_pools(postgres_url)
+        admin.dispose()
+    with pytest.raises(ValueError, match="pool mode"):
+        db.set_pool_mode("lots")

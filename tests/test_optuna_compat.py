@@ -253,3 +253,24 @@ def test_remove_system_attr(url: str) -> None:
     with pytest.raises(KeyError, match="no trial with id"):
         compat.remove_system_attr(other, "keep", trial=frozen)
     compat.rdb_engine(study).dispose()
+
+
+def test_start_storage_proxy_serves_the_uncached_storage(tmp_path: Path) -> None:
+    """``optuna.storages._grpc.server.make_server`` (Optuna 4.9.0): a study through the proxy is the
+    database's, and a finished trial's attr written beside the proxy is read back through a new client."""
+    from autorl._optuna_compat import open_proxy_storage, start_storage_proxy
+    from autorl.testing import free_port
+
+    url = f"sqlite:///{tmp_path}/proxy.db"
+    port = free_port()
+    server = start_storage_proxy(url, host="127.0.0.1", port=port, threads=2)
+    try:
+        through = optuna.create_study(study_name="p", storage=open_proxy_storage(f"127.0.0.1:{port}"))
+        through.tell(through.ask(), 1.5)
+        direct = optuna.load_study(study_name="p", storage=url)
+        assert [t.value for t in direct.trials] == [1.5]
+        compat.write_finished_trial_attr(direct, direct.trials[0], "note", "after")
+        again = optuna.load_study(study_name="p", storage=open_proxy_storage(f"127.0.0.1:{port}"))
+        assert again.trials[0].user_attrs["note"] == "after"  # the server side holds no cache
+    finally:
+        server.stop(grace=None)

@@ -15,6 +15,8 @@ they retry database blips; ``tests/test_optuna_compat.py`` checks that ``_Cached
 reaches each of them, and ``tests/test_layout.py`` that no class outside this package overrides
 an underscore method of an Optuna class.
 
+Optuna's gRPC storage proxy is opened and served here too (:mod:`autorl._optuna_compat._proxy`).
+
 Optuna and its private modules are imported inside the functions (and :data:`ArtifactStore` /
 :data:`ARTIFACTS_ATTR_PREFIX` on first use), so a moved name breaks only what uses it.
 
@@ -34,6 +36,8 @@ Optuna and its private modules are imported inside the functions (and :data:`Art
                             ``_CachedStorage._studies`` (a finished trial's attr, upserted)
 ``remove_system_attr``      ``optuna.storages._rdb.models.{Trial,Study}SystemAttributeModel``,
                             ``_CachedStorage._studies`` (a trial's or study's system attr, deleted)
+``serve_storage_proxy``     ``optuna.storages._grpc.server.make_server`` (the public
+                            ``run_grpc_proxy_server`` without its blocking wait)
 ==========================  ==================================================================
 """
 
@@ -46,7 +50,13 @@ from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 
-from autorl._optuna_compat._proxy import GRPC_HINT, open_proxy_storage, parse_proxy_address, serve_storage_proxy
+from autorl._optuna_compat._proxy import (
+    GRPC_HINT,
+    open_proxy_storage,
+    parse_proxy_address,
+    serve_storage_proxy,
+    start_storage_proxy,
+)
 from autorl._optuna_compat._storage import CREATE_TOKEN_ATTR, open_optuna_storage
 
 if TYPE_CHECKING:  # Optuna is imported on first use: `import autorl.latent` stays light
@@ -75,6 +85,7 @@ __all__ = [
     "rdb_storage",
     "remove_system_attr",
     "serve_storage_proxy",
+    "start_storage_proxy",
     "study_id",
     "study_storage",
     "trial_id",

@@ -25,7 +25,7 @@ say when it listens.
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from autorl._db import connect_timeout
 from autorl._redact import redact_url
@@ -34,7 +34,7 @@ from autorl.errors import ConfigError, RegistryError
 if TYPE_CHECKING:
     import optuna
 
-__all__ = ["GRPC_HINT", "open_proxy_storage", "parse_proxy_address", "serve_storage_proxy"]
+__all__ = ["GRPC_HINT", "open_proxy_storage", "parse_proxy_address", "serve_storage_proxy", "start_storage_proxy"]
 
 GRPC_HINT = "pip install 'autorl[grpc]'"
 """How to get what the proxy needs (grpcio and protobuf)."""
@@ -58,15 +58,15 @@ def parse_proxy_address(address: str) -> tuple[str, int]:
 
 def _require_grpc() -> None:
     try:
-        import google.protobuf  # noqa: F401
-        import grpc  # noqa: F401
+        import google.protobuf  # type: ignore[import-untyped]  # noqa: F401
+        import grpc  # type: ignore[import-untyped]  # noqa: F401
     except ImportError as exc:
         raise RegistryError(
             f"storage.proxy: Optuna's gRPC storage proxy needs grpcio and protobuf ({exc.name} is missing): {GRPC_HINT}"
         ) from None
 
 
-def open_proxy_storage(address: str, *, timeout: float | None = None) -> optuna.storages.BaseStorage:
+def open_proxy_storage(address: str, *, timeout: float | None = None) -> optuna.storages.GrpcStorageProxy:
     """A ``GrpcStorageProxy`` to the ``autorl storage-proxy`` at ``address``, once it answers.
 
     Raises:
@@ -96,14 +96,30 @@ def open_proxy_storage(address: str, *, timeout: float | None = None) -> optuna.
 def serve_storage_proxy(
     url: str, *, host: str = "0.0.0.0", port: int = 13000, threads: int = 16, on_ready: object = None
 ) -> None:
-    """Serve the Optuna storage at ``url`` over gRPC on ``host:port`` until interrupted.
+    """Serve the Optuna storage at ``url`` over gRPC on ``host:port`` until interrupted
+    (:func:`start_storage_proxy`, then Optuna's ``wait_for_termination``).
+
+    Raises:
+        RegistryError: grpcio missing, the database cannot be opened, or the port is taken.
+    """
+    server = start_storage_proxy(url, host=host, port=port, threads=threads)
+    if callable(on_ready):
+        on_ready(f"storage proxy for {redact_url(url)} listening on {host}:{port} ({threads} threads)")
+    try:
+        server.wait_for_termination()
+    finally:
+        server.stop(grace=2.0)
+
+
+def start_storage_proxy(url: str, *, host: str = "0.0.0.0", port: int = 13000, threads: int = 16) -> Any:
+    """Start serving the Optuna storage at ``url`` on ``host:port``; the started ``grpc.Server``.
 
     The storage served is autorl's retrying ``RDBStorage`` (:func:`open_optuna_storage`) without
     Optuna's cache (see the module doc), on this process's budgeted pool
     (:func:`autorl._db.connections`): ``threads`` gRPC threads share those connections.
 
     Raises:
-        RegistryError: grpcio missing, or the database cannot be opened.
+        RegistryError: grpcio missing, the database cannot be opened, or the port is taken.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -118,9 +134,4 @@ def serve_storage_proxy(
         server.start()
     except RuntimeError as exc:  # grpc: "Failed to bind to address …"
         raise RegistryError(f"storage proxy: cannot listen on {host}:{port} ({exc}); is the port taken?") from None
-    if callable(on_ready):
-        on_ready(f"storage proxy for {redact_url(url)} listening on {host}:{port} ({threads} threads)")
-    try:
-        server.wait_for_termination()
-    finally:
-        server.stop(grace=2.0)
+    return server
