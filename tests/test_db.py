@@ -597,7 +597,7 @@ def test_retrying_waits_for_an_unavailable_database_beyond_its_attempts(
     assert len(calls) == 12
     monkeypatch.setenv("AUTORL_DB_RETRY_SECONDS", "0")  # no budget: the attempts decide, as before
     calls.clear()
-    with pytest.raises(RegistryError, match="failed after 8 attempts: OperationalError: FATAL:  sorry, too many"):
+    with pytest.raises(RegistryError, match=r"failed after 8 attempts: OperationalError: .*too many clients"):
         retrying("creating the study tables", crowded)
 
 

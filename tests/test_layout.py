@@ -26,6 +26,7 @@ ORDER = [
     "reproduce",
     "report",
     "cli",
+    "testing",  # throw-away servers for tests and benchmarks (like optuna.testing): used by no stage
 ]
 """Lowest first; a module may import only from its own stage or stages before it."""
 
@@ -36,7 +37,7 @@ BOTTOM = {
     "errors": set(),
     "_validate": {"numpy"},  # its docstring: "imports only autorl.errors and numpy"
     "_db": {"sqlalchemy", "optuna"},
-    "_optuna_compat": {"sqlalchemy", "optuna"},
+    "_optuna_compat": {"sqlalchemy", "optuna", "grpc", "google"},  # grpcio/protobuf: the storage proxy (autorl[grpc])
 }
 """The bottom of the house and the third-party packages each may import (besides the stdlib)."""
 

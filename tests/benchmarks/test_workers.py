@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -49,21 +50,26 @@ def _pgbouncer() -> str | None:
 
 @pytest.mark.slow
 @pytest.mark.postgres
-@pytest.mark.parametrize("mode", ["direct", "proxy", "pgbouncer"])
-def test_every_mode_carries_a_small_study_within_the_connection_budget(mode: str, postgres_url: str) -> None:
-    if mode == "pgbouncer" and _pgbouncer() is None:
+def test_every_mode_carries_a_small_study_within_the_connection_budget(postgres_url: str) -> None:
+    modes = ["direct", "proxy", "pgbouncer"]
+    if _pgbouncer() is None:
         reason = "pgbouncer not installed (Debian: apt-get install pgbouncer; .ci/run installs it)"
         if os.environ.get("AUTORL_REQUIRE_POSTGRES") == "1":
             pytest.fail(reason + "; AUTORL_REQUIRE_POSTGRES=1 makes this a failure")
-        pytest.skip(reason)
+        modes.remove("pgbouncer")  # the other two still run; the skip is said at the end
     admin = postgres_url.rsplit("/", 1)[0] + "/postgres"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "workers.py"), "--pg-workers", "3", "--trials", "6"]
-    cmd += ["--skip-sqlite", "--modes", mode, "--pg-admin", admin, "--episodes", "10"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    cmd += ["--skip-sqlite", "--modes", ",".join(modes), "--pg-admin", admin, "--episodes", "10"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    table = {line.split("  ")[0].strip(): line.split()[-1] for line in res.stdout.splitlines() if "  " in line}
-    assert table["verdict"] == "OK" and table["failed trials"] == "0" and table["tracebacks"] == "0"
-    if mode != "pgbouncer":  # through PgBouncer the server's connections are PgBouncer's
-        assert 1 <= int(table["peak per process"]) <= 2, res.stdout  # the budget, measured in pg_stat_activity
-    if mode == "pgbouncer":
-        assert int(table["peak connections (db)"]) <= 20  # PgBouncer's pool, not the clients'
+    rows = [re.split(r"\s{2,}", line.strip()) for line in res.stdout.splitlines() if "  " in line]
+    table = {row[0]: row[1:] for row in rows}
+    assert table["mode"] == modes
+    for i, mode in enumerate(modes):
+        assert table["verdict"][i] == "OK" and table["failed trials"][i] == "0" and table["tracebacks"][i] == "0"
+        if mode != "pgbouncer":  # through PgBouncer the server's connections are PgBouncer's
+            assert 1 <= int(table["peak per process"][i]) <= 2, res.stdout  # the budget, in pg_stat_activity
+        else:
+            assert int(table["peak connections (db)"][i]) <= 20  # PgBouncer's pool, not its clients'
+    if "pgbouncer" not in modes:
+        pytest.skip("pgbouncer not installed: direct and proxy passed, PgBouncer's mode was not run")
