@@ -15,6 +15,7 @@ import pytest
 import sqlalchemy as sa
 
 import autorl._db as db
+import autorl._db._retry as db_retry  # its time.sleep is what the retries wait with
 import autorl._optuna_compat as compat
 from autorl._db import (
     HeartbeatSettings,
@@ -43,7 +44,7 @@ def no_sleep(monkeypatch: pytest.MonkeyPatch) -> None:
     """Retries back off with time.sleep; tests of giving up need not wait."""
     import time
 
-    monkeypatch.setattr(db, "time", types.SimpleNamespace(sleep=lambda _s: None, monotonic=time.monotonic))
+    monkeypatch.setattr(db_retry, "time", types.SimpleNamespace(sleep=lambda _s: None, monotonic=time.monotonic))
 
 
 # -- URL check and engines --------------------------------------------------------------------
@@ -337,7 +338,7 @@ def test_is_transient_knows_blips_from_bugs() -> None:
 def test_retry_transient_retries_blips_only(monkeypatch: pytest.MonkeyPatch) -> None:
     import psycopg
 
-    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    monkeypatch.setattr(db_retry.time, "sleep", lambda _s: None)
     calls: list[int] = []
 
     def flaky() -> str:
@@ -382,7 +383,7 @@ def test_postgres_engine_retries_reconnects_once_it_has_connected(
 ) -> None:
     import psycopg2
 
-    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    monkeypatch.setattr(db_retry.time, "sleep", lambda _s: None)
     engine = create_engine(postgres_url)
     try:
         with engine.connect() as conn:
@@ -441,7 +442,7 @@ def _flaky(monkeypatch: pytest.MonkeyPatch, name: str, *, fails: int = 1, commit
         return original(self, *a, **k)
 
     monkeypatch.setattr(optuna.storages.RDBStorage, name, flaky)
-    monkeypatch.setattr(db.time, "sleep", lambda _s: None)
+    monkeypatch.setattr(db_retry.time, "sleep", lambda _s: None)
     return calls
 
 
@@ -700,11 +701,12 @@ def test_a_short_lived_pool_keeps_no_connection_and_bounds_the_open_ones(postgre
         threads = [threading.Thread(target=query) for _ in range(5)]
         for t in threads:
             t.start()
-        time.sleep(0.15)
-        seen.append(_autorl_connections(admin, database))
+        while any(t.is_alive() for t in threads):
+            seen.append(_autorl_connections(admin, database))
+            time.sleep(0.02)
         for t in threads:
             t.join()
-        assert seen == [2]  # five at once, two open
+        assert max(seen) == 2  # five at once, never more than two open
         assert _autorl_connections(admin, database) == 0  # none at rest
     finally:
         db.set_pool_mode("pooled")
