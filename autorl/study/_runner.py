@@ -143,7 +143,10 @@ def _reap_quietly(study: optuna.Study, spec: StudySpec) -> None:
 def _wait_for_storage(objective: Objective) -> None:
     """Before a trial is asked for: wait (backoff, up to ``AUTORL_DB_RETRY_SECONDS``) until the database
     hands this process a working connection, so that an unavailable database ("too many clients", a
-    restart) costs one line per worker and no trial is created only to fail."""
+    restart) costs one line per worker and no trial is created only to fail. SQLite has no such state
+    (a lock is waited for by its busy timeout), and its engines are not the process's: nothing to do."""
+    if sqlite_file(objective.storage_url) is not None:
+        return
     engine = create_engine(objective.storage_url)
 
     def ping() -> None:
