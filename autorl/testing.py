@@ -175,6 +175,17 @@ def _as_postgres() -> list[str]:
     return [runuser, "-u", "postgres", "--"]
 
 
+def _terminate(proc: subprocess.Popen[bytes], grace: float = 15.0) -> None:
+    """SIGTERM ``proc`` and wait; SIGKILL it if it has not ended within ``grace`` seconds."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 class PgBouncer:
     """PgBouncer (Debian's ``pgbouncer``) in front of a PostgreSQL server, on its own port.
 
@@ -247,13 +258,7 @@ class PgBouncer:
             return ""
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        _terminate(self.proc)
         shutil.rmtree(self.root, ignore_errors=True)
 
 
@@ -280,11 +285,5 @@ class StorageProxy:
             time.sleep(0.1)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        _terminate(self.proc)
         self._out.close()
