@@ -98,6 +98,7 @@ def _spec(root: Path, dataset: Path, a: argparse.Namespace) -> dict[str, Any]:
             "eval_episodes": 1,
             "n_trials": a.trials,
         },
+        "evaluation": {"test_top_k": min(5, a.trials)},
         "sampler": {"name": "RandomSampler", "kwargs": {"seed": 0}},
         "pruner": {"name": "NopPruner"},
         "storage": {
@@ -197,7 +198,12 @@ def _run(
     wall = time.perf_counter() - t0
     monitor.stop()
     stderr = err.read_text()
-    study = optuna.load_study(study_name="bench-workers", storage=url)
+    try:
+        study = optuna.load_study(study_name="bench-workers", storage=url)
+    except KeyError:
+        raise SystemExit(
+            f"{name}: `autorl optimize` exited {rc} without creating the study:\n{stderr[-2000:]}"
+        ) from None
     trials = study.get_trials(deepcopy=False)
     numbers = [t.number for t in trials]
     done = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
