@@ -212,6 +212,14 @@ def server_engine_kwargs(url: str) -> dict[str, Any]:
     }
 
 
+def _sa_engine(u: sa.URL, kwargs: dict[str, Any]) -> sa.Engine:
+    """``sqlalchemy.create_engine``; a missing driver or a bad argument as one :class:`RegistryError`."""
+    try:
+        return sa.create_engine(u, **kwargs)
+    except (sa.exc.ArgumentError, sa.exc.NoSuchModuleError, ImportError) as exc:
+        raise RegistryError(f"storage: cannot open {u.render_as_string(hide_password=True)} ({exc})") from None
+
+
 def _process_engine(url: str) -> sa.Engine:
     """The one engine of this process for server ``url``: a ``QueuePool`` of :func:`connections`
     connections and no overflow, pre-ping, the connect timeout, reconnects retried."""
@@ -224,10 +232,7 @@ def _process_engine(url: str) -> sa.Engine:
             if _pool_mode == "short-lived":
                 del kwargs["max_overflow"], kwargs["pool_pre_ping"]  # a fresh connection needs no ping
                 kwargs["poolclass"] = ShortLivedPool
-            try:
-                engine = sa.create_engine(u, **kwargs)
-            except (sa.exc.ArgumentError, sa.exc.NoSuchModuleError, ImportError) as exc:
-                raise RegistryError(f"storage: cannot open {u.render_as_string(hide_password=True)} ({exc})") from None
+            engine = _sa_engine(u, kwargs)
             retry_reconnects(engine)
             _POOLS[key] = engine
         return engine
@@ -339,10 +344,7 @@ def create_engine(url: str) -> sa.Engine:
     u = check_url(url)
     if u.get_backend_name() != "sqlite":
         return _process_engine(url)
-    try:
-        engine = sa.create_engine(u, **engine_kwargs_for(url))
-    except (sa.exc.ArgumentError, sa.exc.NoSuchModuleError, ImportError) as exc:
-        raise RegistryError(f"storage: cannot open {u.render_as_string(hide_password=True)} ({exc})") from None
+    engine = _sa_engine(u, engine_kwargs_for(url))
     event.listen(engine, "connect", _set_sqlite_pragmas)
     return engine
 

@@ -25,6 +25,7 @@ say when it listens.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from autorl._db import connect_timeout
@@ -94,7 +95,12 @@ def open_proxy_storage(address: str, *, timeout: float | None = None) -> optuna.
 
 
 def serve_storage_proxy(
-    url: str, *, host: str = "0.0.0.0", port: int = 13000, threads: int = 16, on_ready: object = None
+    url: str,
+    *,
+    host: str = "0.0.0.0",
+    port: int = 13000,
+    threads: int = 16,
+    on_ready: Callable[[str], None] | None = None,
 ) -> None:
     """Serve the Optuna storage at ``url`` over gRPC on ``host:port`` until interrupted
     (:func:`start_storage_proxy`, then Optuna's ``wait_for_termination``).
@@ -103,7 +109,7 @@ def serve_storage_proxy(
         RegistryError: grpcio missing, the database cannot be opened, or the port is taken.
     """
     server = start_storage_proxy(url, host=host, port=port, threads=threads)
-    if callable(on_ready):
+    if on_ready is not None:
         on_ready(f"storage proxy for {redact_url(url)} listening on {host}:{port} ({threads} threads)")
     try:
         server.wait_for_termination()
