@@ -109,6 +109,16 @@ def _print_summary(summary: dict[str, Any]) -> None:
     Console().print(table)
 
 
+def _threads(value: str | None) -> int | str | None:
+    """``--threads``: ``auto`` or an integer (validated by the spec: 1 … 1024)."""
+    if value is None or value == "auto":
+        return value
+    try:
+        return int(value)
+    except ValueError:
+        raise fail(f"--threads {value}: expected an integer ≥ 1 or auto") from None
+
+
 @app.command()
 @cli_errors
 def optimize(
@@ -123,6 +133,19 @@ def optimize(
     device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
     precision: Annotated[
         str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
+    ] = None,
+    threads: Annotated[
+        str | None,
+        typer.Option(
+            help="Torch threads of each worker's training, or auto: the usable cores shared out (budget.threads)."
+        ),
+    ] = None,
+    reproducible: Annotated[
+        bool | None,
+        typer.Option(
+            "--reproducible/--no-reproducible",
+            help="One worker on fixed threads (1 unless --threads): identical trials run after run (budget.reproducible).",
+        ),
     ] = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     storage_proxy: Annotated[str | None, typer.Option(help=_PROXY_HELP)] = None,
@@ -145,7 +168,12 @@ def optimize(
     """
     from autorl.study import load_spec, run_study, summarize_study
 
-    s = _with_proxy(load_spec(spec).with_compute(batch=batch, precision=precision, device=device), storage_proxy)
+    s = _with_proxy(
+        load_spec(spec).with_compute(
+            batch=batch, precision=precision, device=device, threads=_threads(threads), reproducible=reproducible
+        ),
+        storage_proxy,
+    )
     log = None if json_out else (lambda m: typer.echo(m))
     study = run_study(
         s,
@@ -200,6 +228,19 @@ def worker(
     precision: Annotated[
         str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
     ] = None,
+    threads: Annotated[
+        str | None,
+        typer.Option(
+            help="Torch threads of each worker's training, or auto: the usable cores shared out (budget.threads)."
+        ),
+    ] = None,
+    reproducible: Annotated[
+        bool | None,
+        typer.Option(
+            "--reproducible/--no-reproducible",
+            help="One worker on fixed threads (1 unless --threads): identical trials run after run (budget.reproducible).",
+        ),
+    ] = None,
     allow_spec_change: Annotated[
         bool,
         typer.Option(
@@ -217,7 +258,12 @@ def worker(
     """
     from autorl.study import join_study, load_spec
 
-    s = _with_proxy(load_spec(spec).with_compute(batch=batch, precision=precision, device=device), storage_proxy)
+    s = _with_proxy(
+        load_spec(spec).with_compute(
+            batch=batch, precision=precision, device=device, threads=_threads(threads), reproducible=reproducible
+        ),
+        storage_proxy,
+    )
     if artifacts is not None:
         s = s.model_copy(update={"storage": s.storage.model_copy(update={"artifacts": artifacts})})
     join_study(s, storage=storage, study_name=study_name, n_trials=n_trials, allow_spec_change=allow_spec_change)

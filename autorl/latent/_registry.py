@@ -165,6 +165,7 @@ class CVAERegistry(RegistryGC):
         max_failed_builds: int | None = None,
         renew_seconds: float | None = None,
         study_name: str = REGISTRY_STUDY,
+        num_threads: int | None = 1,
     ) -> None:
         if not isinstance(storage, str) or not storage:
             raise RegistryError("storage: expected a SQLAlchemy URL string such as sqlite:///studies/x.db")
@@ -179,6 +180,8 @@ class CVAERegistry(RegistryGC):
             renew_seconds=renew_seconds,
         )
         self.study_name = study_name
+        self.num_threads = num_threads
+        """Torch threads of the CVAEs this registry trains (:func:`~autorl.latent.fit_cvae`; None: leave as is)."""
         self._tables_ready = False
         self._optuna: Any = None
         self._lock = threading.Lock()
@@ -515,7 +518,14 @@ class CVAERegistry(RegistryGC):
         try:
             try:
                 store = self.store  # fail (and free the key) when there is nowhere to publish
-                artifact = fit_cvae(dataset, config, progress=progress, source_key=source_key, callback=lease.callback)
+                artifact = fit_cvae(
+                    dataset,
+                    config,
+                    progress=progress,
+                    source_key=source_key,
+                    callback=lease.callback,
+                    num_threads=self.num_threads,
+                )
             except LeaseLost:
                 _log.warning("CVAE %s: generation %d was taken over; not publishing", key[:12], generation)
                 return None

@@ -3,7 +3,8 @@
 DESIGN.md §7. The single-trial loop (``study.optimize`` with :class:`~autorl.study.Objective`)
 trains one trial at a time; with ``budget.batch: K`` (or ``--batch K``) a worker instead
 
-1. asks up to K trials (``study.ask``), suggests each one's parameters with the same
+1. asks up to K trials (``study.ask``; the first one alone, so that the first value reaches the
+   study after one trial's training instead of a whole batch's, see below), suggests each one's parameters with the same
    :meth:`Objective.suggest` and builds its :class:`~autorl.run.RunSpec` with
    :meth:`Objective.run_spec`, gets its CVAE from the registry exactly as a single run does
    (:func:`~autorl.run.prepare_cvae`, recorded as the trial's use), and places it in a slot of a
@@ -15,6 +16,13 @@ trains one trial at a time; with ``budget.batch: K`` (or ``--batch K``) a worker
    loss; FAIL on an error), with the same user attrs and ledger row as a single trial
    (:meth:`Objective.account`), and refills the freed slots with newly asked trials at that
    boundary (continuous batching), until the budget (COMPLETE + PRUNED trials) is spent.
+
+**The first trial trains alone.** Until the worker has finished its first trial, the batch holds
+that one member; then it fills to K. All K members of a batch advance together, so a batch of K
+started at once would deliver its first value only after all K have trained (the first minutes of a
+study with nothing to look at); on a CPU an update's cost grows about linearly with K, so the one
+member trains about K times faster and costs the study seconds. The rule counts trials, not time:
+a seeded study stays reproducible.
 
 A trial whose architecture or batch size differs from the running batch waits (still RUNNING,
 heartbeating) until the batch drains, then starts the next batch. Every live trial of the
@@ -134,7 +142,7 @@ def optimize_batched(
     """
     import torch
 
-    torch.set_num_threads(1)  # as train_policy: one thread per training process is faster here
+    torch.set_num_threads(objective.threads)  # budget.threads: this worker's share of the cores
     say = log or (lambda _m: None)
     spec = objective.spec
     datasets = objective.datasets
@@ -144,13 +152,18 @@ def optimize_batched(
     runner = BatchedRunner(
         dataset, fingerprint=fingerprint, slots=batch, evaluator=evaluator, device=device, precision=precision
     )
-    say(f"batched training: K = {batch} trials at once, {runner.precision} on {device}")
+    say(
+        f"batched training: K = {batch} trials at once, {runner.precision} on {device}"
+        f"{'' if device != 'cpu' else f' ({torch.get_num_threads()} threads)'}"
+        + ("; the first trial trains alone, so that its value comes early" if batch > 1 else "")
+    )
     on_db = direct if direct is not None else study
     beats = TrialHeartbeats(on_db)
     keep = spec.storage.keep
     pruner = PolicyPruner(objective.registry.store, keep, log=say) if keep.keeps_any else None
     live: dict[int, _Asked] = {}
     waiting: list[_Asked] = []
+    told = 0  # trials this worker has finished: until the first is, it trains alone (a first value early)
     deadline = None if timeout is None else time.monotonic() + timeout
 
     def budget_left() -> bool:
@@ -194,7 +207,7 @@ def optimize_batched(
             if not live and waiting:  # the last batch drained: the waiting trials start the next one
                 while waiting and runner.fits(waiting[0].spec, waiting[0].cvae):
                     place(waiting.pop(0))
-            while not waiting and runner.free_slots() > 0 and budget_left():
+            while not waiting and runner.free_slots() > 0 and (told or not live) and budget_left():
                 item = ask()
                 if item is None:
                     continue
@@ -208,6 +221,7 @@ def optimize_batched(
                 break
             for slot, record in runner.advance():
                 item = live.pop(slot)
+                told += 1
                 try:
                     value = objective.account(item.trial, record, pruned_at=item.reporter.pruned_at)
                 except optuna.TrialPruned as exc:

@@ -61,7 +61,8 @@ class Objective:
 
     ``vectorization`` is the evaluation's: ``auto`` spreads episodes over every core, which is
     right for one worker; the runner passes ``sync`` to each of several local workers so that
-    they do not oversubscribe the cores.
+    they do not oversubscribe the cores. ``threads``: torch threads of training (default
+    ``budget.threads`` resolved for one worker: every core this process may use).
 
     Example:
         >>> import optuna, autorl
@@ -78,8 +79,11 @@ class Objective:
         storage_url: str | None = None,
         log: Callable[[str], None] | None = None,
         vectorization: Literal["auto", "sync", "async"] = "auto",
+        threads: int | None = None,
     ) -> None:
         self.spec = spec
+        self.threads = spec.budget.torch_threads() if threads is None else threads
+        """Torch threads of this worker's training (CVAEs and policy updates; ``budget.threads``)."""
         self.vectorization = vectorization
         self.search_space = search_space
         self.storage_url = storage_url or spec.storage_url
@@ -103,7 +107,9 @@ class Objective:
     @property
     def registry(self) -> CVAERegistry:
         if self._registry is None:
-            self._registry = CVAERegistry(storage=self.storage_url, artifacts=self.spec.artifacts_dir)
+            self._registry = CVAERegistry(
+                storage=self.storage_url, artifacts=self.spec.artifacts_dir, num_threads=self.threads
+            )
         return self._registry
 
     @property
@@ -178,6 +184,7 @@ class Objective:
             cache_dir=self.spec.cache_dir,
             log=lambda m: self._log(f"trial {trial.number}: {m}"),
             on_cvae=lambda cvae: self.record_cvae(trial, cvae),
+            num_threads=self.threads,
         )
         return self.account(trial, record, pruned_at=reporter.pruned_at)
 

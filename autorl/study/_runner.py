@@ -252,9 +252,9 @@ def _worker_main(spec_json: str, study_name: str, storage_url: str, n_trials: in
     quiet()  # a forkserver/spawn worker re-imports d3rlpy and gymnasium-robotics: keep their notices off
     import torch
 
-    torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     spec = StudySpec.model_validate_json(spec_json)
+    torch.set_num_threads(spec.budget.torch_threads())  # the parent resolved them for its workers
     set_connect_timeout(spec.storage.connect_timeout)
     set_connections(spec.storage.connections)
     proxy = spec.storage.proxy
@@ -395,6 +395,8 @@ def run_study(
     """
     if search_space is not None and workers != 1:
         raise SpecError("workers: a Python search_space callable runs in-process only; use workers=1")
+    if spec.budget.reproducible and workers != 1:
+        raise SpecError(f"budget.reproducible: a reproducible study runs one worker; drop --workers {workers}")
     url = storage or spec.storage_url
     name = study_name or spec.name
     pre = _prestart(
@@ -430,8 +432,9 @@ def run_study(
             objective.close()
     else:
         ctx: Any = mp.get_context("spawn" if os.name == "nt" else "forkserver")
+        per_worker = spec.with_compute(threads=spec.budget.torch_threads(workers))  # the cores shared out
         procs = [
-            ctx.Process(target=_worker_main, args=(spec.model_dump_json(), name, url, total), daemon=False)
+            ctx.Process(target=_worker_main, args=(per_worker.model_dump_json(), name, url, total), daemon=False)
             for _ in range(workers)
         ]
         for p in procs:

@@ -22,7 +22,7 @@ from autorl.data import HoldoutSplit, resolve_task
 from autorl.distill import DistillConfig
 from autorl.errors import AutorlError, SpecError
 from autorl.latent import CVAEConfig, CVAENetworkConfig
-from autorl.policy import EvaluationConfig, OPEConfig, PolicyConfig
+from autorl.policy import EvaluationConfig, OPEConfig, PolicyConfig, usable_cores
 from autorl.run import DatasetRef
 from autorl.run._sections import ConfigSection, DatasetSpec, read_yaml, validate_model
 from autorl.study._optuna import build_pruner, build_sampler
@@ -93,6 +93,30 @@ class BudgetSpec(_Spec):
     CPUs, but 15× slower than fp32 on an AVX2-only CPU."""
     device: str = "cpu"
     """Torch device of batched training, e.g. ``cuda`` (the single-trial path uses the CPU)."""
+    threads: int | Literal["auto"] = "auto"
+    """Torch threads of each worker's training (CVAE, policy updates). ``auto``: the cores this
+    process may run on (``os.sched_getaffinity``, so ``taskset`` and container limits count)
+    divided among the local workers, at least 1; ``reproducible`` makes it 1 unless set."""
+    reproducible: bool = False
+    """One worker on fixed threads (``threads``, default 1), so that a seeded study gives identical
+    trials run after run and on any machine (``--reproducible``)."""
+
+    @field_validator("threads", mode="before")
+    @classmethod
+    def _threads(cls, value: Any) -> Any:
+        if value == "auto" and isinstance(value, str):
+            return value
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1024:
+            raise ValueError(f"expected an integer from 1 to 1024, or auto (got {value!r})")
+        return value
+
+    def torch_threads(self, workers: int = 1) -> int:
+        """The torch threads of one of ``workers`` local workers (see :attr:`threads`)."""
+        if isinstance(self.threads, int):
+            return self.threads
+        if self.reproducible:
+            return 1
+        return max(1, usable_cores() // max(1, workers))
 
     def resolved(self, name: str) -> Any:
         """A field's value, else the preset's (``smoke`` when no preset is named)."""
@@ -445,10 +469,24 @@ class StudySpec(_Spec):
         )
 
     def with_compute(
-        self, *, batch: int | None = None, precision: str | None = None, device: str | None = None
+        self,
+        *,
+        batch: int | None = None,
+        precision: str | None = None,
+        device: str | None = None,
+        threads: int | str | None = None,
+        reproducible: bool | None = None,
     ) -> StudySpec:
-        """A copy with the budget's batch size, precision or device replaced (``--batch`` etc.)."""
-        changes = {k: v for k, v in (("batch", batch), ("precision", precision), ("device", device)) if v is not None}
+        """A copy with the budget's batch size, precision, device, threads or reproducible mode
+        replaced (``--batch`` etc.)."""
+        given = (
+            ("batch", batch),
+            ("precision", precision),
+            ("device", device),
+            ("threads", threads),
+            ("reproducible", reproducible),
+        )
+        changes = {k: v for k, v in given if v is not None}
         if not changes:
             return self
         data = self.model_dump(mode="json")

@@ -62,6 +62,38 @@ def test_batch_of_four_with_pruning_refills_slots(spec_data: Any) -> None:
             assert max(t.intermediate_values) == 30 and t.user_attrs["policy_steps"] == 30
 
 
+class _PruneTrialOneAtTen(optuna.pruners.BasePruner):
+    def prune(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> bool:
+        return trial.number == 1 and max(trial.intermediate_values, default=0) >= 10
+
+
+def test_first_trial_trains_alone_and_a_pruned_slot_refills_while_others_train(spec_data: Any) -> None:
+    """The batch's first trial trains alone (its value comes after one trial's training), then the batch
+    fills; a member pruned at step 10 is replaced at that boundary while its batch mates train on."""
+    spec = parse_spec(
+        spec_data(budget={"policy_steps": 40, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 1, "n_trials": 5})
+    )
+    study = _study(spec, sampler=optuna.samplers.RandomSampler(seed=0), pruner=_PruneTrialOneAtTen())
+    lines: list[str] = []
+    objective = Objective(spec, vectorization="sync", log=lines.append)  # its reporters log each evaluation
+    try:
+        optimize_batched(study, objective, n_trials=5, batch=3, log=lines.append)
+    finally:
+        objective.close()
+
+    def at(text: str) -> int:
+        return next(i for i, line in enumerate(lines) if text in line)
+
+    first_done = at("trial 0: finished")
+    assert all(not line.startswith(("trial 1:", "trial 2:", "trial 3:")) for line in lines[:first_done])
+    assert at("trial 1: pruned") < at("trial 4: step 10/40")  # the freed slot took a new trial …
+    assert at("trial 2: step 10/40") < at("trial 4: step 10/40") < at("trial 2: step 30/40")  # … mid-batch
+    assert at("trial 4: step 10/40") < at("trial 2: finished")
+    states = {t.number: t.state for t in study.get_trials()}
+    assert states == {0: TrialState.COMPLETE, 1: TrialState.PRUNED, 2: TrialState.COMPLETE, 3: TrialState.COMPLETE,
+                      4: TrialState.COMPLETE}  # fmt: skip
+
+
 def test_batched_member_equals_the_single_trial_path(spec_data: Any, tmp_path: Path) -> None:
     """Same params, same seed: a trial trained in a batch of 2 gets the value the single-trial loop gets."""
     data = spec_data(
