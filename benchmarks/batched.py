@@ -1,9 +1,11 @@
 """Batched trials against K sequential decoupled d3rlpy runs, side by side in one run.
 
     python benchmarks/batched.py [--ks 1,2,4,8,16] [--steps 300] [--eval-every 150] [--seeds 2 --episodes 5]
-                                 [--precision fp32,bf16] [--device cpu] [--quality --quality-steps 6000]
+                                 [--precision fp32,bf16] [--device cpu] [--threads 1]
+                                 [--quality --quality-steps 6000]
 
-For each K, one fresh worker process (one torch thread, so its peak RSS is its own) runs
+For each K, one fresh worker process (``--threads`` torch threads, default 1; its own process so
+that its peak RSS is its own) runs
 
 * **sequential**: K decoupled d3rlpy PLAS runs one after the other (:func:`autorl.run.run`, the
   single-trial path a study takes today), each ``--steps`` policy steps with an evaluation every
@@ -11,6 +13,13 @@ For each K, one fresh worker process (one torch thread, so its peak RSS is its o
 * **batched**: the same K runs (same hyperparameters, seeds and evaluation protocol) in one
   :class:`~autorl.run.BatchedRunner` (K members on :class:`~autorl.policy.BatchedPLAS`, one
   batched evaluation), for each ``--precision``.
+
+**Against the hardware.** The same run measures the CPU's (or GPU's) matmul peak: the best of
+8 fp32 ``2048² × 2048²`` products on the same threads (and bf16 where the hardware runs it
+natively), and prints each path's GFLOP/s, the analytic matmul FLOPs of one member's update
+(:meth:`~autorl.policy.BatchedPLAS.update_flops`, equal to what ``torch.utils.flop_counter``
+counts: tested) times its policy steps/s, and that as a fraction of the peak. The fraction, not the
+ratio to d3rlpy, says how far from the limit a path is; the CPU model and flags are printed too.
 
 It prints aggregate policy steps/s over the training time alone (K × steps / seconds in
 updates), trials/hour over the whole wall time (training + evaluation + set-up), the ratio to
@@ -82,10 +91,42 @@ def _specs(data: Path, k: int, *, steps: int, eval_every: int, seeds: int, episo
     return out
 
 
+def matmul_peak(dtype: str, *, threads: int, device: str = "cpu", n: int = 2048, repeats: int = 8) -> float:
+    """The best GFLOP/s of an ``n × n`` by ``n × n`` matmul in ``dtype`` on ``threads`` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    dt = {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+    a = torch.randn(n, n, device=device).to(dt)
+    b = torch.randn(n, n, device=device).to(dt)
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first warms up
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        a @ b
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def cpu_flags() -> str:
+    """The CPU's model and the vector/matrix flags that decide fp32 and bf16 speed."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:  # pragma: no cover - not Linux
+        return "unknown CPU"
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "?")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+    return f"{model}; flags: {' '.join(f for f in wanted if f in flags) or 'none of ' + ', '.join(wanted)}"
+
+
 def _worker(job: dict[str, Any], queue: Any) -> None:
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(job["threads"])
     from autorl.latent import CVAERegistry
     from autorl.policy import PolicyEvaluator
     from autorl.run import BatchedRunner, DatasetCache, prepare_cvae, run
@@ -115,6 +156,7 @@ def _worker(job: dict[str, Any], queue: Any) -> None:
             for spec in specs:
                 cvae, _ = prepare_cvae(spec, dataset=dataset, registry=registry)
                 runner.add(spec, cvae)
+            flops = runner._plas.update_flops() if runner._plas is not None else None
             records = []
             while runner.live:
                 records += [r for _, r in runner.advance()]
@@ -122,7 +164,10 @@ def _worker(job: dict[str, Any], queue: Any) -> None:
             train_s = sum(r.policy_seconds for r in records)
     wall = time.perf_counter() - t0
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    queue.put({"train_seconds": train_s, "wall_seconds": wall, "peak_rss_mb": rss_mb})
+    out = {"train_seconds": train_s, "wall_seconds": wall, "peak_rss_mb": rss_mb}
+    if job["mode"] != "sequential":
+        out["update_flops"] = flops
+    queue.put(out)
 
 
 def _measure(job: dict[str, Any]) -> dict[str, Any]:
@@ -135,7 +180,9 @@ def _measure(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def bench_speed(args: argparse.Namespace, data: Path, url: str, artifacts: str) -> list[dict[str, Any]]:
+def bench_speed(
+    args: argparse.Namespace, data: Path, url: str, artifacts: str, peaks: dict[str, float]
+) -> list[dict[str, Any]]:
     protocol = {
         "steps": args.steps,
         "eval_every": args.eval_every,
@@ -145,8 +192,8 @@ def bench_speed(args: argparse.Namespace, data: Path, url: str, artifacts: str) 
     }
     rows = []
     print(
-        f"\n{'K':>3} {'path':<16} {'policy steps/s':>15} {'× seq':>7} {'trials/h':>9} {'× seq':>7} "
-        f"{'train s':>8} {'wall s':>7} {'peak RSS MB':>12}"
+        f"\n{'K':>3} {'path':<17} {'policy steps/s':>15} {'× seq':>7} {'GFLOP/s':>8} {'% peak':>7} "
+        f"{'trials/h':>9} {'× seq':>7} {'train s':>8} {'wall s':>7} {'peak RSS MB':>12}"
     )
     for k in args.ks:
         base = {
@@ -156,6 +203,7 @@ def bench_speed(args: argparse.Namespace, data: Path, url: str, artifacts: str) 
             "k": k,
             "protocol": protocol,
             "device": args.device,
+            "threads": args.threads,
         }
         seq = _measure({**base, "mode": "sequential", "precision": "fp32"})
         results = [("sequential d3rlpy", seq)]
@@ -163,13 +211,29 @@ def bench_speed(args: argparse.Namespace, data: Path, url: str, artifacts: str) 
             results.append((f"batched {prec}", _measure({**base, "mode": "batched", "precision": prec})))
         seq_rate = k * args.steps / seq["train_seconds"]
         seq_tph = k / seq["wall_seconds"] * 3600
+        flops = next(r["update_flops"] for _, r in results[1:])  # the same model on every path
         for name, r in results:
             rate = k * args.steps / r["train_seconds"]
             tph = k / r["wall_seconds"] * 3600
-            rows.append({"k": k, "path": name, "steps_per_s": rate, "trials_per_hour": tph, **r})
+            gflops = rate * flops / 1e9
+            prec = "fp32" if name.startswith("sequential") else name.split()[-1]
+            frac = gflops / peaks[prec] if prec in peaks else float("nan")
+            rows.append(
+                {
+                    "k": k,
+                    "path": name,
+                    "steps_per_s": rate,
+                    "trials_per_hour": tph,
+                    "gflops": gflops,
+                    "fraction_of_peak": frac,
+                    **r,
+                    "update_flops": flops,
+                }
+            )
             print(
-                f"{k:>3} {name:<16} {rate:>15.1f} {rate / seq_rate:>7.2f} {tph:>9.1f} {tph / seq_tph:>7.2f} "
-                f"{r['train_seconds']:>8.1f} {r['wall_seconds']:>7.1f} {r['peak_rss_mb']:>12.0f}"
+                f"{k:>3} {name:<17} {rate:>15.1f} {rate / seq_rate:>7.2f} {gflops:>8.1f} {100 * frac:>6.1f}% "
+                f"{tph:>9.1f} {tph / seq_tph:>7.2f} {r['train_seconds']:>8.1f} {r['wall_seconds']:>7.1f} "
+                f"{r['peak_rss_mb']:>12.0f}"
             )
         sys.stdout.flush()
     return rows
@@ -234,6 +298,7 @@ def main() -> None:
     ap.add_argument("--cvae-steps", type=int, default=200)
     ap.add_argument("--precision", default="fp32,bf16", type=lambda s: s.split(","))
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of every measured process (and the peak)")
     ap.add_argument("--quality", action="store_true", help="also compare fp32 and bf16 rewards (slow)")
     ap.add_argument("--no-speed", action="store_true", help="skip the speed table (with --quality)")
     ap.add_argument("--quality-steps", type=int, default=6000)
@@ -247,11 +312,23 @@ def main() -> None:
         doc: dict[str, Any] = {}
         if not args.no_speed:
             data, url, artifacts = _setup(root, args.data_episodes, args.cvae_steps)
+            from autorl.policy import resolve_precision
+
+            peaks = {"fp32": matmul_peak("fp32", threads=args.threads, device=args.device)}
+            if resolve_precision("auto", args.device) == "bf16":  # bf16 only where the hardware runs it natively
+                peaks["bf16"] = matmul_peak("bf16", threads=args.threads, device=args.device)
             print(
-                f"torch {torch.__version__}, device {args.device}, one thread per process; {args.steps} policy steps "
-                f"per trial, evaluation every {args.eval_every} ({args.seeds} × {args.episodes} episodes)"
+                f"torch {torch.__version__}, device {args.device}, {args.threads} thread(s) per process; "
+                f"{cpu_flags() if args.device == 'cpu' else args.device}"
             )
-            doc["speed"] = bench_speed(args, data, url, artifacts)
+            print(
+                "matmul peak (2048² by 2048², best of 8): "
+                + ", ".join(f"{p} {g:.1f} GFLOP/s" for p, g in peaks.items())
+                + f"; {args.steps} policy steps per trial, evaluation every {args.eval_every} "
+                f"({args.seeds} × {args.episodes} episodes)"
+            )
+            doc["machine"] = {"cpu": cpu_flags(), "threads": args.threads, "matmul_peak_gflops": peaks}
+            doc["speed"] = bench_speed(args, data, url, artifacts, peaks)
         if args.quality:
             doc["quality"] = bench_quality(args, root)
     if args.json is not None:

@@ -225,9 +225,8 @@ class BatchedPLAS:
         self._first_critic_views = self._compute_copy(self._m_first_critic)
         self._targ_actor_views = self._compute_copy(self._m_targ_actor)
         self._targ_critic_views = self._compute_copy(self._m_targ_critic)
-        # autograd leaves (fp32: views of the masters; bf16: the bf16 copies)
-        self._actor_leaves = self._leaves(self._actor_views)
-        self._critic_leaves = self._leaves(self._critic_views)
+        # autograd leaves are made per update over the occupied rows (fp32: views of the masters;
+        # bf16: of the bf16 copies)
         self._actor_grad_views = flat_views(self._actor_grad, self.actor_layout)
         self._critic_grad_views = flat_views(self._critic_grad.view(k * c, -1), self.critic_layout)
         # one torch optimiser per member and network over that member's dense row of the buffer:
@@ -427,10 +426,10 @@ class BatchedPLAS:
         """``2·tanh(π(s))`` for every member: states (K, B, obs) → latents (K, B, latent)."""
         return 2.0 * stacked_mlp(actor, self.actor_layout, states, self.group.activation).tanh()
 
-    def _decode(self, states: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
+    def _decode(self, states: torch.Tensor, latents: torch.Tensor, decoder: Sequence[torch.Tensor]) -> torch.Tensor:
         """Every member's frozen decoder on its B rows, one batched matmul per layer, clamped (quirk 1)."""
         x = torch_cat(states, latents)
-        out = stacked_mlp(self._decoder_views, self.decoder_layout, x, self.architecture.activation)
+        out = stacked_mlp(decoder, self.decoder_layout, x, self.architecture.activation)
         return out.clamp(-1.0, 1.0)
 
     def _q(self, critic: Sequence[torch.Tensor], c: int, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -468,10 +467,15 @@ class BatchedPLAS:
         """
         import torch
 
-        idx = torch.as_tensor(self.sample_indices() if indices is None else indices, device=self.device)
+        n = self.extent
+        losses = MemberLosses(critic=np.full(self.slots, np.nan), actor=np.full(self.slots, np.nan))
+        if n == 0:
+            return losses
+        rows = self.sample_indices() if indices is None else np.asarray(indices)
+        idx = torch.as_tensor(rows[:n], device=self.device)
         s, a = self._obs[idx], self._actions[idx]
         r, term, s2 = self._rewards[idx], self._terminals[idx], self._next_obs[idx]
-        h = self._h
+        h = {name: v[:n] for name, v in self._h.items()}
 
         def col(v: torch.Tensor) -> torch.Tensor:
             return v.view(-1, 1, 1)
@@ -479,48 +483,63 @@ class BatchedPLAS:
         c = self.group.n_critics
         dt = self._dtype
         s_c, s2_c, a_c = s.to(dt), s2.to(dt), a.to(dt)
-        self._refresh(self._targ_actor_views, self._m_targ_actor)
-        self._refresh(self._targ_critic_views, self._m_targ_critic)
-        self._refresh(self._actor_leaves, self._m_actor)
-        self._refresh(self._critic_leaves, self._m_critic)
+        # the first n members' rows of every buffer (views), compute copies refreshed from the masters
+        targ_actor = self._rows(self._targ_actor_views, self._m_targ_actor, n)
+        targ_critic = self._rows(self._targ_critic_views, self._m_targ_critic, n * c)
+        actor = self._leaves(self._rows(self._actor_views, self._m_actor, n))
+        critic = self._leaves(self._rows(self._critic_views, self._m_critic, n * c))
+        decoder = [v[:n] for v in self._decoder_views]
 
         # 1. critic (compute_target under no_grad, then the summed MSE of every critic, in fp32)
         with torch.no_grad():
-            a2 = self._decode(s2_c, self._latent(self._targ_actor_views, s2_c))
-            q2 = self._q(self._targ_critic_views, c, s2_c, a2).float()  # (K, C, B, 1)
+            a2 = self._decode(s2_c, self._latent(targ_actor, s2_c), decoder)
+            q2 = self._q(targ_critic, c, s2_c, a2).float()  # (n, C, B, 1)
             lam = col(h["lam"])
             target = lam * q2.min(dim=1).values + (1.0 - lam) * q2.max(dim=1).values
             y = r + col(h["gamma"]) * target * (1.0 - term)
-        q = self._q(self._critic_leaves, c, s_c, a_c).float()
-        critic_loss = ((q - y.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)  # (K,)
-        grads = torch.autograd.grad(critic_loss.sum(), self._critic_leaves)
-        torch._foreach_copy_(self._critic_grad_views, list(grads))  # into the fp32 gradient buffer
-        self._step(1, self._critic_grad, h["critic_clip"])
+        q = self._q(critic, c, s_c, a_c).float()
+        critic_loss = ((q - y.unsqueeze(1)) ** 2).mean(dim=(2, 3)).sum(dim=1)  # (n,)
+        grads = torch.autograd.grad(critic_loss.sum(), critic)
+        torch._foreach_copy_([g[: n * c] for g in self._critic_grad_views], list(grads))  # into the fp32 buffer
+        self._step(1, self._critic_grad[:n], h["critic_clip"])
 
         # 2. actor (through the frozen decoder and the updated first critic)
-        self._refresh(self._first_critic_views, self._m_first_critic)
-        acts = self._decode(s_c, self._latent(self._actor_leaves, s_c))
-        q1 = self._q(self._first_critic_views, 1, s_c, acts).float()  # (K, 1, B, 1)
+        first_critic = self._rows(self._first_critic_views, self._m_first_critic, n)
+        acts = self._decode(s_c, self._latent(actor, s_c), decoder)
+        q1 = self._q(first_critic, 1, s_c, acts).float()  # (n, 1, B, 1)
         actor_loss = -q1.mean(dim=(1, 2, 3))
-        grads = torch.autograd.grad(actor_loss.sum(), self._actor_leaves)
-        torch._foreach_copy_(self._actor_grad_views, list(grads))
-        self._step(0, self._actor_grad, h["actor_clip"])
+        grads = torch.autograd.grad(actor_loss.sum(), actor)
+        torch._foreach_copy_([g[:n] for g in self._actor_grad_views], list(grads))
+        self._step(0, self._actor_grad[:n], h["actor_clip"])
 
         # 3. soft target updates, actor's first (d3rlpy's soft_sync), empty slots untouched
         with torch.no_grad():
-            tau = h["tau"] * torch.as_tensor(self.active, device=self.device, dtype=torch.float32)
-            self.targ_actor.lerp_(self.actor, tau.view(-1, 1))
-            self.targ_critic.lerp_(self.critic, tau.view(-1, 1, 1))
+            tau = h["tau"] * torch.as_tensor(self.active[:n], device=self.device, dtype=torch.float32)
+            self.targ_actor[:n].lerp_(self.actor[:n], tau.view(-1, 1))
+            self.targ_critic[:n].lerp_(self.critic[:n], tau.view(-1, 1, 1))
         self.policy_steps[self.active] += 1
-        dead = ~self.active
-        cl = critic_loss.detach().double().cpu().numpy()
-        al = actor_loss.detach().double().cpu().numpy()
-        cl[dead] = np.nan
-        al[dead] = np.nan
-        return MemberLosses(critic=cl, actor=al)
+        live = self.active[:n]
+        losses.critic[:n][live] = critic_loss.detach().double().cpu().numpy()[live]
+        losses.actor[:n][live] = actor_loss.detach().double().cpu().numpy()[live]
+        return losses
+
+    @property
+    def extent(self) -> int:
+        """Slots an update computes: up to the last occupied one (members fill the lowest free slots,
+        so a batch that is not full, such as a study's first trial alone, costs what its members do)."""
+        occupied = np.flatnonzero(self.active)
+        return int(occupied[-1]) + 1 if occupied.size else 0
+
+    def _rows(self, compute: list[torch.Tensor], masters: list[torch.Tensor], n: int) -> list[torch.Tensor]:
+        """The first ``n`` rows of each layer's compute tensor, refreshed from the masters (bf16)."""
+        rows = [v[:n] for v in compute]
+        self._refresh(rows, [m[:n] for m in masters])
+        return rows
 
     def _step(self, which: int, grad: torch.Tensor, clip: torch.Tensor) -> None:
-        """Clip each member's gradient norm (``OptimizerWrapper.step``), then its optimiser steps."""
+        """Clip each member's gradient norm (``OptimizerWrapper.step``), then its optimiser steps.
+
+        ``grad`` and ``clip`` hold the first ``extent`` members' rows."""
         import torch
 
         if bool(torch.isfinite(clip).any()):
@@ -533,15 +552,39 @@ class BatchedPLAS:
             assert optims is not None
             optims[which].step()
 
+    def update_flops(self) -> int:
+        """Matrix-multiply FLOPs of one member's :meth:`update` (2 per multiply-add; elementwise ops,
+        Adam and the soft updates, each O(parameters), are left out).
+
+        Per linear layer and row, a forward pass costs ``2·fan_in·fan_out``; a weight gradient or an
+        input gradient the same again. With ``A``, ``D`` and ``Q`` the forward costs of the actor, the
+        decoder and one critic on B rows, and ``a₁``, ``q₁`` those of their first layers (whose input,
+        the data, needs no gradient): the critic step is ``A + D + C·Q`` for the target, ``C·Q``
+        forward and ``C·Q + C·(Q − q₁)`` backward; the actor step ``A + D + Q`` forward and
+        ``Q + D + A + (A − a₁)`` backward (input gradients through the first critic and the frozen
+        decoder, weight and input gradients of the actor). In all ``4A − a₁ + 3D + (4C + 2)·Q − C·q₁``.
+        """
+        b, c = self.group.batch_size, self.group.n_critics
+
+        def fwd(layout: Sequence[StackedLinear]) -> tuple[int, int]:
+            cost = [2 * b * layer.fan_in * layer.fan_out for layer in layout]
+            return sum(cost), cost[0]
+
+        (a, a1), (d, _), (q, q1) = fwd(self.actor_layout), fwd(self.decoder_layout), fwd(self.critic_layout)
+        return 4 * a - a1 + 3 * d + (4 * c + 2) * q - c * q1
+
     # -- acting -----------------------------------------------------------------------------------
     def predict(self, states: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """Greedy actions of every member for every row: (n, obs) → (K, n, act), clipped to [−1, 1]."""
+        """Greedy actions of every member for every row: (n, obs) → (K, n, act), clipped to [−1, 1]
+        (computed for the occupied :attr:`extent`; slots past it get zeros)."""
         import torch
 
-        self._refresh(self._actor_views, self._m_actor)
+        k = max(self.extent, 1)
+        actor = self._rows(self._actor_views, self._m_actor, k)
+        actions = np.zeros((self.slots, len(states), self.action_size), dtype=np.float32)
         with torch.no_grad():
             x = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device).to(self._dtype)
-            xs = x.unsqueeze(0).expand(self.slots, *x.shape)
-            out = self._decode(xs, self._latent(self._actor_views, xs))
-        actions: npt.NDArray[np.float32] = np.clip(out.float().cpu().numpy(), -1.0, 1.0).astype(np.float32)
+            xs = x.unsqueeze(0).expand(k, *x.shape)
+            out = self._decode(xs, self._latent(actor, xs), [v[:k] for v in self._decoder_views])
+        actions[:k] = np.clip(out.float().cpu().numpy(), -1.0, 1.0)
         return actions

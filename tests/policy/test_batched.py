@@ -149,6 +149,52 @@ def test_empty_slots_are_not_stepped_and_refilled_slots_start_fresh(data: tuple[
     assert _max_diff(b.member_state(0)["policy"], fresh.member_state(0)["policy"]) < 1e-6
 
 
+@pytest.mark.parametrize(
+    "extra", [{}, {"n_critics": 3, "critic_layer_norm": True, "actor_hidden_layers": 3}], ids=["default", "3-critics"]
+)
+def test_update_flops_is_what_torch_counts(data: tuple[Any, CVAEArtifact], extra: dict[str, Any]) -> None:
+    """The analytic FLOPs of one member's update (benchmarks/batched.py's fraction of peak) equal the
+    matmul FLOPs torch's own counter sees in one update of K = 3 members, divided by 3."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    ds, art = data
+    cfg = PolicyConfig(**SMALL, **extra)
+    b = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=3)
+    for slot in range(3):
+        b.set_member(slot, artifact=art, config=cfg, seed=slot)
+    with FlopCounterMode(display=False) as counter:
+        b.update()
+    assert counter.get_total_flops() == 3 * b.update_flops()
+
+
+def test_an_update_computes_only_up_to_the_last_occupied_slot(data: tuple[Any, CVAEArtifact]) -> None:
+    """A batch that is not full (a study's first trial alone in K = 8) costs what its members do, and
+    a member's numbers do not depend on how many slots the batch has."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    ds, art = data
+    cfg = PolicyConfig(**SMALL)
+    wide = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=8)
+    solo = BatchedPLAS(ds, architecture=art.architecture, group=cfg, slots=1)
+    for b in (wide, solo):
+        b.set_member(0, artifact=art, config=cfg, seed=7)
+    assert wide.extent == 1
+    with FlopCounterMode(display=False) as counter:
+        losses = wide.update()
+    assert counter.get_total_flops() == wide.update_flops()
+    assert np.isnan(losses.critic[1:]).all() and np.isfinite(losses.critic[0])
+    for _ in range(9):
+        wide.update()
+    for _ in range(10):
+        solo.update()
+    assert _max_diff(wide.member_state(0)["policy"], solo.member_state(0)["policy"]) == 0.0
+    states = np.zeros((3, ds.observations.shape[1]), dtype=np.float32)
+    assert wide.predict(states).shape == (8, 3, ds.actions.shape[1])
+    np.testing.assert_array_equal(wide.predict(states)[0], solo.predict(states)[0])
+    wide.set_member(5, artifact=art, config=cfg, seed=8)  # a gap: slots 1-4 computed, not stepped
+    assert wide.extent == 6
+
+
 def test_members_must_share_the_group(data: tuple[Any, CVAEArtifact]) -> None:
     ds, art = data
     b = BatchedPLAS(ds, architecture=art.architecture, group=PolicyConfig(**SMALL), slots=2)
