@@ -37,6 +37,7 @@ independent per trial; CMA-ES and GP see the K pending trials as missing and may
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import threading
 import time
@@ -48,7 +49,7 @@ import optuna
 from optuna.trial import TrialState
 
 from autorl._optuna_compat import study_storage, trial_id
-from autorl.policy import PrecisionChoice
+from autorl.policy import PrecisionChoice, usable_cores
 from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
 from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
 from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
@@ -166,12 +167,14 @@ def optimize_batched(
     told = 0  # trials this worker has finished: until the first is, it trains alone (a first value early)
     deadline = None if timeout is None else time.monotonic() + timeout
 
-    def budget_left() -> bool:
+    ready: list[_Asked] = []  # asked, CVAE ready, not placed yet (the first round: see first_round)
+
+    def budget_left(extra: int = 0) -> bool:
         if deadline is not None and time.monotonic() >= deadline:
             return False
-        return spent_trials(study) + len(live) + len(waiting) < n_trials
+        return spent_trials(study) + len(live) + len(waiting) + len(ready) + extra < n_trials
 
-    def ask() -> _Asked | None:
+    def ask_trial() -> tuple[optuna.Trial, RunSpec] | None:
         if before_ask is not None:
             before_ask()
         with warnings.catch_warnings():
@@ -183,20 +186,51 @@ def optimize_batched(
         beats.add(trial)
         try:
             latent, config = objective.suggest(trial)
-            run_spec = objective.run_spec(latent, config)
-            cvae, distill_seconds = prepare_cvae(
-                run_spec,
-                dataset=dataset,
-                registry=objective.registry,
-                consumer=objective.consumer(trial),
-                cache_dir=spec.cache_dir,
-                log=lambda m: say(f"trial {trial.number}: {m}"),
-            )
-        except Exception as exc:  # a bad suggestion or a CVAE that cannot be built fails this trial only
+            return trial, objective.run_spec(latent, config)
+        except Exception as exc:  # a bad suggestion fails this trial only
+            _fail(study, beats, trial, exc, url=objective.storage_url, log=say)
+            return None
+
+    def cvae_of(trial: optuna.Trial, run_spec: RunSpec) -> tuple[CVAEUse, float]:
+        return prepare_cvae(
+            run_spec,
+            dataset=dataset,
+            registry=objective.registry,
+            consumer=objective.consumer(trial),
+            cache_dir=spec.cache_dir,
+            log=lambda m: say(f"trial {trial.number}: {m}"),
+        )
+
+    def prepared(
+        trial: optuna.Trial, run_spec: RunSpec, built: Callable[[], tuple[CVAEUse, float]] | None = None
+    ) -> _Asked | None:
+        try:
+            cvae, distill_seconds = (built or (lambda: cvae_of(trial, run_spec)))()
+        except Exception as exc:  # a CVAE that cannot be built fails this trial only
             _fail(study, beats, trial, exc, url=objective.storage_url, log=say)
             return None
         objective.record_cvae(trial, cvae)
         return _Asked(trial, run_spec, cvae, distill_seconds, objective.reporter(trial, run_spec))
+
+    def ask() -> _Asked | None:
+        asked = ask_trial()
+        return None if asked is None else prepared(*asked)
+
+    def first_round() -> list[_Asked]:
+        """The first K trials asked at once, and their distinct latent spaces trained side by side."""
+        asked: list[tuple[optuna.Trial, RunSpec]] = []
+        while len(asked) < batch and budget_left(len(asked)):
+            item = ask_trial()
+            if item is not None:
+                asked.append(item)
+        registry = objective.registry
+        saved, registry.num_threads = registry.num_threads, None  # _side_by_side sets them
+        try:
+            builds = _side_by_side(asked, cvae_of, cores=usable_cores(), threads=objective.threads)
+        finally:
+            registry.num_threads = saved
+        out = [prepared(t, r, builds.get(t.number)) for t, r in asked]
+        return [a for a in out if a is not None]
 
     def place(item: _Asked) -> None:
         slot = runner.add(item.spec, item.cvae, distill_seconds=item.distill_seconds, on_eval=item.reporter)
@@ -207,7 +241,15 @@ def optimize_batched(
             if not live and waiting:  # the last batch drained: the waiting trials start the next one
                 while waiting and runner.fits(waiting[0].spec, waiting[0].cvae):
                     place(waiting.pop(0))
-            while not waiting and runner.free_slots() > 0 and (told or not live) and budget_left():
+            if batch > 1 and not told and not (live or waiting or ready):
+                ready = first_round()
+            while ready and not waiting and runner.free_slots() > 0 and (told or not live):
+                item = ready.pop(0)
+                if runner.fits(item.spec, item.cvae):
+                    place(item)
+                else:
+                    waiting.append(item)
+            while not (waiting or ready) and runner.free_slots() > 0 and (told or not live) and budget_left():
                 item = ask()
                 if item is None:
                     continue
@@ -216,7 +258,7 @@ def optimize_batched(
                 else:
                     waiting.append(item)  # another architecture: it starts once this batch drains
             if not live:
-                if waiting:
+                if waiting or ready:
                     continue
                 break
             for slot, record in runner.advance():
@@ -233,11 +275,44 @@ def optimize_batched(
                 if pruner is not None:
                     pruner(on_db, item.trial)  # type: ignore[arg-type]
     finally:
-        for item in [*live.values(), *waiting]:  # interrupted: like study.optimize, fail what was running
+        for item in [*live.values(), *waiting, *ready]:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):
                 _tell(study, beats, item.trial, state=TrialState.FAIL, why="worker stopped", log=say)
         beats.close()
         evaluator.close()
+
+
+def _side_by_side(
+    asked: list[tuple[optuna.Trial, RunSpec]],
+    build: Callable[[optuna.Trial, RunSpec], tuple[CVAEUse, float]],
+    *,
+    cores: int,
+    threads: int,
+) -> dict[int, Callable[[], tuple[CVAEUse, float]]]:
+    """Train the distinct latent spaces of ``asked`` side by side, one torch thread each.
+
+    Trials with equal distillation and CVAE settings share a latent key, so one trial per such
+    group is built, in its own thread (at most ``cores``); the others then find the key in the
+    registry. A CVAE's update is too small to gain from a second intra-op thread (measured: none on
+    2 cores), while two trained at once in two threads gained 1.4×. Returns, per trial number, a
+    callable giving that trial's result (re-raising its error), for the trials built here.
+    """
+    groups: dict[str, tuple[optuna.Trial, RunSpec]] = {}
+    for trial, run_spec in asked:
+        groups.setdefault(repr((run_spec.distill, run_spec.cvae)), (trial, run_spec))
+    if len(groups) < 2 or cores < 2 or threads < 2:
+        return {}
+    import torch
+
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)  # process-wide: each thread's ops then run on that thread alone
+    try:
+        with concurrent.futures.ThreadPoolExecutor(max_workers=min(cores, len(groups))) as pool:
+            futures = {t.number: pool.submit(build, t, r) for t, r in groups.values()}
+            concurrent.futures.wait(futures.values())
+    finally:
+        torch.set_num_threads(saved)
+    return {n: f.result for n, f in futures.items()}
 
 
 def _fail(

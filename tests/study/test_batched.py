@@ -85,7 +85,7 @@ def test_first_trial_trains_alone_and_a_pruned_slot_refills_while_others_train(s
         return next(i for i, line in enumerate(lines) if text in line)
 
     first_done = at("trial 0: finished")
-    assert all(not line.startswith(("trial 1:", "trial 2:", "trial 3:")) for line in lines[:first_done])
+    assert not [line for line in lines[:first_done] if " step " in line and not line.startswith("trial 0:")]
     assert at("trial 1: pruned") < at("trial 4: step 10/40")  # the freed slot took a new trial …
     assert at("trial 2: step 10/40") < at("trial 4: step 10/40") < at("trial 2: step 30/40")  # … mid-batch
     assert at("trial 4: step 10/40") < at("trial 2: finished")
@@ -214,3 +214,35 @@ def test_a_killed_batched_workers_trials_are_failed_and_retried(spec_data: Any, 
         retried = [t for t in trials if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == n]
         assert retried and retried[0].state in (TrialState.COMPLETE, TrialState.PRUNED)
     assert not [t for t in trials if t.state == TrialState.RUNNING]
+
+
+def test_first_round_trains_distinct_latent_spaces_side_by_side() -> None:
+    """One build per distinct (distill, cvae) setting, in threads at once (a barrier only two
+    concurrent builds pass), with one torch thread each; none on one core or one thread."""
+    import threading
+    from types import SimpleNamespace
+
+    import torch
+
+    from autorl.study._batched import _side_by_side
+
+    barrier = threading.Barrier(2, timeout=10)
+    built: list[int] = []
+
+    def build(trial: Any, run_spec: Any) -> tuple[Any, float]:
+        assert torch.get_num_threads() == 1
+        barrier.wait()  # raises BrokenBarrierError unless the other build runs at the same time
+        built.append(trial.number)
+        return (run_spec.cvae, 0.0)
+
+    asked = [
+        (SimpleNamespace(number=n), SimpleNamespace(distill="d", cvae=delta))
+        for n, delta in ((0, 0.03), (1, 0.03), (2, 0.1))
+    ]
+    threads = torch.get_num_threads()
+    out = _side_by_side(asked, build, cores=2, threads=2)  # type: ignore[arg-type]
+    assert sorted(built) == [0, 2] and sorted(out) == [0, 2]
+    assert out[2]() == (0.1, 0.0)
+    assert torch.get_num_threads() == threads  # restored
+    assert _side_by_side(asked, build, cores=1, threads=2) == {}  # type: ignore[arg-type]
+    assert _side_by_side(asked, build, cores=2, threads=1) == {}  # type: ignore[arg-type]
