@@ -39,11 +39,13 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import multiprocessing as mp
 import threading
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import optuna
 from optuna.trial import TrialState
@@ -55,6 +57,10 @@ from autorl.study._objective import Objective, TrialReporter, fail_reason, spent
 from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
 
 __all__ = ["TrialHeartbeats", "optimize_batched"]
+
+_T = TypeVar("_T")
+_Build = Callable[[], tuple[CVAEUse, float]]
+"""A trial's CVAE and distillation seconds, built already (or its error, re-raised)."""
 
 
 @dataclass(eq=False)
@@ -167,7 +173,7 @@ def optimize_batched(
     told = 0  # trials this worker has finished: until the first is, it trains alone (a first value early)
     deadline = None if timeout is None else time.monotonic() + timeout
 
-    ready: list[_Asked] = []  # asked, CVAE ready, not placed yet (the first round: see first_round)
+    ready: list[tuple[optuna.Trial, RunSpec, _Build | None]] = []  # the first round: asked, not placed yet
 
     def budget_left(extra: int = 0) -> bool:
         if deadline is not None and time.monotonic() >= deadline:
@@ -201,9 +207,7 @@ def optimize_batched(
             log=lambda m: say(f"trial {trial.number}: {m}"),
         )
 
-    def prepared(
-        trial: optuna.Trial, run_spec: RunSpec, built: Callable[[], tuple[CVAEUse, float]] | None = None
-    ) -> _Asked | None:
+    def prepared(trial: optuna.Trial, run_spec: RunSpec, built: _Build | None = None) -> _Asked | None:
         try:
             cvae, distill_seconds = (built or (lambda: cvae_of(trial, run_spec)))()
         except Exception as exc:  # a CVAE that cannot be built fails this trial only
@@ -216,21 +220,42 @@ def optimize_batched(
         asked = ask_trial()
         return None if asked is None else prepared(*asked)
 
-    def first_round() -> list[_Asked]:
-        """The first K trials asked at once, and their distinct latent spaces trained side by side."""
+    def first_round() -> list[tuple[optuna.Trial, RunSpec, _Build | None]]:
+        """The first K trials, asked at once (on any number of cores, so that the same trials are
+        asked), and with two or more cores their distinct latent spaces trained side by side; the
+        others' CVAEs are prepared when they are placed."""
         asked: list[tuple[optuna.Trial, RunSpec]] = []
         while len(asked) < batch and budget_left(len(asked)):
             item = ask_trial()
             if item is not None:
                 asked.append(item)
+        if usable_cores() < 2 or objective.threads < 2:
+            return [(t, r, None) for t, r in asked]
         registry = objective.registry
         saved, registry.num_threads = registry.num_threads, None  # _side_by_side sets them
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=max(1, usable_cores() - 1), mp_context=ctx)
+
+        def child(trial: optuna.Trial, run_spec: RunSpec) -> Callable[[], tuple[CVAEUse, float]]:
+            job = pool.submit(
+                _child_cvae, spec.model_dump_json(), objective.storage_url, objective.consumer(trial), run_spec
+            )
+
+            def get() -> tuple[CVAEUse, float]:
+                cvae, seconds = job.result()
+                say(
+                    f"trial {trial.number}: cvae {cvae.key[:10]} trained beside another ({cvae.steps} steps, {cvae.seconds:.1f}s)"
+                )
+                return cvae, seconds
+
+            return get
+
         try:
-            builds = _side_by_side(asked, cvae_of, cores=usable_cores(), threads=objective.threads)
+            builds = _side_by_side(asked, cvae_of, cores=usable_cores(), threads=objective.threads, child=child)
         finally:
             registry.num_threads = saved
-        out = [prepared(t, r, builds.get(t.number)) for t, r in asked]
-        return [a for a in out if a is not None]
+            pool.shutdown(wait=True, cancel_futures=True)
+        return [(t, r, builds.get(t.number)) for t, r in asked]
 
     def place(item: _Asked) -> None:
         slot = runner.add(item.spec, item.cvae, distill_seconds=item.distill_seconds, on_eval=item.reporter)
@@ -244,7 +269,9 @@ def optimize_batched(
             if batch > 1 and not told and not (live or waiting or ready):
                 ready = first_round()
             while ready and not waiting and runner.free_slots() > 0 and (told or not live):
-                item = ready.pop(0)
+                item = prepared(*ready.pop(0))
+                if item is None:
+                    continue
                 if runner.fits(item.spec, item.cvae):
                     place(item)
                 else:
@@ -275,9 +302,10 @@ def optimize_batched(
                 if pruner is not None:
                     pruner(on_db, item.trial)  # type: ignore[arg-type]
     finally:
-        for item in [*live.values(), *waiting, *ready]:  # interrupted: like study.optimize, fail what was running
+        unfinished = [*(i.trial for i in live.values()), *(i.trial for i in waiting), *(t for t, _, _ in ready)]
+        for trial in unfinished:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):
-                _tell(study, beats, item.trial, state=TrialState.FAIL, why="worker stopped", log=say)
+                _tell(study, beats, trial, state=TrialState.FAIL, why="worker stopped", log=say)
         beats.close()
         evaluator.close()
 
@@ -288,31 +316,76 @@ def _side_by_side(
     *,
     cores: int,
     threads: int,
+    child: Callable[[optuna.Trial, RunSpec], Callable[[], tuple[CVAEUse, float]]],
 ) -> dict[int, Callable[[], tuple[CVAEUse, float]]]:
-    """Train the distinct latent spaces of ``asked`` side by side, one torch thread each.
+    """Train the distinct latent spaces of ``asked`` side by side: one here, the others in child processes.
 
     Trials with equal distillation and CVAE settings share a latent key, so one trial per such
-    group is built, in its own thread (at most ``cores``); the others then find the key in the
-    registry. A CVAE's update is too small to gain from a second intra-op thread (measured: none on
-    2 cores), while two trained at once in two threads gained 1.4×. Returns, per trial number, a
-    callable giving that trial's result (re-raising its error), for the trials built here.
+    group is built; the others then find the key in the registry. The first group is built in
+    this process on one torch thread (a CVAE's update is too small to gain from a second intra-op
+    thread: measured none on 2 cores), up to ``cores − 1`` others each in a child process of one
+    thread (``child`` starts one and returns its result's getter). Processes, not threads: d3rlpy
+    draws the CVAE's noise from torch's global generator, which two threads would share, so a CVAE
+    trained beside another would differ from one trained alone; a child has its own and gives the
+    same artifact (tested). Returns, per trial number built here, a callable giving its result
+    (re-raising its error).
     """
     groups: dict[str, tuple[optuna.Trial, RunSpec]] = {}
     for trial, run_spec in asked:
         groups.setdefault(repr((run_spec.distill, run_spec.cvae)), (trial, run_spec))
-    if len(groups) < 2 or cores < 2 or threads < 2:
+    firsts = list(groups.values())[: max(1, cores)]
+    if len(firsts) < 2 or threads < 2:
         return {}
     import torch
 
+    getters = {t.number: child(t, r) for t, r in firsts[1:]}  # started first: they import while we train
     saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # process-wide: each thread's ops then run on that thread alone
+    torch.set_num_threads(1)
     try:
-        with concurrent.futures.ThreadPoolExecutor(max_workers=min(cores, len(groups))) as pool:
-            futures = {t.number: pool.submit(build, t, r) for t, r in groups.values()}
-            concurrent.futures.wait(futures.values())
+        here = firsts[0]
+        out = {here[0].number: _settled(lambda: build(*here))}
+        out.update({n: _settled(get) for n, get in getters.items()})  # every child, before training starts
     finally:
         torch.set_num_threads(saved)
-    return {n: f.result for n, f in futures.items()}
+    return out
+
+
+def _settled(fn: Callable[[], _T]) -> Callable[[], _T]:
+    """Run ``fn`` now; a callable that returns its value, or raises its error, later."""
+    try:
+        value = fn()
+    except Exception as exc:
+        error = exc
+
+        def fail() -> _T:
+            raise error
+
+        return fail
+    return lambda: value
+
+
+def _child_cvae(spec_json: str, storage_url: str, consumer: str, run_spec: RunSpec) -> tuple[CVAEUse, float]:
+    """In a child process: one trial's CVAE, as :func:`~autorl.run.prepare_cvae` gives it (one thread)."""
+    from autorl._quiet import quiet
+
+    quiet()
+    import torch
+
+    torch.set_num_threads(1)
+    from autorl._db import set_connect_timeout, set_connections
+    from autorl.study._spec import StudySpec
+
+    spec = StudySpec.model_validate_json(spec_json)
+    set_connect_timeout(spec.storage.connect_timeout)
+    set_connections(spec.storage.connections)
+    objective = Objective(spec, storage_url=storage_url, threads=1)
+    try:
+        dataset = objective.datasets.get(spec.dataset_ref)
+        return prepare_cvae(
+            run_spec, dataset=dataset, registry=objective.registry, consumer=consumer, cache_dir=spec.cache_dir
+        )
+    finally:
+        objective.close()
 
 
 def _fail(

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import optuna
 import pytest
+import torch
 from optuna.trial import TrialState
 
 from autorl.study import Objective, compute_report, parse_spec
@@ -216,33 +218,79 @@ def test_a_killed_batched_workers_trials_are_failed_and_retried(spec_data: Any, 
     assert not [t for t in trials if t.state == TrialState.RUNNING]
 
 
-def test_first_round_trains_distinct_latent_spaces_side_by_side() -> None:
-    """One build per distinct (distill, cvae) setting, in threads at once (a barrier only two
-    concurrent builds pass), with one torch thread each; none on one core or one thread."""
-    import threading
-    from types import SimpleNamespace
-
+def test_first_round_builds_one_trial_per_latent_space_one_here_the_others_in_children() -> None:
     import torch
 
     from autorl.study._batched import _side_by_side
 
-    barrier = threading.Barrier(2, timeout=10)
-    built: list[int] = []
+    here: list[int] = []
+    started: list[int] = []
 
     def build(trial: Any, run_spec: Any) -> tuple[Any, float]:
-        assert torch.get_num_threads() == 1
-        barrier.wait()  # raises BrokenBarrierError unless the other build runs at the same time
-        built.append(trial.number)
+        assert torch.get_num_threads() == 1  # one thread while the children train beside it
+        assert started == [2]  # the child was started before this process began its own
+        here.append(trial.number)
         return (run_spec.cvae, 0.0)
+
+    def child(trial: Any, run_spec: Any) -> Any:
+        started.append(trial.number)
+
+        def get() -> tuple[Any, float]:
+            raise RuntimeError("child failed")
+
+        return get
 
     asked = [
         (SimpleNamespace(number=n), SimpleNamespace(distill="d", cvae=delta))
         for n, delta in ((0, 0.03), (1, 0.03), (2, 0.1))
     ]
     threads = torch.get_num_threads()
-    out = _side_by_side(asked, build, cores=2, threads=2)  # type: ignore[arg-type]
-    assert sorted(built) == [0, 2] and sorted(out) == [0, 2]
-    assert out[2]() == (0.1, 0.0)
+    out = _side_by_side(asked, build, cores=2, threads=2, child=child)  # type: ignore[arg-type]
+    assert here == [0] and sorted(out) == [0, 2]
+    assert out[0]() == (0.03, 0.0)
+    with pytest.raises(RuntimeError, match="child failed"):  # its error reaches that trial, later
+        out[2]()
     assert torch.get_num_threads() == threads  # restored
-    assert _side_by_side(asked, build, cores=1, threads=2) == {}  # type: ignore[arg-type]
-    assert _side_by_side(asked, build, cores=2, threads=1) == {}  # type: ignore[arg-type]
+    assert _side_by_side(asked, build, cores=1, threads=2, child=child) == {}  # type: ignore[arg-type]
+    assert _side_by_side(asked, build, cores=2, threads=1, child=child) == {}  # type: ignore[arg-type]
+
+
+def test_latent_spaces_trained_side_by_side_equal_those_trained_one_after_the_other(
+    spec_data: Any, tmp_path: Path
+) -> None:
+    """Two keys trained at once (one in a child process) give the artifacts and trial values that
+    one thread, one key after the other, gives: the same trials on any number of cores."""
+    from autorl.latent import CVAERegistry
+    from autorl.policy import usable_cores
+
+    if usable_cores() < 2:
+        pytest.skip("side by side needs two usable cores")
+
+    values = {}
+    for threads in (2, 1):
+        data = spec_data(
+            budget={"policy_steps": 20, "eval_every": 10, "eval_seeds": 1, "eval_episodes": 1, "n_trials": 3},
+        )
+        data["name"] = f"sides-{threads}"
+        data["storage"] = {"url": f"sqlite:///{tmp_path / f'{threads}.db'}", "artifacts": str(tmp_path / f"a{threads}")}
+        spec = parse_spec(data)
+        study = _study(spec, sampler=optuna.samplers.RandomSampler(seed=0))
+        for delta in (0.05, 0.5, 0.05):
+            study.enqueue_trial({"delta": delta})
+        lines: list[str] = []
+        objective = Objective(spec, vectorization="sync", threads=threads, log=lines.append)
+        try:
+            optimize_batched(study, objective, n_trials=3, batch=3, log=lines.append)
+        finally:
+            objective.close()
+        if threads == 2:
+            assert any("trained beside another" in line for line in lines), lines
+        trials = sorted(study.get_trials(), key=lambda t: t.number)
+        with CVAERegistry(spec.storage_url, spec.artifacts_dir) as reg:
+            weights = {t.user_attrs["cvae_key"]: reg.load(t.user_attrs["cvae_key"]).decoder_state for t in trials}
+        values[threads] = ([t.value for t in trials], weights)
+    assert values[2][0] == pytest.approx(values[1][0], abs=1e-6)
+    assert values[2][1].keys() == values[1][1].keys() and len(values[1][1]) == 2
+    for key, state in values[1][1].items():
+        for name, tensor in state.items():
+            assert torch.equal(values[2][1][key][name], tensor), (key, name)
