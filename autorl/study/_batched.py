@@ -3,8 +3,8 @@
 DESIGN.md §7. The single-trial loop (``study.optimize`` with :class:`~autorl.study.Objective`)
 trains one trial at a time; with ``budget.batch: K`` (or ``--batch K``) a worker instead
 
-1. asks up to K trials (``study.ask``; the first one alone, so that the first value reaches the
-   study after one trial's training instead of a whole batch's, see below), suggests each one's parameters with the same
+1. asks up to K trials (``study.ask``; the first round all K at once, their distinct latent
+   spaces trained side by side, see below), suggests each one's parameters with the same
    :meth:`Objective.suggest` and builds its :class:`~autorl.run.RunSpec` with
    :meth:`Objective.run_spec`, gets its CVAE from the registry exactly as a single run does
    (:func:`~autorl.run.prepare_cvae`, recorded as the trial's use), and places it in a slot of a
@@ -23,6 +23,11 @@ started at once would deliver its first value only after all K have trained (the
 study with nothing to look at); on a CPU an update's cost grows about linearly with K, so the one
 member trains about K times faster and costs the study seconds. The rule counts trials, not time:
 a seeded study stays reproducible.
+
+**The first round trains its latent spaces side by side.** The first K trials are asked at once
+(on any number of cores, so the same trials are asked); with two or more cores and threads, one
+trial per distinct latent space among them has its CVAE trained at once, one here and the others in
+child processes (:func:`_side_by_side`); the rest find theirs in the registry when placed.
 
 A trial whose architecture or batch size differs from the running batch waits (still RUNNING,
 heartbeating) until the batch drains, then starts the next batch. Every live trial of the
@@ -243,8 +248,9 @@ def optimize_batched(
 
             def get() -> tuple[CVAEUse, float]:
                 cvae, seconds = job.result()
+                key = (cvae.key or "")[:10]
                 say(
-                    f"trial {trial.number}: cvae {cvae.key[:10]} trained beside another ({cvae.steps} steps, {cvae.seconds:.1f}s)"
+                    f"trial {trial.number}: cvae {key} trained beside another ({cvae.steps} steps, {cvae.seconds:.1f}s)"
                 )
                 return cvae, seconds
 
