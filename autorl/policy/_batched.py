@@ -128,8 +128,9 @@ class BatchedPLAS:
         precision: ``fp32``, ``bf16`` (bf16 compute copies, fp32 master weights) or ``auto``
             (:func:`resolve_precision`); :attr:`precision` holds the one in use.
 
-    Members are placed with :meth:`set_member` and removed with :meth:`clear_member`; an
-    empty slot costs compute but is never stepped.
+    Members are placed with :meth:`set_member` and removed with :meth:`clear_member`. An update
+    computes the slots up to the last occupied one (:attr:`extent`): an empty slot below it costs
+    compute but is never stepped, the slots past it cost nothing.
     """
 
     def __init__(
