@@ -172,6 +172,10 @@ CASES: list[Case] = [
     ("workers-0", lambda w: ["optimize", w.spec(), "--workers", "0"], "workers (--workers): must be an integer from 1 to 64, got 0"),
     ("workers-65", lambda w: ["optimize", w.spec(), "--workers", "65"], "workers (--workers): must be an integer from 1 to 64, got 65"),
     ("workers-negative", lambda w: ["optimize", w.spec(), "--workers", "-1"], "got -1"),
+    ("threads-0", lambda w: ["optimize", w.spec(), "--threads", "0"], "budget.threads: expected an integer from 1 to 1024, or auto (got 0)"),
+    ("threads-word", lambda w: ["optimize", w.spec(), "--threads", "many"], "--threads many: expected an integer ≥ 1 or auto"),
+    ("threads-in-spec", lambda w: ["optimize", w.spec(budget={"threads": 2.5})], "budget.threads: expected an integer from 1 to 1024, or auto (got 2.5)"),
+    ("reproducible-workers", lambda w: ["optimize", w.spec(), "--reproducible", "--workers", "2"], "budget.reproducible: a reproducible study runs one worker; drop --workers 2"),
     ("worker-n-trials-0", lambda w: ["worker", w.spec(), "--storage", "sqlite:///w.db", "--n-trials", "0"], "n_trials (--n-trials): must be an integer ≥ 1, got 0"),
     # -- the storage (checked before any data is collected or CVAE trained) -----------------
     ("pg-unreachable", lambda w: ["optimize", w.spec(), "--storage", PG_NOBODY], f"storage: cannot open {PG_NOBODY}: connection failed"),

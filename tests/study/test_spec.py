@@ -124,3 +124,16 @@ def test_missing_and_invalid_yaml(tmp_path: Path) -> None:
     bad.write_text("name: [unclosed\n")
     with pytest.raises(SpecError, match="not valid YAML"):
         load_spec(bad)
+
+
+def test_torch_threads_share_the_usable_cores_and_reproducible_fixes_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    import autorl.study._spec as spec_module
+    from autorl.study._spec import BudgetSpec
+
+    monkeypatch.setattr(spec_module, "usable_cores", lambda: 8)
+    assert BudgetSpec().torch_threads() == 8
+    assert BudgetSpec().torch_threads(3) == 2  # 8 cores among 3 local workers
+    assert BudgetSpec().torch_threads(16) == 1
+    assert BudgetSpec(reproducible=True).torch_threads() == 1
+    assert BudgetSpec(reproducible=True, threads=4).torch_threads() == 4  # fixed, as given
+    assert BudgetSpec(threads=3).torch_threads(2) == 3
