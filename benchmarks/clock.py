@@ -11,7 +11,8 @@ In one run, on one machine, one after the other (nothing else should run beside 
    ``--batch K`` and at ``--batch 1`` (the single-trial d3rlpy path), each a fresh process on
    ``--threads`` torch threads; the wall time of each process, its trials and their policy steps;
 2. **the kernel**: ``benchmarks/batched.py --ks K`` at the same trial settings and threads (batched K
-   against sequential d3rlpy, policy steps/s over training time alone).
+   against sequential d3rlpy, policy steps/s over training time alone), on that script's own
+   scripted Reach data and default networks (256 units: the quickstart's).
 
 It prints the end-to-end ratio (batch 1 wall / batch K wall, and the same per policy step, since
 pruning may stop different trials), the kernel's ratio, and the end-to-end ratio as a fraction of
@@ -127,6 +128,8 @@ def main() -> None:
     data = spec.model_dump(mode="json", exclude_none=True)
     data["dataset"]["path"] = str(spec.dataset_path.resolve())
     data["budget"].update({"n_trials": args.trials, "policy_steps": args.policy_steps, "eval_every": args.eval_every})
+    ev = data.setdefault("evaluation", {})
+    ev["test_top_k"] = min(int(ev.get("test_top_k", 5)), args.trials)  # a spec rule: at most n_trials
     print(f"{cpu_flags()}; {os.cpu_count()} CPUs, usable {len(os.sched_getaffinity(0))}; fp32; "
           f"{args.threads} torch thread(s); load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"{args.spec}: {args.trials} trials × {args.policy_steps} policy steps, evaluation every {args.eval_every}")

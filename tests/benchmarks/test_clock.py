@@ -1,0 +1,37 @@
+"""benchmarks/clock.py end to end at a tiny budget: both arms, the kernel beside them, the figures written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> None:
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(spec_data()))
+    out = tmp_path / "clock.json"
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "clock.py"),
+        "--spec", str(spec), "--trials", "2", "--policy-steps", "20", "--eval-every", "10", "--batch", "2",
+        "--json", str(out),
+    ]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert [a["batch"] for a in doc["arms"]] == [2, 1]
+    for arm in doc["arms"]:
+        assert arm["complete"] + arm["pruned"] == 2 and arm["policy_steps"] == 40 and arm["wall_seconds"] > 0
+    kernel = doc["kernel"]
+    assert kernel["steps_ratio"] > 0
+    assert 0 < kernel["batched_fraction_of_peak"] < 1 and 0 < kernel["sequential_fraction_of_peak"] < 1
+    assert "end to end:" in res.stdout and "of the kernel's ratio" in res.stdout and "matmul peak" in res.stdout
