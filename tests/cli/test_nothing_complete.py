@@ -76,7 +76,8 @@ def test_a_study_whose_trials_all_fail_ends_with_the_root_cause_and_exit_1(
     else:
         monkeypatch.setattr("autorl.study._batched.prepare_cvae", boom)  # each asked trial fails
     spec, url = _spec(tmp_path, spec_data, batch=batch)
-    res = CliRunner().invoke(app, ["optimize", spec])
+    # one thread: no side-by-side CVAE in a child process, which the monkeypatch would not reach
+    res = CliRunner().invoke(app, ["optimize", spec, "--threads", "1"])
     assert res.exit_code == 1, res.output
     lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
     assert lines == ["error: every trial failed (RuntimeError: the simulator is gone); fix it and rerun"], (
