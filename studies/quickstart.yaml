@@ -2,8 +2,10 @@
 #
 #   autorl optimize studies/quickstart.yaml
 #
-# It collects its own dataset (the paper's protocol: DDPG+HER expert + medium-expert, trained
-# here in about a minute), trains two latent spaces (δ = 3% and 10%) once each with the
+# It collects its own dataset (the paper's protocol: DDPG+HER expert + medium-expert; the two
+# agents are committed in studies/agents/FetchReachDense-ddpg/, 4.2 MB, trimmed by
+# `autorl trim-agents` from a run of these settings that took 86 s; drop `agents:` to train
+# them afresh beside the dataset), trains two latent spaces (δ = 3% and 10%) once each with the
 # plateau rule, reuses them frozen across 16 policy/critic trials trained 8 at a time, prunes on
 # evaluation reward, and re-tests the 3 best trials on held-out seeds 100–109. The study database,
 # the dataset and the CVAE artifacts land under studies/ (quickstart.db, data/, artifacts/).
@@ -29,7 +31,7 @@ seed: 0
 
 dataset:
   path: studies/data/quickstart-reach-ddpg.h5   # relative paths resolve against the current directory
-  collect: {behaviour: ddpg-her, episodes: 1000, seed: 0}
+  collect: {behaviour: ddpg-her, episodes: 1000, seed: 0, agents: studies/agents/FetchReachDense-ddpg}
 
 distill: {k: 200, w_tq: 1.0, w_saco: 1.0, tau: 0.05, min_length: 2}
 

@@ -117,6 +117,37 @@ def collect(
         _print_summary(summary)
 
 
+@app.command("trim-agents")
+@cli_errors
+def trim_agents(
+    run_dir: Annotated[Path, typer.Argument(help="A ddpg-her agents directory whose training found its expert.")],
+    out: Annotated[Path, typer.Argument(help="A new or empty directory for the trimmed copy.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print the copy's result as JSON.")] = False,
+) -> None:
+    """Copy the expert and medium-expert of a finished ddpg-her run, small enough to commit.
+
+    A collection (`autorl collect --models-dir OUT`, a spec's dataset.collect.agents) reuses the
+    copy and trains nothing; the copy cannot be resumed to train further.
+
+    Example: autorl trim-agents studies/data/quickstart-reach-ddpg-agents studies/agents/FetchReachDense-ddpg
+    """
+    from autorl.data import trim_agents as trim
+
+    result = trim(run_dir, out)
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    if json_out:
+        print_json({**result.to_dict(), "bytes": size})
+    else:
+        _print_summary(
+            {
+                "out": str(out),
+                "expert": f"{result.expert_timesteps} timesteps, success {result.expert_success:.2f}",
+                "medium-expert": f"{result.medium_timesteps} timesteps, success {result.medium_success:.2f}",
+                "size": f"{size / 1e6:.1f} MB",
+            }
+        )
+
+
 @dataset_app.command("info")
 @cli_errors
 def dataset_info(

@@ -11,6 +11,26 @@ from autorl.cli._app import app, cli_errors, fail, print_json
 
 _PROXY_HELP = "HOST:PORT of an `autorl storage-proxy` serving --storage: Optuna's calls go through it (storage.proxy)."
 
+# the compute options `optimize` and `worker` share (each overrides the spec's budget field)
+_Batch = Annotated[int | None, typer.Option(help="Trials each worker trains at once (budget.batch; 1: one at a time).")]
+_Device = Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")]
+_Precision = Annotated[
+    str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
+]
+_Threads = Annotated[
+    str | None,
+    typer.Option(
+        help="Torch threads of each worker's training, or auto: the usable cores shared out (budget.threads)."
+    ),
+]
+_Reproducible = Annotated[
+    bool | None,
+    typer.Option(
+        "--reproducible/--no-reproducible",
+        help="One worker on fixed threads (1 unless --threads): identical trials run after run (budget.reproducible).",
+    ),
+]
+
 
 def _with_proxy(spec: Any, proxy: str | None) -> Any:
     """``spec`` with ``storage.proxy`` set from ``--storage-proxy`` (validated as the spec field is)."""
@@ -127,26 +147,11 @@ def optimize(
         int | None, typer.Option(help="Total COMPLETE+PRUNED trials, ≥ 1 (default: the spec's).")
     ] = None,
     workers: Annotated[int, typer.Option(help="Local worker processes sharing the storage (1–64).")] = 1,
-    batch: Annotated[
-        int | None, typer.Option(help="Trials each worker trains at once (budget.batch; 1: one at a time).")
-    ] = None,
-    device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
-    precision: Annotated[
-        str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
-    ] = None,
-    threads: Annotated[
-        str | None,
-        typer.Option(
-            help="Torch threads of each worker's training, or auto: the usable cores shared out (budget.threads)."
-        ),
-    ] = None,
-    reproducible: Annotated[
-        bool | None,
-        typer.Option(
-            "--reproducible/--no-reproducible",
-            help="One worker on fixed threads (1 unless --threads): identical trials run after run (budget.reproducible).",
-        ),
-    ] = None,
+    batch: _Batch = None,
+    device: _Device = None,
+    precision: _Precision = None,
+    threads: _Threads = None,
+    reproducible: _Reproducible = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     storage_proxy: Annotated[str | None, typer.Option(help=_PROXY_HELP)] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
@@ -221,26 +226,11 @@ def worker(
     study_name: Annotated[str | None, typer.Option(help="Study name (default: the spec's).")] = None,
     artifacts: Annotated[str | None, typer.Option(help="Shared artifact root (default: the spec's).")] = None,
     n_trials: Annotated[int | None, typer.Option(help="Total trials of the study, ≥ 1.")] = None,
-    batch: Annotated[
-        int | None, typer.Option(help="Trials each worker trains at once (budget.batch; 1: one at a time).")
-    ] = None,
-    device: Annotated[str | None, typer.Option(help="Torch device of batched training, e.g. cuda.")] = None,
-    precision: Annotated[
-        str | None, typer.Option(help="auto, fp32 or bf16 arithmetic of batched training (budget.precision).")
-    ] = None,
-    threads: Annotated[
-        str | None,
-        typer.Option(
-            help="Torch threads of each worker's training, or auto: the usable cores shared out (budget.threads)."
-        ),
-    ] = None,
-    reproducible: Annotated[
-        bool | None,
-        typer.Option(
-            "--reproducible/--no-reproducible",
-            help="One worker on fixed threads (1 unless --threads): identical trials run after run (budget.reproducible).",
-        ),
-    ] = None,
+    batch: _Batch = None,
+    device: _Device = None,
+    precision: _Precision = None,
+    threads: _Threads = None,
+    reproducible: _Reproducible = None,
     allow_spec_change: Annotated[
         bool,
         typer.Option(

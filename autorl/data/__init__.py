@@ -17,7 +17,14 @@ from autorl.data._dataset import (
     save_dataset,
     summarize_dataset,
 )
-from autorl.data._ddpg_her import DDPGHERConfig, DDPGHERResult, SB3Behaviour, ddpg_her_behaviours, train_ddpg_her
+from autorl.data._ddpg_her import (
+    DDPGHERConfig,
+    DDPGHERResult,
+    SB3Behaviour,
+    ddpg_her_behaviours,
+    train_ddpg_her,
+    trim_agents,
+)
 from autorl.data._envs import flatten_for, flatten_observation, make_env, register_fetch_envs
 from autorl.data._episodes import MIN_SUCCESS_STEPS, EpisodeEnd, env_episode_end, episode_end, task_episode_end
 from autorl.data._import import (
@@ -86,4 +93,5 @@ __all__ = [
     "task_episode_end",
     "task_names",
     "train_ddpg_her",
+    "trim_agents",
 ]

@@ -84,6 +84,7 @@ def ensure_dataset(
         seed=c.seed,
         workers=c.workers or workers,
         timesteps=c.timesteps,
+        agents_dir=c.agents,
         ddpg_her=c.ddpg_her,
         progress=progress,
         extra=extra,

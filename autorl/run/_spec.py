@@ -40,6 +40,10 @@ class CollectConfig:
     """Rollout processes (``None``: the caller's default)."""
     timesteps: int | None = None
     """``ddpg-her``: cap on the behaviour agents' training timesteps; ``sac``: its total timesteps."""
+    agents: str | None = None
+    """``ddpg-her``/``sac``: the behaviour agents' directory, trained there unless it holds them
+    already (e.g. a committed copy, ``autorl trim-agents``); ``None``: ``<dataset stem>-agents``
+    beside the dataset file. Relative paths resolve against the current directory."""
     ddpg_her: DDPGHERConfig | None = None
     """``ddpg-her``: training settings that differ from the paper's (a mapping of
     :class:`~autorl.data.DDPGHERConfig` fields, e.g. ``{train_reward: sparse, gamma: 0.95}``);
@@ -52,6 +56,11 @@ class CollectConfig:
         number(c, "seed", self.seed, integer=True, ge=0)
         optional_number(c, "workers", self.workers, integer=True, ge=1)
         optional_number(c, "timesteps", self.timesteps, integer=True, ge=1)
+        if self.agents is not None:
+            if not isinstance(self.agents, str) or not self.agents:
+                raise ConfigError(c, "agents", "must be a directory path, or null", self.agents)
+            if self.behaviour == "scripted":
+                raise ConfigError(c, "agents", "only applies to behaviour ddpg-her or sac, not scripted")
         if isinstance(self.ddpg_her, Mapping):
             try:
                 object.__setattr__(self, "ddpg_her", DDPGHERConfig.from_dict(self.ddpg_her))
@@ -72,6 +81,8 @@ class CollectConfig:
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         # only where set, so records made before the field existed describe the same collection
+        if self.agents is None:
+            del d["agents"]
         if self.ddpg_her is None:
             del d["ddpg_her"]
         else:

@@ -125,6 +125,7 @@ def _distill(w: World, out: str) -> list[str]:
 
 
 _REACH_DDPG = str(Path(__file__).resolve().parents[2] / "studies" / "reproduce-reach-ddpg.yaml")
+_REACH_AGENTS = str(Path(__file__).resolve().parents[2] / "studies" / "agents" / "FetchReachDense-ddpg")
 
 
 def _reproduce_onto_its_spec(w: World) -> list[str]:
@@ -221,6 +222,9 @@ CASES: list[Case] = [
     ("distill-onto-input-alias", lambda w: _distill(w, "{root}/sub/../reach.h5"), "would overwrite the input DATASET"),
     ("k-sweep-onto-input", lambda w: ["distill", "k-sweep", str(w.copy()), "--ks", "2,3", "--out", str(w.root / "reach.h5"), "--no-progress"], "k-sweep writes k_sweep.json and k_sweep.html into a directory"),
     ("collect-onto-a-folder", lambda w: ["collect", "--task", "FetchReachDense", "--episodes", "2", "--workers", "1", "--out", str(w.root)], "is a directory; give the HDF5 file to write"),
+    ("trim-agents-unfinished", lambda w: ["trim-agents", str(w.root), str(w.root / "out")], "manifest.json: no ddpg-her manifest; give a directory that training wrote"),
+    ("trim-agents-into-a-used-folder", lambda w: ["trim-agents", _REACH_AGENTS, str(w.file().parent)], "exists and is not an empty directory; give a new one"),
+    ("collect-agents-for-scripted", lambda w: ["optimize", w.spec(dataset={**_collectable(w), "collect": {"episodes": 2, "agents": "x"}})], "agents: only applies to behaviour ddpg-her or sac"),
     ("report-onto-the-db", lambda w: ["report", "tiny", "--out", str(w.file("s.db")), "--storage", f"sqlite:///{w.root / 's.db'}"], "would overwrite the input --storage"),
     ("pretrain-db-is-the-dataset", lambda w: ["pretrain", "--dataset", str(w.copy()), "--storage", f"sqlite:///{w.root / 'reach.h5'}", "--artifacts", str(w.root / "a")], "--storage {root}/reach.h5: would overwrite the input --dataset"),
     ("pretrain-artifacts-is-the-dataset", lambda w: ["pretrain", "--dataset", str(w.copy()), "--storage", f"sqlite:///{w.root / 'r.db'}", "--artifacts", str(w.root / "reach.h5")], "--artifacts {root}/reach.h5: would overwrite the input --dataset"),

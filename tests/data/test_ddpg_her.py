@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import pickle
+import shutil
 import signal
 from pathlib import Path
 from typing import Any
@@ -21,8 +22,13 @@ from autorl.data._ddpg_her import (
     ddpg_her_behaviours,
     select_medium_checkpoint,
     train_ddpg_her,
+    trim_agents,
 )
 from autorl.errors import ConfigError, DatasetError, TrainingError
+
+ROOT = Path(__file__).resolve().parents[2]
+COMMITTED_REACH = ROOT / "studies" / "agents" / "FetchReachDense-ddpg"
+"""The quickstart's agents, committed (trimmed) so a fresh checkout collects without training."""
 
 # ------------------------------------------------------------------------------------------
 # Config
@@ -306,6 +312,114 @@ def test_behaviour_pickles_without_a_model_and_reports_a_missing_checkpoint(tmp_
     _write(tmp_path / "bad.zip", "not a zip")
     with pytest.raises(DatasetError, match=r"bad\.zip: not a loadable SB3 DDPG checkpoint"):
         SB3Behaviour(name="expert", checkpoint=tmp_path / "bad.zip").act(obs, np.random.default_rng(0))
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_committed_reach_agents_are_a_finished_run_that_collection_reuses_as_is(tmp_path: Path) -> None:
+    agents = tmp_path / "agents"
+    shutil.copytree(COMMITTED_REACH, agents)
+    before = _files(agents)
+    res = train_ddpg_her("FetchReachDense", out_dir=agents, progress=False)  # the paper's settings
+    assert res.reached_target and res.expert_success > 0.9 and res.medium_in_window
+    assert 0.6 <= res.medium_fraction <= 0.7
+    assert _files(agents) == before  # nothing trained, rewritten or deleted
+    assert sum(len(b) for b in before.values()) < 5_000_000  # what the repository carries
+
+
+def _obs_batch(n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {
+        "observation": rng.normal(size=(n, 10)).astype(np.float32),
+        "achieved_goal": rng.normal(size=(n, 3)).astype(np.float32),
+        "desired_goal": rng.normal(size=(n, 3)).astype(np.float32),
+    }
+
+
+def _untrimmed_copy(tmp_path: Path) -> Path:
+    """The committed run as training leaves it: optimiser moments, a third checkpoint and a resume point."""
+    import torch
+
+    from autorl.data._ddpg_her._sb3 import _load_acting_model
+
+    run = tmp_path / "run"
+    shutil.copytree(COMMITTED_REACH, run)
+    manifest = json.loads((run / MANIFEST_NAME).read_text())
+    del manifest["trimmed"]
+    for rec in (manifest["expert"], manifest["medium"]):
+        model = _load_acting_model(run / rec["file"])
+        for net in (model.actor, model.critic):
+            obs = {k: torch.as_tensor(v) for k, v in _obs_batch(4).items()}
+            out = net(obs) if net is model.actor else net(obs, model.actor(obs))[0]
+            out.sum().backward()
+            net.optimizer.step()  # Adam now holds moments, and the weights moved
+            net.optimizer.zero_grad()
+        model.save(run / rec["file"])
+    extra = dict(manifest["checkpoints"][0], file="checkpoints/ckpt_0000000500.zip", timesteps=500)
+    shutil.copyfile(run / manifest["medium"]["file"], run / extra["file"])
+    (run / "resume").mkdir()
+    (run / "resume" / "replay_buffer_0000010000.pkl").write_bytes(b"stand-in")
+    manifest["checkpoints"].insert(0, extra)
+    manifest["resume"] = {
+        "timesteps": 10000,
+        "checkpoint": manifest["expert"]["file"],
+        "replay_buffer": "resume/replay_buffer_0000010000.pkl",
+    }
+    (run / MANIFEST_NAME).write_text(json.dumps(manifest))
+    return run
+
+
+def test_trim_agents_keeps_the_two_policies_acting_exactly_as_before_without_optimiser_state(tmp_path: Path) -> None:
+    from autorl.data._ddpg_her._sb3 import _load_acting_model
+
+    run = _untrimmed_copy(tmp_path)
+    res = trim_agents(run, tmp_path / "trimmed")
+    out = tmp_path / "trimmed"
+    manifest = json.loads((out / MANIFEST_NAME).read_text())
+    assert [c["timesteps"] for c in manifest["checkpoints"]] == [7000, 10000]
+    assert manifest["resume"] is None and manifest["trimmed"]["from"] == str(run)
+    assert sorted(_files(out)) == ["checkpoints/ckpt_0000007000.zip", "checkpoints/ckpt_0000010000.zip", MANIFEST_NAME]
+    assert (res.expert_timesteps, res.medium_timesteps) == (10000, 7000)
+    obs = _obs_batch(64, seed=1)
+    for rel in ("checkpoints/ckpt_0000007000.zip", "checkpoints/ckpt_0000010000.zip"):
+        before, after = _load_acting_model(run / rel), _load_acting_model(out / rel)
+        assert before.actor.optimizer.state and not after.actor.optimizer.state
+        assert not after.critic.optimizer.state
+        np.testing.assert_array_equal(
+            before.predict(obs, deterministic=True)[0], after.predict(obs, deterministic=True)[0]
+        )
+        assert (out / rel).stat().st_size < 0.6 * (run / rel).stat().st_size
+    # the copy is a finished run: collection reuses it without training
+    again = train_ddpg_her("FetchReachDense", out_dir=out, progress=False)
+    assert again.expert_checkpoint == out / "checkpoints/ckpt_0000010000.zip"
+
+
+def test_trim_agents_command_prints_the_copy_and_its_size(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from autorl.cli import app
+
+    res = CliRunner().invoke(app, ["trim-agents", str(COMMITTED_REACH), str(tmp_path / "copy"), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["out_dir"] == str(tmp_path / "copy") and out["expert_success"] > 0.9
+    assert out["bytes"] == sum(len(b) for b in _files(tmp_path / "copy").values()) < 5_000_000
+
+
+def test_trim_agents_refuses_an_unfinished_run_and_a_used_destination(tmp_path: Path) -> None:
+    _fake_run(tmp_path / "training")
+    with pytest.raises(TrainingError, match=r"training/manifest\.json: status 'training'; only a run that found"):
+        trim_agents(tmp_path / "training", tmp_path / "out")
+    with pytest.raises(TrainingError, match=r"empty/manifest\.json: no ddpg-her manifest"):
+        trim_agents(tmp_path / "empty", tmp_path / "out")
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "keep.txt").write_text("mine")
+    with pytest.raises(TrainingError, match=r"used: exists and is not an empty directory"):
+        trim_agents(COMMITTED_REACH, tmp_path / "used")
+    assert (tmp_path / "used" / "keep.txt").read_text() == "mine"
+    assert not (tmp_path / "out").exists()
 
 
 def test_first_ctrl_c_sets_the_flag_and_the_second_aborts() -> None:

@@ -17,7 +17,7 @@ import pytest
 import autorl.run._run as run_module
 from autorl.data import OfflineDataset, load_dataset
 from autorl.distill import distill_dataset
-from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
+from autorl.errors import ConfigError, DatasetError, NonFiniteLossError, TrainingError
 from autorl.latent import CVAERegistry
 from autorl.policy import CoupledCVAEConfig, EvaluationResult, PolicyEvaluator
 from autorl.run import CollectConfig, CVAEUse, DatasetCache, DatasetRef, RunRecord, RunSpec, ensure_dataset, run
@@ -453,3 +453,36 @@ def test_ensure_dataset_collects_when_missing(tmp_path: Path, monkeypatch: pytes
     # deterministic for its seed: another machine collecting its own copy gets the same file
     other = DatasetRef(path=str(tmp_path / "elsewhere.h5"), task=TASK, collect=ref.collect)
     assert ensure_dataset(other, workers=1, progress=False, extra={"study": "unit"}).fingerprint() == ds.fingerprint()
+
+
+def test_collect_agents_names_the_behaviour_agents_and_committed_ones_train_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``dataset.collect.agents`` (the quickstart's committed agents): the rollout uses them as they are."""
+    import shutil
+
+    from autorl.data._ddpg_her import _trainer
+
+    agents = tmp_path / "agents"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "studies" / "agents" / "FetchReachDense-ddpg", agents)
+    monkeypatch.setattr(_trainer, "_Trainer", None)  # any training would fail loudly
+    path = tmp_path / "reach.h5"
+    collect = CollectConfig(behaviour="ddpg-her", episodes=4, workers=1, agents=str(agents))
+    ds = ensure_dataset(DatasetRef(path=str(path), task=TASK, collect=collect), progress=False)
+    assert ds.n_episodes == 4
+    assert ds.metadata.extra["agents_dir"] == str(agents)
+    assert not (tmp_path / "reach-agents").exists()
+    assert collect.to_dict()["agents"] == str(agents)
+    assert "agents" not in CollectConfig(behaviour="ddpg-her").to_dict()  # older records describe the same
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "problem"),
+    [
+        ({"behaviour": "ddpg-her", "agents": ""}, "must be a directory path"),
+        ({"behaviour": "scripted", "agents": "x"}, "only applies to behaviour ddpg-her or sac"),
+    ],
+)
+def test_collect_agents_bad_input_names_the_field(kwargs: dict[str, object], problem: str) -> None:
+    with pytest.raises(ConfigError, match=rf"agents.*{problem}"):
+        CollectConfig(**kwargs)  # type: ignore[arg-type]

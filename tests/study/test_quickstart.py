@@ -52,14 +52,22 @@ def test_smoke_study_end_to_end(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
 
 
 def test_quickstart_learns_on_the_held_out_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The main job a newcomer runs finds a policy that solves FetchReachDense on seeds it never tuned on."""
+    """The main job a newcomer runs finds a policy that solves FetchReachDense on seeds it never tuned on.
+
+    As in a fresh checkout: the spec and its committed agents, nothing else; the agents are used as
+    they are (collection trains nothing)."""
     (tmp_path / "studies").mkdir()
     shutil.copy(ROOT / "studies" / "quickstart.yaml", tmp_path / "studies" / "quickstart.yaml")
+    agents = tmp_path / "studies" / "agents" / "FetchReachDense-ddpg"
+    shutil.copytree(ROOT / "studies" / "agents" / "FetchReachDense-ddpg", agents)
+    committed = {p: p.read_bytes() for p in agents.rglob("*") if p.is_file()}
     monkeypatch.chdir(tmp_path)
     res = CliRunner().invoke(app, ["optimize", "studies/quickstart.yaml", "--json"])
     assert res.exit_code == 0, res.output[-3000:]
     summary = json.loads(res.stdout[res.stdout.index("{") :])
     assert summary["n_failed"] == 0
+    assert {p: p.read_bytes() for p in agents.rglob("*") if p.is_file()} == committed
+    assert not (tmp_path / "studies" / "data" / "quickstart-reach-ddpg-agents").exists()
     assert summary["compute"]["cvae_trainings"] == summary["compute"]["distinct_cvae_keys"] == 2
     study = optuna.load_study(study_name="quickstart", storage=f"sqlite:///{tmp_path / 'studies' / 'quickstart.db'}")
     tested = [t for t in study.get_trials(states=(TrialState.COMPLETE,)) if "test_success_rate" in t.user_attrs]

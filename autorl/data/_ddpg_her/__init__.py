@@ -75,7 +75,8 @@ Code layout (one job per module; this package re-exports their public names):
 * :mod:`~autorl.data._ddpg_her._manifest`: the run directory's manifest and files, :class:`DDPGHERResult`;
 * :mod:`~autorl.data._ddpg_her._sb3`: SB3 envs and models, loading a policy, :func:`evaluate_success`;
 * :mod:`~autorl.data._ddpg_her._trainer`: the resumable training run (:func:`train_ddpg_her`);
-* :mod:`~autorl.data._ddpg_her._behaviours`: :class:`SB3Behaviour` and :func:`ddpg_her_behaviours`.
+* :mod:`~autorl.data._ddpg_her._behaviours`: :class:`SB3Behaviour` and :func:`ddpg_her_behaviours`;
+* :mod:`~autorl.data._ddpg_her._trim`: a committable copy of a finished run (:func:`trim_agents`).
 """
 
 from __future__ import annotations
@@ -89,6 +90,7 @@ from autorl.data._ddpg_her._selection import CheckpointRecord, MediumChoice, sel
 from autorl.data._ddpg_her._trainer import _sigint_flag as _sigint_flag
 from autorl.data._ddpg_her._trainer import _Trainer as _Trainer
 from autorl.data._ddpg_her._trainer import train_ddpg_her
+from autorl.data._ddpg_her._trim import trim_agents
 from autorl.data._tasks import resolve_fetch_task
 
 __all__ = [
@@ -102,6 +104,7 @@ __all__ = [
     "evaluate_success",
     "select_medium_checkpoint",
     "train_ddpg_her",
+    "trim_agents",
 ]
 
 resolve_task = resolve_fetch_task

@@ -225,24 +225,29 @@ def _load_normalizer(path: Path) -> Any:
     return normalizer
 
 
-def _load_policy_model(path: Path) -> Any:
+def _load_acting_model(path: Path) -> Any:
+    """The SB3 DDPG of checkpoint ``path``, loaded for acting (no replay buffer, no env)."""
     from stable_baselines3 import DDPG
     from stable_baselines3.common.buffers import DictReplayBuffer
 
+    try:
+        # acting needs no replay buffer: a 1-slot plain one avoids HER's "needs an env" check
+        return DDPG.load(
+            path,
+            device="cpu",
+            custom_objects={"replay_buffer_class": DictReplayBuffer, "replay_buffer_kwargs": {}, "buffer_size": 1},
+        )
+    except Exception as exc:  # SB3 raises assorted errors for a bad zip
+        raise DatasetError(f"{path}: not a loadable SB3 DDPG checkpoint ({type(exc).__name__}: {exc})") from exc
+
+
+def _load_policy_model(path: Path) -> Any:
     if not path.is_file():
         raise DatasetError(f"{path}: ddpg-her checkpoint not found")
     key = (str(path.resolve()), path.stat().st_mtime_ns)
     model = _MODEL_CACHE.get(key)
     if model is None:
-        try:
-            # acting needs no replay buffer: a 1-slot plain one avoids HER's "needs an env" check
-            model = DDPG.load(
-                path,
-                device="cpu",
-                custom_objects={"replay_buffer_class": DictReplayBuffer, "replay_buffer_kwargs": {}, "buffer_size": 1},
-            )
-        except Exception as exc:  # SB3 raises assorted errors for a bad zip
-            raise DatasetError(f"{path}: not a loadable SB3 DDPG checkpoint ({type(exc).__name__}: {exc})") from exc
+        model = _load_acting_model(path)
         stats = normalization_path(path)
         if stats.is_file():  # trained on normalised observations
             try:
