@@ -426,6 +426,7 @@ def test_ensure_dataset_passes_the_collect_settings(tmp_path: Path, monkeypatch:
         "seed": 5,
         "workers": 3,  # the caller's default when the spec leaves it open
         "timesteps": 123,
+        "agents_dir": None,  # <stem>-agents beside the file
         "ddpg_her": None,  # the paper's DDPG+HER settings
         "progress": False,
         "extra": {"study": "s"},

@@ -335,7 +335,7 @@ def test_dataset_spec_defaults_and_collect() -> None:
         ({"collect": {"workers": 0}}, "collect.workers: must be an integer ≥ 1 or None, got 0"),
         (
             {"collect": {"epsiodes": 4}},
-            "collect.epsiodes: unknown key; known: behaviour, episodes, seed, workers, timesteps, ddpg_her",
+            "collect.epsiodes: unknown key; known: behaviour, episodes, seed, workers, timesteps, agents, ddpg_her",
         ),
         ({"collect": "yes"}, "collect: must be a mapping, got str"),
         ({"pth": "d.h5"}, "pth: Extra inputs are not permitted"),
