@@ -14,7 +14,8 @@ In one run, on one machine, one after the other (nothing else should run beside 
    against sequential d3rlpy, policy steps/s over training time alone), on that script's own
    scripted Reach data and default networks (256 units: the quickstart's).
 
-It prints the end-to-end ratio (batch 1 wall / batch K wall, and the same per policy step, since
+It prints each arm's phases (start to the first trial, CVAE training, policy updates, evaluations,
+what follows the last trial), the end-to-end ratio (batch 1 wall / batch K wall, and the same per policy step, since
 pruning may stop different trials), the kernel's ratio, and the end-to-end ratio as a fraction of
 the kernel's: how much of the kernel's gain a user timing the study sees.
 """
@@ -28,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +52,7 @@ def _arm(spec: dict[str, Any], root: Path, batch: int, threads: int) -> dict[str
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     cmd = [sys.executable, "-m", "autorl.cli", "optimize", str(path), "--batch", str(batch), "--threads", str(threads)]
     cmd += ["--precision", "fp32", "--json"]
+    launched = datetime.now()  # Optuna's trial timestamps are naive local times
     t = time.perf_counter()
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - t
@@ -59,6 +62,7 @@ def _arm(spec: dict[str, Any], root: Path, batch: int, threads: int) -> dict[str
     trials = study.get_trials(deepcopy=False)
     steps = sum(int(max(t.intermediate_values, default=0)) for t in trials)
     states = [t.state.name for t in trials]
+    summary = json.loads(res.stdout[res.stdout.index("{") :])
     return {
         "batch": batch,
         "wall_seconds": wall,
@@ -66,7 +70,48 @@ def _arm(spec: dict[str, Any], root: Path, batch: int, threads: int) -> dict[str
         "pruned": states.count("PRUNED"),
         "policy_steps": steps,
         "best_value": study.best_value if states.count("COMPLETE") else None,
+        "phases": _phases(trials, launched, wall, float(summary["compute"]["cvae_seconds_trained"])),
     }
+
+
+def _phases(trials: list[Any], launched: datetime, wall: float, cvae_seconds: float) -> dict[str, float]:
+    """Where the arm's wall seconds went, from its trials' timestamps and recorded seconds.
+
+    ``policy_seconds`` and ``eval_seconds`` are each trial's share of its batch's training and
+    evaluation time (their sum is the training loop's wall time); the CVAE seconds are summed over
+    the keys trained (side by side, their wall time is less than their sum).
+    """
+    starts = [t.datetime_start for t in trials if t.datetime_start is not None]
+    ends = [t.datetime_complete for t in trials if t.datetime_complete is not None]
+    policy = sum(float(t.user_attrs.get("policy_seconds", 0.0)) for t in trials)
+    evals = sum(float(t.user_attrs.get("eval_seconds", 0.0)) for t in trials)
+    return {
+        "start_to_first_trial": (min(starts) - launched).total_seconds(),
+        "first_trial_to_last_end": (max(ends) - min(starts)).total_seconds(),
+        "cvae_training_summed": cvae_seconds,
+        "policy_updates": policy,
+        "evaluations": evals,
+        "after_last_trial": wall - (max(ends) - launched).total_seconds(),
+    }
+
+
+_PHASE_ROWS = (
+    ("start_to_first_trial", "process start, imports, storage and dataset checks, until the first trial"),
+    ("first_trial_to_last_end", "first trial asked → last trial finished"),
+    ("cvae_training_summed", "of which CVAE training (summed over keys; side by side it overlaps)"),
+    ("policy_updates", "of which policy updates (trials' shares of their batches)"),
+    ("evaluations", "of which evaluations during training"),
+    ("after_last_trial", "after the last trial: held-out tests, keeping policies, summary, exit"),
+)
+
+
+def _print_phases(arms: list[dict[str, Any]]) -> None:
+    head = " | ".join(f"--batch {a['batch']}" for a in arms)
+    print(f"| phase (seconds) | {head} |")
+    print("|---|" + "---:|" * len(arms))
+    for key, label in _PHASE_ROWS:
+        print(f"| {label} | " + " | ".join(f"{a['phases'][key]:.1f}" for a in arms) + " |")
+    print("| wall | " + " | ".join(f"{a['wall_seconds']:.1f}" for a in arms) + " |")
 
 
 def _kernel(args: argparse.Namespace, spec: dict[str, Any], root: Path) -> dict[str, Any]:
@@ -143,6 +188,7 @@ def main() -> None:
             f"--batch {a['batch']:<3} wall {a['wall_seconds']:7.1f} s  trials complete/pruned {a['complete']}/{a['pruned']}"
             f"  policy steps {a['policy_steps']}  best {a['best_value']}"
         )
+    _print_phases(arms)
     wall_ratio = single["wall_seconds"] / batched["wall_seconds"]
     per_step = (single["wall_seconds"] / single["policy_steps"]) / (batched["wall_seconds"] / batched["policy_steps"])
     print(f"end to end: {wall_ratio:.2f}× faster at --batch {args.batch} ({per_step:.2f}× per policy step)")

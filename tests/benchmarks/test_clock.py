@@ -31,7 +31,12 @@ def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> 
     assert [a["batch"] for a in doc["arms"]] == [2, 1]
     for arm in doc["arms"]:
         assert arm["complete"] + arm["pruned"] == 2 and arm["policy_steps"] == 40 and arm["wall_seconds"] > 0
+        phases = arm["phases"]
+        assert phases["cvae_training_summed"] > 0 and phases["policy_updates"] > 0
+        assert phases["start_to_first_trial"] > 0 and phases["after_last_trial"] > 0
+        assert phases["start_to_first_trial"] + phases["first_trial_to_last_end"] < arm["wall_seconds"]
     kernel = doc["kernel"]
     assert kernel["steps_ratio"] > 0
     assert 0 < kernel["batched_fraction_of_peak"] < 1 and 0 < kernel["sequential_fraction_of_peak"] < 1
     assert "end to end:" in res.stdout and "of the kernel's ratio" in res.stdout and "matmul peak" in res.stdout
+    assert "| of which policy updates" in res.stdout
