@@ -420,6 +420,12 @@ def test_trim_agents_refuses_an_unfinished_run_and_a_used_destination(tmp_path: 
         trim_agents(COMMITTED_REACH, tmp_path / "used")
     assert (tmp_path / "used" / "keep.txt").read_text() == "mine"
     assert not (tmp_path / "out").exists()
+    broken = tmp_path / "broken"  # a listed checkpoint is missing: nothing is left behind
+    shutil.copytree(COMMITTED_REACH, broken)
+    (broken / "checkpoints" / "ckpt_0000010000.zip").unlink()
+    with pytest.raises(TrainingError, match=r"ckpt_0000010000\.zip: checkpoint listed in .* is missing"):
+        trim_agents(broken, tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken", "training", "used"]
 
 
 def test_first_ctrl_c_sets_the_flag_and_the_second_aborts() -> None:

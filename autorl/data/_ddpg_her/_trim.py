@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import shutil
+import tempfile
 from pathlib import Path
 
 from autorl.data._ddpg_her._manifest import (
@@ -47,6 +48,8 @@ def trim_agents(run_dir: str | Path, out_dir: str | Path) -> DDPGHERResult:
 
     Raises:
         TrainingError: ``run_dir`` has no manifest or no expert, or ``out_dir`` is not empty.
+        Nothing is left at ``out_dir`` on an error: the copy is written beside it and renamed
+        into place once whole.
     """
     src, dst = Path(run_dir), Path(out_dir)
     manifest = _read_manifest(src)
@@ -60,18 +63,6 @@ def trim_agents(run_dir: str | Path, out_dir: str | Path) -> DDPGHERResult:
         raise TrainingError(f"{dst}: exists and is not an empty directory; give a new one")
     task = resolve_fetch_task(manifest["task"])
     kept = {manifest["expert"]["file"], manifest["medium"]["file"]}
-    for rel in sorted(kept):
-        source = _inside(src, rel, what="checkpoint")
-        if not source.is_file():
-            raise TrainingError(f"{source}: checkpoint listed in {src / MANIFEST_NAME} is missing")
-        model = _load_acting_model(source)
-        for optimizer in (model.actor.optimizer, model.critic.optimizer):
-            optimizer.state.clear()  # Adam's moments: what resuming needs, not acting
-        target = dst / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        _save_model(model, target)
-        if normalization_path(source).is_file():
-            shutil.copyfile(normalization_path(source), normalization_path(target))
     trimmed = copy.deepcopy(manifest)
     trimmed["checkpoints"] = [rec for rec in manifest["checkpoints"] if rec["file"] in kept]
     trimmed["resume"] = None
@@ -80,5 +71,26 @@ def trim_agents(run_dir: str | Path, out_dir: str | Path) -> DDPGHERResult:
         "at": _now(),
         "note": "expert and medium-expert only, optimiser states reset: acts as the original, cannot resume",
     }
-    _write_manifest(dst, trimmed)  # last: the directory is a finished run only once it exists
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))  # renamed into place once whole
+    try:
+        for rel in sorted(kept):
+            source = _inside(src, rel, what="checkpoint")
+            if not source.is_file():
+                raise TrainingError(f"{source}: checkpoint listed in {src / MANIFEST_NAME} is missing")
+            model = _load_acting_model(source)
+            for optimizer in (model.actor.optimizer, model.critic.optimizer):
+                optimizer.state.clear()  # Adam's moments: what resuming needs, not acting
+            target = tmp / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _save_model(model, target)
+            if normalization_path(source).is_file():
+                shutil.copyfile(normalization_path(source), normalization_path(target))
+        _write_manifest(tmp, trimmed)
+        if dst.exists():
+            dst.rmdir()  # empty (checked above)
+        tmp.rename(dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return _result_from_manifest(task, dst, trimmed)
