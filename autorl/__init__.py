@@ -9,9 +9,19 @@ The public API is imported lazily so that ``autorl --help`` does not pay for tor
 from __future__ import annotations
 
 import importlib
+import os as _os
 from typing import Any
 
 from autorl._quiet import quiet as _quiet
+
+# OpenMP threads sleep between parallel regions instead of spinning, unless the user chose
+# otherwise. A worker runs as many torch threads as it has usable cores (``budget.threads:
+# auto``); with libgomp's default spin-wait, every op then waits for the thread that a busy
+# neighbouring process has taken the core from: measured 80x slower (23.7 ms against 0.30 ms for
+# a 100 x 256 by 256 x 256 matmul on 2 threads, one core busy), 0.38 ms with PASSIVE. It must be
+# set before torch loads its OpenMP runtime, so it is done here, before any autorl module imports
+# torch (it has no effect in a process that imported torch before autorl).
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # Every process that imports autorl drops two third-party start-up banners before d3rlpy or
 # gymnasium-robotics can print them: the CLI, each benchmark, the Python API, and the
