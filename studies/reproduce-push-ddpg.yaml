@@ -37,6 +37,11 @@ reproduce:
           behaviour: ddpg-her
           episodes: 2000
           seed: 0
+          # The two agents below are committed (4.5 MB, `autorl trim-agents`), so collecting the
+          # 2,000 episodes trains nothing. They were retrained with these settings on 2026-12-22:
+          # expert 0.95 success at 480k timesteps, as before; medium-expert 310k, 65% of the
+          # time, 0.50. That took 107 min on a loaded core. Drop `agents:` to train them afresh.
+          agents: studies/agents/FetchPushDense-ddpg
           # The paper's agent settings stay at 0.05 success through 980k timesteps here (the
           # 5% of episodes whose block starts on the goal); so did OpenAI's DDPG+HER settings
           # (Plappert et al. 2018: sparse reward, normalised observations, 30% random actions,

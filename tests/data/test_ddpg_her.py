@@ -318,11 +318,25 @@ def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_committed_reach_agents_are_a_finished_run_that_collection_reuses_as_is(tmp_path: Path) -> None:
+def _push_config() -> DDPGHERConfig:
+    import yaml
+
+    from autorl.run import CollectConfig
+
+    spec = yaml.safe_load((ROOT / "studies" / "reproduce-push-ddpg.yaml").read_text())
+    collect = CollectConfig(**spec["reproduce"]["scales"]["cpu"]["dataset"]["collect"])
+    assert collect.agents == "studies/agents/FetchPushDense-ddpg"
+    return collect.ddpg_her_config
+
+
+@pytest.mark.parametrize("task", ["FetchReachDense", "FetchPushDense"])
+def test_committed_agents_are_a_finished_run_that_collection_reuses_as_is(tmp_path: Path, task: str) -> None:
+    """The quickstart's Reach agents (the paper's settings) and Push's (its spec's settings)."""
     agents = tmp_path / "agents"
-    shutil.copytree(COMMITTED_REACH, agents)
+    shutil.copytree(ROOT / "studies" / "agents" / f"{task}-ddpg", agents)
     before = _files(agents)
-    res = train_ddpg_her("FetchReachDense", out_dir=agents, progress=False)  # the paper's settings
+    config = _push_config() if task == "FetchPushDense" else None
+    res = train_ddpg_her(task, config, out_dir=agents, progress=False)
     assert res.reached_target and res.expert_success > 0.9 and res.medium_in_window
     assert 0.6 <= res.medium_fraction <= 0.7
     assert _files(agents) == before  # nothing trained, rewritten or deleted

@@ -73,6 +73,7 @@ def trim_agents(run_dir: str | Path, out_dir: str | Path) -> DDPGHERResult:
     }
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))  # renamed into place once whole
+    tmp.chmod(0o755)  # mkdtemp's 0700 is for secrets; this is a folder to share and commit
     try:
         for rel in sorted(kept):
             source = _inside(src, rel, what="checkpoint")
