@@ -149,12 +149,27 @@ def export_command(
     trial: Annotated[int | None, typer.Option("--trial", help="The trial to export (a COMPLETE one).")] = None,
     best: Annotated[bool, typer.Option("--best", help="Export the study's best trial (by its tuning score).")] = False,
     force: Annotated[bool, typer.Option("--force", help="Write into a non-empty --out directory.")] = False,
+    all_seeds: Annotated[
+        bool,
+        typer.Option(
+            "--all-seeds", help="A trial of several training seeds: export each seed's policy into --out/seed-<j>/."
+        ),
+    ] = False,
+    member: Annotated[
+        int | None,
+        typer.Option(
+            "--member", help="A trial of several training seeds: export this seed member (default: the best-tuned)."
+        ),
+    ] = None,
     storage: StorageOpt = DEFAULT_STORAGE,
     artifacts: ArtifactsOpt = None,
     spec: SpecOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Export a trial: its policy (d3rlpy's .d3), its CVAE weights and a model card.
+
+    A trial of several training seeds exports the seed with the best tuning score (the card lists
+    every seed's scores); --all-seeds exports each one.
 
     `autorl evaluate DIR/policy.d3` evaluates the export; d3rlpy.load_learnable loads it.
 
@@ -166,11 +181,19 @@ def export_command(
     refuse_overwrite({"--out": out}, {"--storage": sqlite_path(storage), "--artifacts": artifacts, "--spec": spec})
     s, sp = open_study(study, storage=storage, artifacts=artifacts, spec_file=spec)
     refuse_overwrite({"--out": out}, {"the artifact store": sp.artifacts_dir})
-    path = export_trial(s, sp, trial=trial, best=best, out_dir=out, force=force)
+    path = export_trial(s, sp, trial=trial, best=best, out_dir=out, force=force, member=member, all_seeds=all_seeds)
+    import json
+
+    if all_seeds:
+        dirs = sorted(p for p in path.iterdir() if p.is_dir() and p.name.startswith("seed-"))
+        if json_out:
+            cards = {d.name: json.loads((d / "model_card.json").read_text(encoding="utf-8")) for d in dirs}
+            print_json({"out_dir": str(path), "model_cards": cards})
+            return
+        typer.echo(f"wrote {len(dirs)} seeds' policy.d3, cvae.pt, cvae.json and model_card.json in {path}/seed-*/")
+        return
     card = (path / "model_card.json").read_text(encoding="utf-8")
     if json_out:
-        import json
-
         print_json({"out_dir": str(path), "model_card": json.loads(card)})
         return
     typer.echo(f"wrote {path}/policy.d3, cvae.pt, cvae.json and model_card.json")

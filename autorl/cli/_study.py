@@ -9,6 +9,12 @@ import typer
 
 from autorl.cli._app import app, cli_errors, fail, print_json
 
+_Seeds = Annotated[
+    int | None,
+    typer.Option(
+        help="Training seeds per trial, trained as members of one batch (budget.seeds_per_trial; --batch a multiple)."
+    ),
+]
 _PROXY_HELP = "HOST:PORT of an `autorl storage-proxy` serving --storage: Optuna's calls go through it (storage.proxy)."
 
 # the compute options `optimize` and `worker` share (each overrides the spec's budget field)
@@ -95,6 +101,14 @@ def _print_summary(summary: dict[str, Any]) -> None:
         "best params",
         ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary["best_params"].items()),
     )
+    seeds = summary.get("best_seeds")
+    if seeds:
+        values = ", ".join("failed" if v is None else f"{v:.4f}" for v in seeds["seed_values"] or [])
+        ci = seeds.get("seed_value_ci95")
+        table.add_row(
+            f"best trial's {len(seeds['seed_values'] or [])} seeds ({seeds['seed_aggregate']})",
+            values + ("" if not ci else f"; 95% CI of the mean {ci[0]:.4f} … {ci[1]:.4f}"),
+        )
     ratio = c["cost_ratio_vs_coupled"]
     table.add_row(
         "seconds: this study vs the same trials as stock PLAS",
@@ -152,6 +166,7 @@ def optimize(
     precision: _Precision = None,
     threads: _Threads = None,
     reproducible: _Reproducible = None,
+    seeds_per_trial: _Seeds = None,
     storage: Annotated[str | None, typer.Option(help="SQLAlchemy URL overriding the spec's.")] = None,
     storage_proxy: Annotated[str | None, typer.Option(help=_PROXY_HELP)] = None,
     study_name: Annotated[str | None, typer.Option(help="Study name overriding the spec's.")] = None,
@@ -175,7 +190,12 @@ def optimize(
 
     s = _with_proxy(
         load_spec(spec).with_compute(
-            batch=batch, precision=precision, device=device, threads=_threads(threads), reproducible=reproducible
+            batch=batch,
+            precision=precision,
+            device=device,
+            threads=_threads(threads),
+            reproducible=reproducible,
+            seeds_per_trial=seeds_per_trial,
         ),
         storage_proxy,
     )
@@ -231,6 +251,7 @@ def worker(
     precision: _Precision = None,
     threads: _Threads = None,
     reproducible: _Reproducible = None,
+    seeds_per_trial: _Seeds = None,
     allow_spec_change: Annotated[
         bool,
         typer.Option(
@@ -250,7 +271,12 @@ def worker(
 
     s = _with_proxy(
         load_spec(spec).with_compute(
-            batch=batch, precision=precision, device=device, threads=_threads(threads), reproducible=reproducible
+            batch=batch,
+            precision=precision,
+            device=device,
+            threads=_threads(threads),
+            reproducible=reproducible,
+            seeds_per_trial=seeds_per_trial,
         ),
         storage_proxy,
     )

@@ -220,6 +220,13 @@ class BatchedRunner:
                 done.append((s, self._finish(s, stop_reason="callback")))
         return done
 
+    def stop(self, slot: int) -> RunRecord:
+        """Stop a live member now (between :meth:`advance` calls; e.g. the other seeds of a pruned
+        trial): its record, stopped as by its ``on_eval``; the slot is free again."""
+        if slot not in self._members:
+            raise TrainingError(f"slot {slot} holds no live member")
+        return self._finish(slot, stop_reason="callback")
+
     def _evaluate(self, slots: list[int]) -> list[EvaluationResult]:
         assert self._plas is not None
         plas = self._plas

@@ -25,6 +25,7 @@ from autorl.study._objective import Objective, SearchSpace
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
 from autorl.study._space import suggest
 from autorl.study._spec import StudySpec, load_spec, parse_spec
+from autorl.study._trials import aggregate, member_seeds
 from autorl.study.outputs import (
     KeepPolicies,
     RetrainResult,
@@ -58,6 +59,7 @@ __all__ = [
     "TestRow",
     "TestSummary",
     "TrialCompute",
+    "aggregate",
     "annotate_study",
     "compute_report",
     "evaluate_kept_policy",
@@ -66,6 +68,7 @@ __all__ = [
     "join_study",
     "load_kept_policy",
     "load_spec",
+    "member_seeds",
     "no_complete_reason",
     "open_study",
     "optimize",

@@ -49,15 +49,15 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TypeVar
 
 import optuna
 from optuna.trial import TrialState
 
 from autorl._optuna_compat import study_storage, trial_id
-from autorl.policy import PrecisionChoice, usable_cores
-from autorl.run import BatchedRunner, CVAEUse, RunSpec, prepare_cvae
+from autorl.policy import EvaluationResult, PrecisionChoice, usable_cores
+from autorl.run import BatchedRunner, CVAEUse, RunRecord, RunSpec, prepare_cvae
 from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
 from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
 
@@ -70,11 +70,30 @@ _Build = Callable[[], tuple[CVAEUse, float]]
 
 @dataclass(eq=False)
 class _Asked:
+    """A trial in the batch: its ``budget.seeds_per_trial`` members (one run per training seed)."""
+
     trial: optuna.Trial
-    spec: RunSpec
+    specs: tuple[RunSpec, ...]
     cvae: CVAEUse
     distill_seconds: float
     reporter: TrialReporter
+    slots: dict[int, int] = field(default_factory=dict)
+    """Live members: slot → member index."""
+    results: dict[int, tuple[int, EvaluationResult]] = field(default_factory=dict)
+    """Member index → its evaluation of this boundary, reported (aggregated) once the batch has advanced."""
+    records: dict[int, RunRecord] = field(default_factory=dict)
+    """Member index → its finished run."""
+
+    @property
+    def spec(self) -> RunSpec:
+        return self.specs[0]
+
+    def collector(self, member: int) -> Callable[[int, EvaluationResult], bool]:
+        def on_eval(step: int, result: EvaluationResult) -> bool:
+            self.results[member] = (step, result)
+            return False  # the trial's prune decision is taken on all its seeds, after the batch advanced
+
+        return on_eval
 
 
 class TrialHeartbeats:
@@ -173,8 +192,9 @@ def optimize_batched(
     beats = TrialHeartbeats(on_db)
     keep = spec.storage.keep
     pruner = PolicyPruner(objective.registry.store, keep, log=say) if keep.keeps_any else None
-    live: dict[int, _Asked] = {}
+    live: dict[int, _Asked] = {}  # slot → its trial (a trial of S seeds holds S slots)
     waiting: list[_Asked] = []
+    seeds = spec.budget.seeds_per_trial
     told = 0  # trials this worker has finished: until the first is, it trains alone (a first value early)
     deadline = None if timeout is None else time.monotonic() + timeout
 
@@ -183,7 +203,8 @@ def optimize_batched(
     def budget_left(extra: int = 0) -> bool:
         if deadline is not None and time.monotonic() >= deadline:
             return False
-        return spent_trials(study) + len(live) + len(waiting) + len(ready) + extra < n_trials
+        running = len(set(map(id, live.values())))
+        return spent_trials(study) + running + len(waiting) + len(ready) + extra < n_trials
 
     def ask_trial() -> tuple[optuna.Trial, RunSpec] | None:
         if before_ask is not None:
@@ -219,7 +240,8 @@ def optimize_batched(
             _fail(study, beats, trial, exc, url=objective.storage_url, log=say)
             return None
         objective.record_cvae(trial, cvae)
-        return _Asked(trial, run_spec, cvae, distill_seconds, objective.reporter(trial, run_spec))
+        specs = objective.member_specs(trial, run_spec)
+        return _Asked(trial, specs, cvae, distill_seconds, objective.reporter(trial, run_spec))
 
     def ask() -> _Asked | None:
         asked = ask_trial()
@@ -230,7 +252,7 @@ def optimize_batched(
         asked), and with two or more cores their distinct latent spaces trained side by side; the
         others' CVAEs are prepared when they are placed."""
         asked: list[tuple[optuna.Trial, RunSpec]] = []
-        while len(asked) < batch and budget_left(len(asked)):
+        while len(asked) < batch // seeds and budget_left(len(asked)):
             item = ask_trial()
             if item is not None:
                 asked.append(item)
@@ -263,30 +285,60 @@ def optimize_batched(
             pool.shutdown(wait=True, cancel_futures=True)
         return [(t, r, builds.get(t.number)) for t, r in asked]
 
+    def fits(item: _Asked) -> bool:  # a trial's seeds start together: it needs S free slots
+        return runner.free_slots() >= len(item.specs) and runner.fits(item.spec, item.cvae)
+
     def place(item: _Asked) -> None:
-        slot = runner.add(item.spec, item.cvae, distill_seconds=item.distill_seconds, on_eval=item.reporter)
-        live[slot] = item
+        for j, member in enumerate(item.specs):  # the distillation was the trial's, paid once
+            slot = runner.add(
+                member, item.cvae, distill_seconds=item.distill_seconds if j == 0 else 0.0, on_eval=item.collector(j)
+            )
+            item.slots[slot] = j
+            live[slot] = item
+
+    def settle(before: dict[int, _Asked], done: list[tuple[int, RunRecord]]) -> list[_Asked]:
+        """After an advance (``before``: the slots live when it started): record who finished, report each
+        trial's seeds aggregated and prune all of a pruned trial's seeds at once, in the order the trials
+        were placed (the runner evaluates in that order, so one-seed trials report as they always have); returns
+        the trials whose every member has finished."""
+        for slot, record in done:
+            item = live.pop(slot)
+            item.records[item.slots.pop(slot)] = record
+        finished: list[_Asked] = []
+        for item in dict.fromkeys(before.values()):
+            if item.results:
+                steps = {step for step, _ in item.results.values()}
+                assert len(steps) == 1, f"trial {item.trial.number}: its seeds evaluated at different steps {steps}"
+                results = [item.results[j][1] for j in sorted(item.results)]
+                item.results.clear()
+                if item.reporter.report_members(steps.pop(), results):
+                    for slot in sorted(item.slots):  # pruned: every seed of the trial stops now
+                        item.records[item.slots.pop(slot)] = runner.stop(slot)
+                        live.pop(slot)
+            if not item.slots:
+                finished.append(item)
+        return finished
 
     try:
         while True:
             if not live and waiting:  # the last batch drained: the waiting trials start the next one
-                while waiting and runner.fits(waiting[0].spec, waiting[0].cvae):
+                while waiting and fits(waiting[0]):
                     place(waiting.pop(0))
             if batch > 1 and not told and not (live or waiting or ready):
                 ready = first_round()
-            while ready and not waiting and runner.free_slots() > 0 and (told or not live):
+            while ready and not waiting and runner.free_slots() >= seeds and (told or not live):
                 item = prepared(*ready.pop(0))
                 if item is None:
                     continue
-                if runner.fits(item.spec, item.cvae):
+                if fits(item):
                     place(item)
                 else:
                     waiting.append(item)
-            while not (waiting or ready) and runner.free_slots() > 0 and (told or not live) and budget_left():
+            while not (waiting or ready) and runner.free_slots() >= seeds and (told or not live) and budget_left():
                 item = ask()
                 if item is None:
                     continue
-                if runner.fits(item.spec, item.cvae):
+                if fits(item):
                     place(item)
                 else:
                     waiting.append(item)  # another architecture: it starts once this batch drains
@@ -294,11 +346,12 @@ def optimize_batched(
                 if waiting or ready:
                     continue
                 break
-            for slot, record in runner.advance():
-                item = live.pop(slot)
+            before = dict(live)
+            for item in settle(before, runner.advance()):
                 told += 1
+                records = [item.records[j] for j in range(len(item.specs))]
                 try:
-                    value = objective.account(item.trial, record, pruned_at=item.reporter.pruned_at)
+                    value = objective.account_members(item.trial, records, pruned_at=item.reporter.pruned_at)
                 except optuna.TrialPruned as exc:
                     _tell(study, beats, item.trial, state=TrialState.PRUNED, why=str(exc), log=say)
                 except Exception as exc:
@@ -308,7 +361,8 @@ def optimize_batched(
                 if pruner is not None:
                     pruner(on_db, item.trial)  # type: ignore[arg-type]
     finally:
-        unfinished = [*(i.trial for i in live.values()), *(i.trial for i in waiting), *(t for t, _, _ in ready)]
+        running = list(dict.fromkeys(i.trial for i in live.values()))
+        unfinished = [*running, *(i.trial for i in waiting), *(t for t, _, _ in ready)]
         for trial in unfinished:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):
                 _tell(study, beats, trial, state=TrialState.FAIL, why="worker stopped", log=say)

@@ -65,6 +65,9 @@ def spec_identity(spec: StudySpec) -> dict[str, Any]:
         data.pop(runtime, None)
     storage = data.pop("storage", {}) or {}
     data["budget"] = {k: spec.budget.resolved(k) for k in _TRIAL_BUDGET}
+    if spec.budget.seeds_per_trial != 1:  # a trial is then S members: it changes what a trial does
+        data["budget"]["seeds_per_trial"] = spec.budget.seeds_per_trial
+        data["budget"]["seed_aggregate"] = spec.budget.seed_aggregate  # (absent at S = 1: old hashes hold)
     data["storage"] = {k: storage.get(k) for k in _SHARED_STORAGE}
     return data
 

@@ -21,13 +21,18 @@ The study's compute saved is a query over the ledger:
 An ``fqe`` objective's FQE fits are part of the evaluation seconds and also shown apart
 (``ope_seconds``).
 
+A trial of S training seeds (``budget.seeds_per_trial``) is one row of its S members' compute
+summed (:meth:`TrialCompute.from_records`): its policy and evaluation seconds, and as coupled
+equivalent S stock trials, each with its own warm-up; ``seeds`` says S (``NULL``: one seed).
+
 Columns added after a table was first created (``planned_policy_steps``,
-``reference_policy_seconds``, ``ope_seconds``) are added to an older table when it is opened (``NULL`` in its old
+``reference_policy_seconds``, ``ope_seconds``, ``seeds``) are added to an older table when it is opened (``NULL`` in its old
 rows, which are then priced as before).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
@@ -68,6 +73,7 @@ trial_compute = sa.Table(
     sa.Column("planned_policy_steps", sa.Integer, nullable=True),
     sa.Column("reference_policy_seconds", sa.Float, nullable=True),
     sa.Column("ope_seconds", sa.Float, nullable=True),
+    sa.Column("seeds", sa.Integer, nullable=True),
     sa.Column("recorded_at", sa.Float, nullable=False),
     sa.UniqueConstraint("study_name", "trial_number", name="uq_autorl_trial_compute"),
 )
@@ -104,7 +110,7 @@ def ensure_tables(engine: sa.Engine) -> None:
     retrying("adding the ledger's new columns", lambda: _add_missing_columns(engine))
 
 
-_ADDED_COLUMNS = ("planned_policy_steps", "reference_policy_seconds", "ope_seconds")
+_ADDED_COLUMNS = ("planned_policy_steps", "reference_policy_seconds", "ope_seconds", "seeds")
 
 
 def _add_missing_columns(engine: sa.Engine) -> None:
@@ -151,6 +157,8 @@ class TrialCompute:
     """Its policy steps at stock single-trial PLAS's rate (batched trials; ``None``: = policy_seconds)."""
     ope_seconds: float | None = None
     """Of ``eval_seconds``, the FQE fits of an ``fqe`` objective (``None``: none, or an older row)."""
+    seeds: int | None = None
+    """Training seeds the row sums (``budget.seeds_per_trial``; ``None``: one)."""
 
     @property
     def actual_seconds(self) -> float:
@@ -190,6 +198,34 @@ class TrialCompute:
             if record.reference_step_seconds is None
             else record.single_trial_policy_seconds,
             ope_seconds=record.ope_seconds or None,
+        )
+
+    @classmethod
+    def from_records(cls, records: list[RunRecord], *, study_name: str, trial_number: int, state: str) -> TrialCompute:
+        """The ledger row of a trial of several training seeds: its members' compute summed.
+
+        The CVAE (one per trial, shared by its seeds) is counted once, from the first member; the
+        policy steps, planned steps, policy, single-trial-reference, evaluation and FQE seconds are
+        the members' sums, so the coupled equivalent prices one stock trial per seed."""
+        rows = [cls.from_record(r, study_name=study_name, trial_number=trial_number, state=state) for r in records]
+        if len(rows) == 1:
+            return rows[0]
+        first = rows[0]
+
+        def total(name: str) -> Any:
+            values = [getattr(r, name) for r in rows]
+            return None if any(v is None for v in values) else sum(values)
+
+        return dataclasses.replace(
+            first,
+            distill_seconds=first.distill_seconds,
+            policy_steps=sum(r.policy_steps for r in rows),
+            policy_seconds=sum(r.policy_seconds for r in rows),
+            eval_seconds=sum(r.eval_seconds for r in rows),
+            planned_policy_steps=total("planned_policy_steps"),
+            reference_policy_seconds=total("reference_policy_seconds"),
+            ope_seconds=total("ope_seconds") or None,
+            seeds=len(rows),
         )
 
     def to_dict(self) -> dict[str, Any]:

@@ -16,9 +16,11 @@ CONVENTIONS.md habit 6: the objective only orchestrates. Each trial
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, Literal
 
+import numpy as np
 import optuna
 from optuna.trial import TrialState
 
@@ -35,8 +37,8 @@ from autorl.run import CVAEUse, DatasetCache, RunRecord, RunSpec, run
 from autorl.study._ledger import Ledger, TrialCompute
 from autorl.study._optuna import uses_wilcoxon
 from autorl.study._spec import StudySpec
-from autorl.study._trials import SearchSpace, build_run_spec, suggest_trial, tuning_evaluation
-from autorl.study.outputs import FAIL_REASON_ATTR, keep_policy
+from autorl.study._trials import SearchSpace, aggregate, build_run_spec, member_seeds, suggest_trial, tuning_evaluation
+from autorl.study.outputs import FAIL_REASON_ATTR, SEEDS_ATTR, keep_policy, keep_seed_policies
 
 __all__ = ["Objective", "SearchSpace", "TrialReporter", "fail_reason", "spent_trials"]
 
@@ -209,6 +211,7 @@ class Objective:
             log=self._log,
             objective=self.spec.objective.kind,
             success=self.has_success,
+            how=self.spec.budget.seed_aggregate,
         )
 
     @property
@@ -254,12 +257,108 @@ class Objective:
             keep_policy(trial, record.policy, artifact_store=self.registry.store, config=record.spec.policy)
         return objective_value(final, self.spec.objective.kind)
 
+    def member_specs(self, trial: optuna.Trial, run_spec: RunSpec) -> tuple[RunSpec, ...]:
+        """The runs of a trial's ``budget.seeds_per_trial`` members: ``run_spec`` with each member's
+        training seed (:func:`~autorl.study.member_seeds`; member 0's is ``run_spec.seed``)."""
+        seeds = member_seeds(self.spec, trial.number)
+        if len(seeds) > 1:
+            trial.set_user_attr(SEEDS_ATTR, list(seeds))
+        return tuple(dataclasses.replace(run_spec, seed=seed) for seed in seeds)
+
+    def account_members(self, trial: optuna.Trial, records: list[RunRecord], *, pruned_at: int | None) -> float:
+        """:meth:`account` of a trial of several training seeds (one record per member, in member order).
+
+        A member whose loss went non-finite fails its seed, not the trial: its value is ``None`` in
+        ``seed_values``, its reason in ``seed_failures``, and the trial's value aggregates the seeds
+        that finished (every report the pruner saw did so too). Only when every seed failed is the
+        trial pruned, as a one-seed trial is on a non-finite loss. User attrs besides the one-seed
+        ones: ``seeds``, ``seed_values``, ``seed_aggregate``, ``seed_value_std``, ``seed_value_ci95``
+        (Student-t 95% interval of the mean), ``seed_failures``, ``policy_artifact_ids`` (one per
+        seed; ``policy_artifact_id`` is the seed with the best tuning value, ``policy_seed`` its seed).
+        """
+        if len(records) == 1:
+            return self.account(trial, records[0], pruned_at=pruned_at)
+        first = next((r for r in records if r.non_finite is None), records[0])
+        self.record_cvae(trial, first.cvae)
+        failures = [r.non_finite for r in records]
+        trial.set_user_attr("seed_failures", failures if any(failures) else None)
+        trial.set_user_attr(SEEDS_ATTR, [r.spec.seed for r in records])
+        finished = [r for r in records if r.non_finite is None]
+        if not finished:
+            why = f"non-finite loss in every seed: {failures[0]}"
+            trial.set_user_attr("pruned_reason", why)
+            self._record_members(trial, records, "pruned")
+            raise optuna.TrialPruned(why)
+        trial.set_user_attr("policy_steps", max(r.policy_steps for r in finished))
+        trial.set_user_attr("policy_seconds", sum(r.policy_seconds for r in records))
+        trial.set_user_attr("eval_seconds", sum(r.eval_seconds for r in records))
+        compute = self._record_members(trial, records, "pruned" if pruned_at is not None else "complete")
+        trial.set_user_attr("cvae_seconds_saved", compute.cvae_seconds_saved)
+        trial.set_user_attr("coupled_equivalent_seconds", compute.coupled_equivalent_seconds)
+        kind, how = self.spec.objective.kind, self.spec.budget.seed_aggregate
+        finals = [r.final_eval for r in records]
+        values = [
+            None if f is None or r.non_finite is not None else objective_value(f, kind)
+            for r, f in zip(records, finals, strict=True)
+        ]
+        scored = [v for v in values if v is not None]
+        trial.set_user_attr("seed_values", values)
+        trial.set_user_attr("seed_aggregate", how)
+        if scored:
+            trial.set_user_attr("seed_value_std", float(np.std(scored, ddof=1)) if len(scored) > 1 else None)
+            trial.set_user_attr("seed_value_ci95", seed_interval(scored))
+        episodes = [f for r, f in zip(records, finals, strict=True) if f is not None and r.non_finite is None]
+        if episodes and all(f.has_episodes for f in episodes):
+            if self.has_success:
+                trial.set_user_attr("success_rate", float(np.mean([f.success_rate for f in episodes])))
+            trial.set_user_attr("reward_std", float(np.mean([f.reward_std for f in episodes])))
+            trial.set_user_attr("env_reward", aggregate([f.reward_mean for f in episodes], how))
+        if episodes and all(f.ope is not None for f in episodes):
+            opes = [f.ope for f in episodes if f.ope is not None]
+            soft = [o.soft_opc for o in opes if o.soft_opc is not None]
+            trial.set_user_attr("fqe_value", aggregate([o.value for o in opes], how))
+            trial.set_user_attr("soft_opc", float(np.mean(soft)) if len(soft) == len(opes) else None)
+            trial.set_user_attr("ope_seconds", sum(r.ope_seconds for r in finished))
+        trial.set_user_attr("policy_config", first.spec.policy.to_dict())
+        if pruned_at is not None:
+            raise optuna.TrialPruned(f"pruned at step {pruned_at}")
+        if not scored:
+            raise RuntimeError("the run returned no final evaluation")
+        keep = self.spec.storage.keep
+        if keep.keeps_any:  # COMPLETE trials only (DESIGN.md §8): every seed's policy, the best one first
+            keep_seed_policies(
+                trial,
+                [None if v is None else r.policy for r, v in zip(records, values, strict=True)],
+                values,
+                artifact_store=self.registry.store,
+                config=first.spec.policy,
+            )
+        return float(aggregate(scored, how))
+
+    def _record_members(self, trial: optuna.Trial, records: list[RunRecord], state: str) -> TrialCompute:
+        row = TrialCompute.from_records(
+            records, study_name=trial.study.study_name, trial_number=trial.number, state=state
+        )
+        self.ledger.record(row)
+        return row
+
     def _record(self, trial: optuna.Trial, record: RunRecord, state: str) -> TrialCompute:
         row = TrialCompute.from_record(
             record, study_name=trial.study.study_name, trial_number=trial.number, state=state
         )
         self.ledger.record(row)
         return row
+
+
+def seed_interval(values: list[float]) -> list[float] | None:
+    """The Student-t 95% confidence interval of the mean of per-seed values (``None`` for one value)."""
+    if len(values) < 2:
+        return None
+    from scipy import stats
+
+    a = np.asarray(values, dtype=np.float64)
+    half = float(stats.t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / np.sqrt(len(a)))
+    return [float(a.mean()) - half, float(a.mean()) + half]
 
 
 def objective_value(result: EvaluationResult, kind: str) -> float:
@@ -287,8 +386,10 @@ class TrialReporter:
         log: Callable[[str], None],
         objective: str = "env",
         success: bool = True,
+        how: Literal["mean", "median", "iqm"] = "mean",
     ) -> None:
         self.trial = trial
+        self.how = how
         self.objective = objective
         self.success = success
         self.steps = steps
@@ -298,21 +399,39 @@ class TrialReporter:
         self.pruned_at: int | None = None
 
     def __call__(self, step: int, result: EvaluationResult) -> bool:
+        return self.report_members(step, [result])
+
+    def report_members(self, step: int, results: list[EvaluationResult]) -> bool:
+        """Report the evaluation at ``step`` of a trial's live seeds (one result per seed), their values
+        aggregated (``budget.seed_aggregate``; one seed: its value), and ask whether to prune.
+
+        With WilcoxonPruner the per-episode rewards are aggregated episode by episode (the seeds
+        were evaluated on the same env seeds, so the pairing across trials holds)."""
         trial = self.trial
         if self.wilcoxon:
-            flat = result.episode_rewards.reshape(-1)
+            flat = aggregate([r.episode_rewards.reshape(-1) for r in results], self.how)
+            flat = np.atleast_1d(np.asarray(flat, dtype=np.float64))
             for i, value in enumerate(flat):
                 trial.report(float(value), self.n_evals * flat.size + i)
         else:
-            trial.report(objective_value(result, self.objective), step)
+            trial.report(aggregate([objective_value(r, self.objective) for r in results], self.how), step)
         self.n_evals += 1
         parts = []
-        if result.ope is not None:
-            parts.append(f"fqe {result.ope.value:.3f}")
-        if result.has_episodes:
-            parts.append(f"reward {result.reward_mean:.3f} ± {result.reward_std:.3f}")
-            if self.success:
-                parts.append(f"success {result.success_rate:.2f}")
+        if len(results) == 1:
+            result = results[0]
+            if result.ope is not None:
+                parts.append(f"fqe {result.ope.value:.3f}")
+            if result.has_episodes:
+                parts.append(f"reward {result.reward_mean:.3f} ± {result.reward_std:.3f}")
+                if self.success:
+                    parts.append(f"success {result.success_rate:.2f}")
+        else:
+            values = [objective_value(r, self.objective) for r in results]
+            shown = ", ".join(f"{v:.3f}" for v in values)
+            name = "fqe" if self.objective == "fqe" else "reward"
+            parts.append(f"{name} {aggregate(values, self.how):.3f} ({self.how} of {len(values)} seeds: {shown})")
+            if self.success and all(r.has_episodes for r in results):
+                parts.append(f"success {float(np.mean([r.success_rate for r in results])):.2f}")
         self.log(f"trial {trial.number}: step {step}/{self.steps} {' '.join(parts)}")
         if trial.should_prune():
             self.pruned_at = step

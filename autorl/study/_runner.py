@@ -532,6 +532,9 @@ class StudySummary:
     """Why the study has no COMPLETE trial (:func:`~autorl.study.no_complete_reason`); None when it has one."""
     failure: str | None = None
     """The error most FAIL trials ended with (their ``fail_reason``); None when none failed by an error."""
+    best_seeds: dict[str, Any] | None = None
+    """A study of several training seeds per trial: the best trial's per-seed values, their spread and
+    95% interval, and how they were aggregated (None for one seed per trial)."""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -540,9 +543,23 @@ class StudySummary:
 def summarize_study(study: optuna.Study, storage_url: str) -> StudySummary:
     trials = study.get_trials(deepcopy=False)
     by = {s: sum(1 for t in trials if t.state == s) for s in TrialState}
+    best_seeds = None
     try:
         best = study.best_trial
         best_value, best_params = best.value, dict(best.params)
+        if isinstance(best.user_attrs.get("seed_values"), list):
+            a = best.user_attrs
+            best_seeds = {
+                k: a.get(k)
+                for k in (
+                    "seeds",
+                    "seed_values",
+                    "seed_aggregate",
+                    "seed_value_std",
+                    "seed_value_ci95",
+                    "seed_failures",
+                )
+            }
     except ValueError:
         best_value, best_params = None, {}
     return StudySummary(
@@ -558,4 +575,5 @@ def summarize_study(study: optuna.Study, storage_url: str) -> StudySummary:
         data=study.user_attrs.get(DATA_ATTR),
         no_complete=no_complete_reason(study),
         failure=failure_cause([t for t in trials if t.state == TrialState.FAIL]),
+        best_seeds=best_seeds,
     )

@@ -100,6 +100,27 @@ class BudgetSpec(_Spec):
     reproducible: bool = False
     """One worker on fixed threads (``threads``, default 1), so that a seeded study gives identical
     trials run after run and on any machine (``--reproducible``)."""
+    seeds_per_trial: int = Field(default=1, ge=1, le=1024)
+    """S: training seeds per trial (``--seeds-per-trial``). Each trial trains S members of its
+    configuration on its one CVAE, in one batch (``batch`` must be a multiple of S); member 0 uses
+    the study's ``seed`` (so S = 1 is every earlier study), member j ≥ 1 a seed derived from the
+    study seed, the trial number and j (:func:`~autorl.study.member_seeds`). The sampler and pruner
+    see the members' values aggregated (``seed_aggregate``)."""
+    seed_aggregate: Literal["mean", "median", "iqm"] = "mean"
+    """How a trial's S per-seed values become its value (and each intermediate report): their
+    mean, median, or interquartile mean (Agarwal et al. 2021; the mean of the middle 50%)."""
+
+    @model_validator(mode="after")
+    def _seeds(self) -> BudgetSpec:
+        s, k = self.seeds_per_trial, self.batch
+        if s > 1 and (k < s or k % s):
+            fix = (
+                f"set budget.batch to a multiple of {s} (e.g. {s * max(1, k // s)})"
+                if k >= s
+                else (f"set budget.batch ≥ {s} (--batch {s})")
+            )
+            raise ValueError(f"seeds_per_trial: {s} seeds of a trial train as members of one batch of {k}; {fix}")
+        return self
 
     @field_validator("threads", mode="before")
     @classmethod
@@ -476,15 +497,17 @@ class StudySpec(_Spec):
         device: str | None = None,
         threads: int | str | None = None,
         reproducible: bool | None = None,
+        seeds_per_trial: int | None = None,
     ) -> StudySpec:
-        """A copy with the budget's batch size, precision, device, threads or reproducible mode
-        replaced (``--batch`` etc.)."""
+        """A copy with the budget's batch size, precision, device, threads, reproducible mode or
+        seeds per trial replaced (``--batch`` etc.)."""
         given = (
             ("batch", batch),
             ("precision", precision),
             ("device", device),
             ("threads", threads),
             ("reproducible", reproducible),
+            ("seeds_per_trial", seeds_per_trial),
         )
         changes = {k: v for k, v in given if v is not None}
         if not changes:

@@ -19,10 +19,53 @@ from autorl.run import RunSpec
 from autorl.study._space import suggest
 from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
 
-__all__ = ["SearchSpace", "build_run_spec", "suggest_trial", "tuning_evaluation"]
+__all__ = ["SearchSpace", "aggregate", "build_run_spec", "member_seeds", "suggest_trial", "tuning_evaluation"]
 
 SearchSpace = Callable[[optuna.Trial], dict[str, Any]]
 """A user's policy/critic space: returns ``PolicyConfig`` keyword arguments for a trial."""
+
+
+def member_seeds(spec: StudySpec, trial_number: int) -> tuple[int, ...]:
+    """The training seeds of a trial's ``budget.seeds_per_trial`` members.
+
+    Member 0 trains with the study's ``seed``, as every trial of a study with one seed per trial
+    does (so S = 1 reproduces earlier studies); member j ≥ 1 with a seed drawn by numpy's
+    ``SeedSequence`` from (study seed, trial number, j): distinct across members and trials, and
+    the same on every machine and worker.
+
+    Example:
+        >>> from autorl.study import StudySpec
+        >>> spec = StudySpec(name="s", task="FetchReachDense", seed=0, budget={"batch": 3, "seeds_per_trial": 3})
+        >>> member_seeds(spec, 7)[0], len(set(member_seeds(spec, 7)))
+        (0, 3)
+    """
+    import numpy as np
+
+    seeds = [spec.seed]
+    for j in range(1, spec.budget.seeds_per_trial):
+        state = np.random.SeedSequence([spec.seed, trial_number, j]).generate_state(1, dtype=np.uint32)
+        seeds.append(int(state[0]) & 0x7FFFFFFF)
+    return tuple(seeds)
+
+
+def aggregate(values: Any, how: Literal["mean", "median", "iqm"] = "mean", axis: int = 0) -> Any:
+    """Members' values aggregated along ``axis`` (``budget.seed_aggregate``): mean, median, or
+    interquartile mean (the mean of the middle 50%, ``scipy.stats.trim_mean(…, 0.25)``; with fewer than
+    4 values it trims nothing, so it is their mean). Returns a float for 1-d input, else an array."""
+    import numpy as np
+
+    a = np.asarray(values, dtype=np.float64)
+    if how == "mean":
+        out = a.mean(axis=axis)
+    elif how == "median":
+        out = np.median(a, axis=axis)
+    elif how == "iqm":
+        from scipy.stats import trim_mean
+
+        out = trim_mean(a, 0.25, axis=axis)
+    else:  # pragma: no cover - the spec validates it
+        raise ValueError(f"unknown aggregate {how!r}")
+    return float(out) if np.ndim(out) == 0 else out
 
 
 def tuning_evaluation(spec: StudySpec, *, vectorization: Literal["auto", "sync", "async"] = "auto") -> EvaluationConfig:

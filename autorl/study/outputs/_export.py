@@ -36,11 +36,14 @@ from autorl.study._trials import build_run_spec, suggest_trial, tuning_evaluatio
 from autorl.study.outputs._heldout import TEST_ATTRS
 from autorl.study.outputs._keep import (
     POLICY_CONFIG_ATTR,
+    POLICY_MEMBER_ATTR,
+    SEEDS_ATTR,
     artifact_store_for,
     fresh_trials,
     kept_policy_id,
     load_kept_policy,
     no_complete_reason,
+    seed_policy_ids,
     top_trials,
 )
 
@@ -205,6 +208,33 @@ def _scores(trial: FrozenTrial, spec: StudySpec) -> dict[str, Any]:
     }
 
 
+def _members(ids: list[str | None]) -> str:
+    return ", ".join(str(j) for j, i in enumerate(ids) if i is not None) or "none"
+
+
+def _seeds_card(trial: FrozenTrial, spec: StudySpec, chosen: int | None) -> dict[str, Any]:
+    """The model card's ``seeds``: which of the trial's training seeds this policy is, and every seed's scores."""
+    a = trial.user_attrs
+    seeds = list(a.get(SEEDS_ATTR) or [])
+    values = list(a.get("seed_values") or [None] * len(seeds))
+    tests = list(a.get("test_seed_rewards") or [None] * len(seeds))
+    best = a.get(POLICY_MEMBER_ATTR)
+    return {
+        "exported_member": chosen,
+        "why": "the seed with the best tuning score" if chosen == best else "chosen with --member",
+        "aggregate": spec.budget.seed_aggregate,
+        "members": [
+            {
+                "member": j,
+                "seed": seed,
+                "tuning_value": values[j] if j < len(values) else None,
+                "test_reward_mean": tests[j] if j < len(tests) else None,
+            }
+            for j, seed in enumerate(seeds)
+        ],
+    }
+
+
 def export_trial(
     study: optuna.Study,
     spec: StudySpec,
@@ -214,8 +244,15 @@ def export_trial(
     out_dir: str | os.PathLike[str],
     force: bool = False,
     artifact_store: ArtifactStore | str | os.PathLike[str] | None = None,
+    member: int | None = None,
+    all_seeds: bool = False,
 ) -> Path:
     """Write a trial's policy, CVAE and model card into ``out_dir``; returns the directory.
+
+    A trial of several training seeds (``budget.seeds_per_trial``) kept every seed's policy; the
+    one exported is the seed with the best tuning value (``policy_member``), and the model card
+    says so and lists every seed with its tuning and test score. ``member`` exports that seed
+    instead; ``all_seeds`` writes each seed into ``out_dir/seed-<j>/`` (the same files and card).
 
     Files (each written atomically):
 
@@ -250,6 +287,21 @@ def export_trial(
     if aid is None:
         load_kept_policy(t, artifact_store=store)  # raises with the reason
     assert aid is not None
+    ids = seed_policy_ids(t)
+    if all_seeds:
+        if member is not None:
+            raise SpecError("--member and --all-seeds: give one of them")
+        for j, each in enumerate(ids):
+            if each is not None:
+                export_trial(
+                    study, spec, trial=t.number, out_dir=out / f"seed-{j}", force=force, artifact_store=store, member=j
+                )
+        return out
+    chosen = t.user_attrs.get(POLICY_MEMBER_ATTR) if len(ids) > 1 else None
+    if member is not None:
+        if not 0 <= member < len(ids) or ids[member] is None:
+            raise SpecError(f"--member {member}: trial {t.number} kept policies of seed members {_members(ids)}")
+        aid, chosen = ids[member], member  # type: ignore[assignment]
     key = t.user_attrs.get("cvae_key")
     if not isinstance(key, str):
         raise AutorlError(f"trial {t.number} records no cvae_key (a coupled run, or not an autorl study)")
@@ -263,6 +315,9 @@ def export_trial(
     if config is None:
         assert run_spec is not None
         config = run_spec.policy
+    seeds = t.user_attrs.get(SEEDS_ATTR)
+    if run_spec is not None and isinstance(chosen, int) and isinstance(seeds, list) and chosen < len(seeds):
+        run_spec = dataclasses.replace(run_spec, seed=int(seeds[chosen]))  # the exported seed's own run
 
     from optuna.artifacts import download_artifact
 
@@ -307,6 +362,7 @@ def export_trial(
         },
         "run": None if run_spec is None else run_spec.to_dict(),
         "scores": _scores(t, spec),
+        "seeds": _seeds_card(t, spec, chosen) if len(ids) > 1 else None,
         "files": {"policy": D3_NAME, "cvae_weights": "cvae.pt", "cvae_metadata": "cvae.json"},
         "versions": _versions(),
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -10,7 +10,10 @@ the study's protocol (:func:`tuning_evaluation`, :func:`evaluate_on_seeds`), and
 
 Trial user attrs written here (a public contract, like those of the objective):
 ``test_reward_mean``, ``test_reward_std``, ``test_success_rate``, ``test_seeds``,
-``test_episodes`` (:data:`TEST_ATTRS`).
+``test_episodes`` (:data:`TEST_ATTRS`). A trial of several training seeds
+(``budget.seeds_per_trial``) has every seed's kept policy tested: ``test_seed_rewards`` lists
+each seed's test reward, ``test_reward_mean`` is them aggregated as the trial's value was
+(``budget.seed_aggregate``), ``test_reward_std`` and ``test_success_rate`` are the seeds' means.
 """
 
 # ruff: noqa: PT028
@@ -31,11 +34,13 @@ from autorl.policy import EvaluationConfig, EvaluationResult, PolicyEvaluator
 from autorl.study._spec import StudySpec, validate_test_seeds
 from autorl.study._trials import tuning_evaluation
 from autorl.study.outputs._keep import (
+    POLICY_MEMBER_ATTR,
     POLICY_REMOVED_ATTR,
     artifact_store_for,
     kept_policy_id,
     load_kept_policy,
     no_complete_reason,
+    seed_policy_ids,
     top_trials,
     write_trial_attrs,
 )
@@ -181,29 +186,48 @@ class TestResult:
     tuning_value: float
     """The score the study reported (mean reward on the tuning seeds)."""
     result: EvaluationResult
-    """Every test episode."""
+    """Every test episode (of a trial of several training seeds: its kept policy's, the best-tuned seed)."""
+    seed_results: tuple[EvaluationResult | None, ...] = ()
+    """A trial of several training seeds: each seed's policy on the test seeds (``None``: that seed failed)."""
+    how: Literal["mean", "median", "iqm"] = "mean"
+    """How the seeds' test rewards are aggregated (the study's ``budget.seed_aggregate``)."""
+
+    @property
+    def _tested(self) -> list[EvaluationResult]:
+        return [r for r in self.seed_results if r is not None] or [self.result]
 
     @property
     def reward_mean(self) -> float:
-        return self.result.reward_mean
+        """The test reward: of several seeds, their test rewards aggregated as the trial's value was."""
+        from autorl.study._trials import aggregate
+
+        if not self.seed_results:
+            return self.result.reward_mean
+        return float(aggregate([r.reward_mean for r in self._tested], self.how))
 
     @property
     def gap(self) -> float:
         """Test score − tuning score (negative: the tuning score was optimistic)."""
-        return self.result.reward_mean - self.tuning_value
+        return self.reward_mean - self.tuning_value
 
     def to_dict(self) -> dict[str, Any]:
+        import numpy as np
+
         r = self.result
-        return {
+        tested = self._tested
+        d = {
             "trial": self.trial,
             "tuning_value": self.tuning_value,
-            "test_reward_mean": r.reward_mean,
-            "test_reward_std": r.reward_std,
-            "test_success_rate": r.success_rate,
+            "test_reward_mean": self.reward_mean,
+            "test_reward_std": float(np.mean([t.reward_std for t in tested])),
+            "test_success_rate": float(np.mean([t.success_rate for t in tested])),
             "test_seeds": list(r.seeds),
             "test_episodes": r.n_episodes,
             "gap": self.gap,
         }
+        if self.seed_results:
+            d["test_seed_rewards"] = [None if t is None else t.reward_mean for t in self.seed_results]
+        return d
 
 
 def _positive(name: str, value: object) -> int:
@@ -266,19 +290,35 @@ def test_trials(
                 for t in top:
                     if t.number in tested:
                         continue
+                    ids = seed_policy_ids(t)
+                    members = range(len(ids)) if len(ids) > 1 else [None]  # several seeds: each one's policy
                     try:
-                        learner = load_kept_policy(t, artifact_store=store)
+                        learners = [
+                            None
+                            if m is not None and ids[m] is None
+                            else load_kept_policy(t, artifact_store=store, member=m)
+                            for m in members
+                        ]
                     except AutorlError:
                         if t.number not in {u.number for u in top_trials(study, top_k)}:
                             stale = True
                             break
                         raise
-                    result = evaluate(learner.predict)
-                    row = TestResult(trial=t.number, tuning_value=float(t.value), result=result)  # type: ignore[arg-type]
+                    results = [None if learner is None else evaluate(learner.predict) for learner in learners]
+                    best = t.user_attrs.get(POLICY_MEMBER_ATTR, 0) if len(results) > 1 else 0
+                    result = results[best] if isinstance(best, int) and results[best] is not None else None
+                    result = result or next(r for r in results if r is not None)
+                    row = TestResult(
+                        trial=t.number,
+                        tuning_value=float(t.value),  # type: ignore[arg-type]
+                        result=result,
+                        seed_results=tuple(results) if len(results) > 1 else (),
+                        how=spec.budget.seed_aggregate,
+                    )
                     d = row.to_dict()
                     if not has_success:  # e.g. Hopper: no success to report, not a success rate of 0
                         d["test_success_rate"] = None
-                    write_trial_attrs(study, t, {k: d[k] for k in TEST_ATTRS})
+                    write_trial_attrs(study, t, {k: d[k] for k in (*TEST_ATTRS, "test_seed_rewards") if k in d})
                     tested[t.number] = row
                     if bar is not None:
                         bar.update(1)

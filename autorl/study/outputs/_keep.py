@@ -16,7 +16,9 @@ and attrs of finished trials go through :func:`autorl._optuna_compat.write_finis
 (Optuna refuses them otherwise).
 
 Trial user attrs written here (a public contract, like those of the objective):
-``policy_artifact_id``, ``policy_config``, ``policy_artifact_removed``.
+``policy_artifact_id``, ``policy_config``, ``policy_artifact_removed``; for a trial of several
+training seeds (:func:`keep_seed_policies`) also ``policy_artifact_ids`` (every seed's),
+``policy_member`` and ``policy_seed`` (whose policy ``policy_artifact_id`` is).
 """
 
 from __future__ import annotations
@@ -44,18 +46,23 @@ __all__ = [
     "FAIL_REASON_ATTR",
     "POLICY_ARTIFACT_ATTR",
     "POLICY_CONFIG_ATTR",
+    "POLICY_IDS_ATTR",
+    "POLICY_MEMBER_ATTR",
     "POLICY_REMOVED_ATTR",
+    "SEEDS_ATTR",
     "KeepPolicies",
     "PolicyPruner",
     "artifact_store_for",
     "failure_cause",
     "fresh_trials",
     "keep_policy",
+    "keep_seed_policies",
     "kept_policy_id",
     "load_kept_policy",
     "no_complete_reason",
     "prune_policies",
     "removed_policies_line",
+    "seed_policy_ids",
     "top_trials",
     "write_trial_attrs",
 ]
@@ -64,6 +71,12 @@ POLICY_ARTIFACT_ATTR = "policy_artifact_id"
 """Trial user attr: the Optuna artifact id of the trial's kept ``.d3`` policy."""
 POLICY_CONFIG_ATTR = "policy_config"
 """Trial user attr: the trial's resolved :class:`PolicyConfig` (``to_dict()``)."""
+POLICY_IDS_ATTR = "policy_artifact_ids"
+"""Trial user attr (a trial of several training seeds): each seed's kept policy artifact id."""
+POLICY_MEMBER_ATTR = "policy_member"
+"""Trial user attr (several seeds): the member whose policy is ``policy_artifact_id`` (the best tuning value)."""
+SEEDS_ATTR = "seeds"
+"""Trial user attr (several seeds): each member's training seed."""
 POLICY_REMOVED_ATTR = "policy_artifact_removed"
 """Trial user attr: why its kept policy was removed (e.g. ``left the top 5``)."""
 
@@ -160,13 +173,21 @@ def keep_policy(
     Returns:
         The artifact id.
     """
+    store = resolve_artifact_store(artifact_store)
+    artifact_id = _upload(trial, learner, store, f"trial-{trial.number}-policy.d3")
+    trial.set_user_attr(POLICY_ARTIFACT_ATTR, artifact_id)
+    if config is not None:
+        trial.set_user_attr(POLICY_CONFIG_ATTR, config.to_dict())
+    return artifact_id
+
+
+def _upload(trial: optuna.Trial, learner: PLASLearner, store: ArtifactStore, name: str) -> str:
     from optuna.artifacts import upload_artifact
 
-    store = resolve_artifact_store(artifact_store)
     with tempfile.TemporaryDirectory(prefix="autorl-policy-") as tmp:
-        path = Path(tmp) / f"trial-{trial.number}-policy.d3"
+        path = Path(tmp) / name
         learner.save_d3(path)
-        artifact_id = str(
+        return str(
             upload_artifact(
                 artifact_store=store,
                 file_path=str(path),
@@ -174,10 +195,53 @@ def keep_policy(
                 mimetype="application/octet-stream",
             )
         )
-    trial.set_user_attr(POLICY_ARTIFACT_ATTR, artifact_id)
+
+
+def keep_seed_policies(
+    trial: optuna.Trial,
+    learners: Sequence[PLASLearner | None],
+    values: Sequence[float | None],
+    *,
+    artifact_store: ArtifactStore | str | os.PathLike[str],
+    config: PolicyConfig | None = None,
+) -> list[str | None]:
+    """:func:`keep_policy` for a trial of several training seeds: every seed's policy is uploaded.
+
+    ``learners`` and ``values`` are per member (``None``: the seed failed, nothing to keep). Sets
+    ``policy_artifact_ids`` (per member, ``None`` for a failed seed), and ``policy_artifact_id``,
+    ``policy_member`` and ``policy_seed`` to the member with the best tuning value (the study's
+    direction is maximise), which ``autorl export --best`` exports.
+    """
+    store = resolve_artifact_store(artifact_store)
+    ids: list[str | None] = []
+    for j, learner in enumerate(learners):
+        ids.append(
+            None if learner is None else _upload(trial, learner, store, f"trial-{trial.number}-seed-{j}-policy.d3")
+        )
+    kept = [j for j, aid in enumerate(ids) if aid is not None and values[j] is not None]
+    if not kept:
+        raise AutorlError(f"trial {trial.number}: no seed finished with a policy to keep")
+    best = max(kept, key=lambda j: (float(values[j]), -j))  # type: ignore[arg-type]
+    trial.set_user_attr(POLICY_IDS_ATTR, ids)
+    trial.set_user_attr(POLICY_ARTIFACT_ATTR, ids[best])
+    trial.set_user_attr(POLICY_MEMBER_ATTR, best)
+    seeds = trial.user_attrs.get(SEEDS_ATTR) if hasattr(trial, "user_attrs") else None
+    if isinstance(seeds, list) and best < len(seeds):
+        trial.set_user_attr("policy_seed", seeds[best])
     if config is not None:
         trial.set_user_attr(POLICY_CONFIG_ATTR, config.to_dict())
-    return artifact_id
+    return ids
+
+
+def seed_policy_ids(trial: FrozenTrial) -> list[str | None]:
+    """Per training seed, the trial's kept policy artifact id (``None``: that seed failed); one entry
+    for a one-seed trial; ``[]`` when nothing is kept (never kept, or removed)."""
+    if kept_policy_id(trial) is None:
+        return []
+    ids = trial.user_attrs.get(POLICY_IDS_ATTR)
+    if isinstance(ids, list) and ids:
+        return [i if isinstance(i, str) else None for i in ids]
+    return [kept_policy_id(trial)]
 
 
 def kept_policy_id(trial: FrozenTrial) -> str | None:
@@ -222,11 +286,12 @@ def prune_policies(
         aid = kept_policy_id(t)
         if t.number not in reasons or aid is None:
             continue
-        with contextlib.suppress(ArtifactNotFound):  # removed already (another worker, a dashboard user)
-            store.remove(validate_artifact_id(aid))
-        # the attr goes, not set to null as optuna-dashboard's delete does: Optuna's own
-        # get_all_artifact_meta fails on a null (TypeError), the dashboard skips both
-        remove_system_attr(study, ARTIFACTS_ATTR_PREFIX + aid, trial=t)
+        for each in dict.fromkeys([aid, *(i for i in seed_policy_ids(t) if i)]):  # every seed's policy
+            with contextlib.suppress(ArtifactNotFound):  # removed already (another worker, a dashboard user)
+                store.remove(validate_artifact_id(each))
+            # the attr goes, not set to null as optuna-dashboard's delete does: Optuna's own
+            # get_all_artifact_meta fails on a null (TypeError), the dashboard skips both
+            remove_system_attr(study, ARTIFACTS_ATTR_PREFIX + each, trial=t)
         write_finished_trial_attr(study, t, POLICY_REMOVED_ATTR, reasons[t.number])
         removed.append(t.number)
     return removed
@@ -284,11 +349,16 @@ def removed_policies_line(study: optuna.Study) -> str | None:
     return "policies removed: " + "; ".join(f"trials {', '.join(map(str, n))} ({why})" for why, n in sorted(by.items()))
 
 
-def load_kept_policy(trial: FrozenTrial, *, artifact_store: ArtifactStore | str | os.PathLike[str]) -> PLASLearner:
+def load_kept_policy(
+    trial: FrozenTrial, *, artifact_store: ArtifactStore | str | os.PathLike[str], member: int | None = None
+) -> PLASLearner:
     """Download a trial's kept ``.d3`` (``optuna.artifacts.download_artifact``) and rebuild its PLAS.
 
+    ``member``: of a trial of several training seeds, that member's policy (default: the kept
+    ``policy_artifact_id``, the seed with the best tuning value).
+
     Raises:
-        AutorlError: the trial kept no policy, or it was removed.
+        AutorlError: the trial kept no policy, or it was removed, or that seed has none.
     """
     from optuna.artifacts import download_artifact
 
@@ -296,6 +366,11 @@ def load_kept_policy(trial: FrozenTrial, *, artifact_store: ArtifactStore | str 
     from autorl.policy._d3rlpy import load_d3
 
     aid = kept_policy_id(trial)
+    if aid is not None and member is not None:
+        ids = seed_policy_ids(trial)
+        if not 0 <= member < len(ids) or ids[member] is None:
+            raise AutorlError(f"trial {trial.number} kept no policy of seed member {member} (it has {len(ids)})")
+        aid = ids[member]
     if aid is None:
         why = trial.user_attrs.get(POLICY_REMOVED_ATTR)
         raise AutorlError(
