@@ -115,7 +115,7 @@ class BudgetSpec(_Spec):
         s, k = self.seeds_per_trial, self.batch
         if s > 1 and (k < s or k % s):
             fix = (
-                f"set budget.batch to a multiple of {s} (e.g. {s * max(1, k // s)})"
+                f"set budget.batch to a multiple of {s} (e.g. {s * -(-k // s)})"
                 if k >= s
                 else (f"set budget.batch ≥ {s} (--batch {s})")
             )

@@ -117,11 +117,10 @@ def test_three_seed_trials_are_members_of_one_batch_with_one_optuna_trial(spec_d
     assert len(fresh.user_attrs["policy_artifact_ids"]) == 3
 
     # export --best: the best-tuned seed, said so, every seed's scores listed; --all-seeds: each seed
+    import yaml
     from typer.testing import CliRunner
 
     from autorl.cli import app
-
-    import yaml
 
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(data))
     args = ["--storage", spec.storage_url, "--artifacts", str(spec.artifacts_dir), "--spec", str(tmp_path / "s.yaml")]
@@ -230,7 +229,7 @@ def test_ledger_row_of_seeds_prices_one_stock_trial_per_seed() -> None:
             "planned_policy_steps": 150,
             "reference_policy_seconds": 15.0,
             "seeds": 3,
-        }  # fmt: skip
+        }
     )  # type: ignore[arg-type]
     stock = one.coupled_equivalent_seconds  # 50 warm-up steps at 0.1 s + 5 + 1
     assert three.coupled_equivalent_seconds == pytest.approx(3 * stock)
