@@ -266,7 +266,10 @@ class ReproduceSpec(_Model):
 
     def dataset_ref(self, scale: str) -> DatasetRef:
         """D_full of ``scale`` as the run layer takes it."""
-        return DatasetRef(path=str(self.dataset_path(scale)), task=self.task, collect=self.scale(scale).dataset.collect)
+        d = self.scale(scale).dataset
+        return DatasetRef(
+            path=str(self.dataset_path(scale)), task=self.task, collect=d.collect, fingerprint=d.fingerprint
+        )
 
     @property
     def storage_url(self) -> str:

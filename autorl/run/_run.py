@@ -66,17 +66,18 @@ def ensure_dataset(
         extra: provenance written into the dataset's metadata (e.g. the study's name).
 
     Raises:
-        DatasetError: the file is missing and ``ref.collect`` is None, or it is not a dataset.
+        DatasetError: the file is missing and ``ref.collect`` is None, or it is not a dataset, or it
+            is not the dataset ``ref.fingerprint`` names.
     """
     path = Path(ref.path)
     if ref.source is not None:  # converted once, cached at path
-        return import_to_file(ref.source, path, task=ref.task)[0]
+        return _checked(import_to_file(ref.source, path, task=ref.task)[0], ref, made=False)
     if path.exists():
-        return load_dataset(path)
+        return _checked(load_dataset(path), ref, made=False)
     c = ref.collect
     if c is None:
         raise DatasetError(f"{path}: no such dataset, and no collect settings to create it (add dataset.collect)")
-    return collect_to_file(
+    ds = collect_to_file(
         path,
         task=ref.task,
         behaviour=c.behaviour,
@@ -89,6 +90,23 @@ def ensure_dataset(
         progress=progress,
         extra=extra,
     )
+    return _checked(ds, ref, made=True)
+
+
+def _checked(ds: OfflineDataset, ref: DatasetRef, *, made: bool) -> OfflineDataset:
+    """``ds``, if it is the dataset ``ref.fingerprint`` names (any, when it names none)."""
+    if ref.fingerprint is None:
+        return ds
+    got = ds.fingerprint()
+    if got == ref.fingerprint:
+        return ds
+    if made:
+        why = "was collected here but differs from dataset.fingerprint"
+        fix = "the collection is not what the fingerprint was taken of (other settings or versions): update dataset.fingerprint"
+    else:
+        why = "is not the dataset dataset.fingerprint names"
+        fix = "restore the file (e.g. git checkout it), delete it to collect it anew, or update dataset.fingerprint"
+    raise DatasetError(f"{ref.path}: fingerprint {got[:16]}… {why} ({ref.fingerprint[:16]}…); {fix}")
 
 
 class DatasetCache:

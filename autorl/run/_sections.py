@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import yaml
-from pydantic import BaseModel, ConfigDict, GetCoreSchemaHandler, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, ValidationError, model_validator
 from pydantic_core import PydanticCustomError, core_schema
 
 from autorl.data import DataSource
@@ -277,6 +277,9 @@ class DatasetSpec(BaseModel):
     """A Minari dataset id in local storage (``MINARI_DATASETS_PATH``); never downloaded."""
     d3rlpy: str | None = None
     """A d3rlpy MDPDataset file (``dataset.dump(path)``)."""
+    fingerprint: str | None = Field(default=None, pattern=r"^[0-9a-f]{64}$")
+    """The sha256 the file must have (``autorl dataset info`` prints it), e.g. for a dataset committed
+    beside its spec: a file that differs is refused, and one collected anew must come out equal."""
 
     @model_validator(mode="after")
     def _one_source(self) -> DatasetSpec:

@@ -104,9 +104,17 @@ class DatasetRef:
     """A local Minari dataset or a d3rlpy file, converted once into ``path``."""
     holdout: HoldoutSplit | None = None
     """Episodes kept out of training for off-policy evaluation (``None``: train on all of D_full)."""
+    fingerprint: str | None = None
+    """The sha256 the file must have (:meth:`~autorl.data.OfflineDataset.fingerprint`, e.g. a dataset
+    committed beside its spec); ``None``: any. Checked when the file is loaded, collected or imported."""
 
     def __post_init__(self) -> None:
         c = "DatasetRef"
+        fp = self.fingerprint
+        if fp is not None and not (
+            isinstance(fp, str) and len(fp) == 64 and all(ch in "0123456789abcdef" for ch in fp)
+        ):
+            raise ConfigError(c, "fingerprint", "must be a sha256 hex digest (64 lowercase hex digits)", fp)
         if not isinstance(self.path, str) or not self.path:
             raise ConfigError(c, "path", "must be a non-empty path", self.path)
         if not isinstance(self.task, str) or not self.task:

@@ -487,6 +487,7 @@ class StudySpec(_Spec):
             collect=self.dataset.collect,
             source=self.dataset.source,
             holdout=self.objective.split,
+            fingerprint=self.dataset.fingerprint,
         )
 
     def with_compute(
