@@ -16,7 +16,7 @@ from autorl.run import CollectConfig, DatasetRef, ensure_dataset
 def test_the_named_dataset_loads_and_another_is_refused(reach_h5: Path, tmp_path: Path) -> None:
     fp = load_dataset(reach_h5).fingerprint()
     assert ensure_dataset(DatasetRef(path=str(reach_h5), task="FetchReachDense", fingerprint=fp)).fingerprint() == fp
-    with pytest.raises(DatasetError, match=r"is not the dataset dataset.fingerprint names.*git checkout"):
+    with pytest.raises(DatasetError, match=r"is not the dataset dataset\.fingerprint names.*git checkout"):
         ensure_dataset(DatasetRef(path=str(reach_h5), task="FetchReachDense", fingerprint="0" * 64))
 
 
@@ -43,7 +43,7 @@ def test_bad_fingerprints_are_refused_where_they_are_written(spec_data: Any, rea
 
     with pytest.raises(ConfigError, match="fingerprint"):
         DatasetRef(path="x.h5", task="FetchReachDense", fingerprint="ABC")
-    with pytest.raises(SpecError, match="dataset.fingerprint"):
+    with pytest.raises(SpecError, match=r"dataset\.fingerprint"):
         parse_spec({**spec_data(), "dataset": {"path": str(reach_h5), "fingerprint": "not-hex"}})
     fp = load_dataset(reach_h5).fingerprint()
     spec = parse_spec({**spec_data(), "dataset": {"path": str(reach_h5), "fingerprint": fp}})
