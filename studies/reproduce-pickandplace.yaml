@@ -10,6 +10,16 @@
 # policy for T - warm-up steps on D_full and is evaluated on the same env seeds.
 # Below the paper's budget the windows are multiplied by window_scale (results record the W used);
 # k_scale multiplies Algorithm 1's K and the K sweep's Ks (Figure 5) to fit the smaller dataset.
+#
+# DDPG+HER agents on the paper's protocol (issue 26), tries so far, each on one core:
+# - 2026-12-22, Push's settings (studies/reproduce-push-ddpg.yaml: sparse training reward, normalised
+#   observations, random_eps 0.3, action_l2 1.0, Gaussian noise 0.2, gamma 0.98, tau 0.002, batch 512,
+#   lr 1e-3, 3 x 256; resume_every 100k): stopped by hand at 96,656 timesteps after 1,928 s (50
+#   timesteps/s on a machine ~2x slower than the one Push was trained on, 107/s there), success 0.05 at
+#   every evaluation (20k ... 80k; the 5% of episodes that start solved), 0.00 at the stop. Push sat at
+#   0.05 as long before it learned (0.95 at 480k), so this says nothing yet; at 50 timesteps/s the 1M
+#   timesteps PickAndPlace likely needs are 5.5 h, longer than a session, and a run's resume point (its
+#   replay buffer, hundreds of MB) does not outlive the session that wrote it.
 reproduce:
   name: pickandplace
   task: FetchPickAndPlaceDense
