@@ -29,6 +29,12 @@ a seeded study stays reproducible.
 trial per distinct latent space among them has its CVAE trained at once, one here and the others in
 child processes (:func:`_side_by_side`); the rest find theirs in the registry when placed.
 
+**Seed replicates** (``budget.seeds_per_trial: S``): a trial is S members that differ only in their
+training seed (:meth:`Objective.member_specs`), placed together on S slots with the trial's one CVAE;
+members only collect their evaluations, and after each advance the trial reports them aggregated,
+is pruned as a whole (:meth:`~autorl.run.BatchedRunner.stop` on its other members) and is told once
+its last member has finished (:meth:`Objective.account_members`). Slots are refilled by whole trials.
+
 A trial whose architecture or batch size differs from the running batch waits (still RUNNING,
 heartbeating) until the batch drains, then starts the next batch. Every live trial of the
 worker heartbeats from one thread, so a killed worker's K trials go stale together and are
