@@ -365,6 +365,7 @@ def test_dataset_spec_is_frozen_and_round_trips() -> None:
         "collect": {"behaviour": "ddpg-her", "episodes": 300, "seed": 0, "workers": None, "timesteps": 100},
         "minari": None,
         "d3rlpy": None,
+        "fingerprint": None,
     }
     assert DatasetSpec.model_validate(dumped) == spec
     assert DatasetSpec.model_validate(DatasetSpec().model_dump(mode="json")) == DatasetSpec()
