@@ -24,7 +24,12 @@ task: Hopper-v5
 seed: 0
 
 dataset:
-  path: studies/data/hopper-sac.h5
+  # committed (8.6 MB, issue 26): a fresh checkout trains no SAC agent (to collect anew: delete the file and the fingerprint line). It was
+  # collected on 2026-12-22 on a slower machine than the figures above, with these settings (SAC 200k timesteps,
+  # 2 h 10 min at 19-32 steps/s): 200 episodes (100 expert, 100 medium), 119,237 transitions, returns
+  # 572 ... 3,395 (mean 1,953). The same seed gave other checkpoints than the run described above.
+  path: studies/datasets/hopper-sac.h5
+  fingerprint: a933f2e39c56b59d97749b71a0d61aa4bdaa3c39a0b5e023d58c163daf9b2e12
   collect: {behaviour: sac, episodes: 200, timesteps: 200000, seed: 0}
 
 distill: {k: 200, w_tq: 1.0, w_saco: 1.0, min_length: 2}
