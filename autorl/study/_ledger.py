@@ -218,7 +218,6 @@ class TrialCompute:
 
         return dataclasses.replace(
             first,
-            distill_seconds=first.distill_seconds,
             policy_steps=sum(r.policy_steps for r in rows),
             policy_seconds=sum(r.policy_seconds for r in rows),
             eval_seconds=sum(r.eval_seconds for r in rows),

@@ -281,8 +281,7 @@ class Objective:
         first = next((r for r in records if r.non_finite is None), records[0])
         self.record_cvae(trial, first.cvae)
         failures = [r.non_finite for r in records]
-        trial.set_user_attr("seed_failures", failures if any(failures) else None)
-        trial.set_user_attr(SEEDS_ATTR, [r.spec.seed for r in records])
+        trial.set_user_attr("seed_failures", failures if any(failures) else None)  # seeds: set by member_specs
         finished = [r for r in records if r.non_finite is None]
         if not finished:
             why = f"non-finite loss in every seed: {failures[0]}"
@@ -343,11 +342,7 @@ class Objective:
         return row
 
     def _record(self, trial: optuna.Trial, record: RunRecord, state: str) -> TrialCompute:
-        row = TrialCompute.from_record(
-            record, study_name=trial.study.study_name, trial_number=trial.number, state=state
-        )
-        self.ledger.record(row)
-        return row
+        return self._record_members(trial, [record], state)
 
 
 def seed_interval(values: list[float]) -> list[float] | None:

@@ -225,7 +225,7 @@ def keep_seed_policies(
     trial.set_user_attr(POLICY_IDS_ATTR, ids)
     trial.set_user_attr(POLICY_ARTIFACT_ATTR, ids[best])
     trial.set_user_attr(POLICY_MEMBER_ATTR, best)
-    seeds = trial.user_attrs.get(SEEDS_ATTR) if hasattr(trial, "user_attrs") else None
+    seeds = trial.user_attrs.get(SEEDS_ATTR)
     if isinstance(seeds, list) and best < len(seeds):
         trial.set_user_attr("policy_seed", seeds[best])
     if config is not None:
