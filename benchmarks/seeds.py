@@ -20,7 +20,8 @@ the held-out seeds): the retrained mean is what the configuration is worth, the 
 is the tuning-vs-test gap. Per arm: the mean retrained score over sampler seeds, the mean gap,
 trials finished per hour, and against ``S1`` Welch's test and the difference the design can detect
 (80% power, α = 0.05, the observed spreads). Writes ``results.json``, ``table.md``,
-``figure.html`` and ``COMMAND.txt`` into ``--out``. Jobs run ``--lanes`` at a time, one core each.
+``figure.html`` and ``COMMAND.txt`` into ``--out``. Jobs run ``--lanes`` at a time, one core each;
+each finished study is appended to ``--out``'s ``rows.jsonl`` at once, and a rerun skips those.
 
 ``--cost N`` measures what replicates cost instead: the same N trials (no pruning, no timeout, the
 same sampler seed, so the same configurations and latent keys) at ``seeds_per_trial`` 1 and S on the
@@ -298,19 +299,36 @@ def main() -> None:
         f"{args.spec}: {b.get('policy_steps')} policy steps per trial, batch {args.batch}, {args.wall:.0f} s per study"
     )
     jobs = [(arm, cfg, seed) for seed in args.sampler_seeds for arm, cfg in arms.items()]
+    # each finished study is appended to OUT/rows.jsonl at once; a rerun with the same --out skips those
+    # (an interrupted experiment resumes; the settings must be the same, which COMMAND.txt records)
+    log = None if args.out is None else args.out / "rows.jsonl"
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    if log is not None and log.exists():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            done[(r["arm"], int(r["sampler_seed"]))] = r
+        print(f"{log}: {len(done)} studies already finished, skipped")
     with tempfile.TemporaryDirectory(prefix="autorl-seeds-") as tmp:
         root = Path(tmp)
         free = list(cores)
         lock = __import__("threading").Lock()
 
         def run(job: tuple[str, dict[str, Any], int]) -> dict[str, Any]:
+            if (job[0], job[2]) in done:
+                return done[(job[0], job[2])]
             with lock:
                 core = free.pop(0)
             try:
-                return _job(data, root, job[0], job[1], job[2], args, core)
+                row = _job(data, root, job[0], job[1], job[2], args, core)
             finally:
                 with lock:
                     free.append(core)
+            if log is not None:
+                with lock:
+                    log.parent.mkdir(parents=True, exist_ok=True)
+                    with log.open("a") as f:
+                        f.write(json.dumps(row) + "\n")
+            return row
 
         with ThreadPoolExecutor(max_workers=len(cores)) as pool:
             rows = list(pool.map(run, jobs))
