@@ -9,11 +9,14 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from autorl.cli._app import app, cli_errors, print_json
+
+if TYPE_CHECKING:
+    from autorl.data import DDPGHERConfig
 
 __all__ = ["dataset_app", "refuse_overwrite", "sqlite_path"]
 
@@ -87,9 +90,21 @@ def collect(
     timesteps: Annotated[
         int | None, typer.Option(help="ddpg-her: cap on training timesteps; sac: total timesteps (default 100k).")
     ] = None,
+    ddpg_her: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--ddpg-her",
+            metavar="KEY=VALUE",
+            help="ddpg-her: one training setting (repeatable; the fields of a spec's collect.ddpg_her), "
+            "e.g. --ddpg-her tau=0.002 --ddpg-her net_arch=[256,256,256].",
+        ),
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the dataset summary as JSON.")] = False,
 ) -> None:
     """Collect an offline dataset (50/50 expert/medium-expert) and save it as HDF5.
+
+    ddpg-her and sac train their agents in --models-dir first (resumable; a fresh directory
+    trains from scratch, a finished one is reused).
 
     Example: autorl collect --task FetchReachDense --behaviour scripted --episodes 200 --out reach.h5
     """
@@ -98,6 +113,9 @@ def collect(
 
     if out.is_dir():
         raise SpecError(f"--out {out}: is a directory; give the HDF5 file to write, e.g. {out / 'data.h5'}")
+    if ddpg_her and behaviour != "ddpg-her":
+        raise SpecError(f"--ddpg-her: sets DDPG+HER training, which --behaviour {behaviour} does not use")
+    config = _ddpg_her_settings(ddpg_her or [])
     refuse_overwrite({"--out": out}, {"--models-dir": models_dir})
     ds = collect_to_file(
         out,
@@ -108,6 +126,7 @@ def collect(
         workers=workers,
         timesteps=timesteps,
         agents_dir=models_dir,
+        ddpg_her=config,
         progress=not json_out,
     )
     summary = summarize_dataset(ds, path=str(out)).to_dict()
@@ -115,6 +134,34 @@ def collect(
         print_json(summary)
     else:
         _print_summary(summary)
+
+
+def _ddpg_her_settings(items: list[str]) -> DDPGHERConfig | None:
+    """``--ddpg-her KEY=VALUE`` items as a validated config (values are YAML: 0.002, true, [256, 256])."""
+    import yaml
+
+    from autorl.data import DDPGHERConfig
+    from autorl.errors import ConfigError, SpecError
+
+    if not items:
+        return None
+    data: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise SpecError(f"--ddpg-her {item!r}: must be KEY=VALUE, e.g. --ddpg-her tau=0.002")
+        try:
+            data[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise SpecError(
+                f"--ddpg-her {key.strip()}: {value!r} is not a YAML value (a number, true/false, [a, b])"
+            ) from None
+    try:
+        return DDPGHERConfig.from_dict(data)
+    except ConfigError as exc:
+        raise SpecError(exc.at(f"--ddpg-her {exc.field}")) from None
+    except (TypeError, ValueError) as exc:
+        raise SpecError(f"--ddpg-her: {exc}") from None
 
 
 @app.command("trim-agents")
