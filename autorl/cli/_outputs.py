@@ -206,6 +206,9 @@ def retrain_command(
     trial: Annotated[int, typer.Option("--trial", help="The COMPLETE trial whose run to retrain.")],
     train_seeds: Annotated[int, typer.Option("--train-seeds", help="Fresh training seeds (runs).")] = 5,
     workers: Annotated[int, typer.Option("--workers", help="Processes running the seeds in parallel.")] = 1,
+    batch: Annotated[
+        int, typer.Option("--batch", help="Seeds trained at once as members of one batch, in this process (fp32).")
+    ] = 1,
     seeds: SeedsOpt = None,
     episodes: EpisodesOpt = 10,
     figure: Annotated[
@@ -223,7 +226,7 @@ def retrain_command(
     Reports the mean test reward ± 95% t-interval next to the score the study reported, stores
     retrain_* attrs on the trial and writes a plotly figure.
 
-    Example: autorl retrain quickstart --trial 3 --train-seeds 5 --workers 2
+    Example: autorl retrain quickstart --trial 3 --train-seeds 5 --workers 2  (or --batch 5: one process)
     """
     from autorl.report import write_retrain_figure
     from autorl.study.outputs import annotate_study, retrain_trial
@@ -236,6 +239,7 @@ def retrain_command(
         trial=trial,
         train_seeds=train_seeds,
         workers=workers,
+        batch=batch,
         seeds=parse_seeds(seeds),
         n_episodes=episodes,
         vectorization=_vectorization(vectorization),

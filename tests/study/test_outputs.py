@@ -124,6 +124,12 @@ def test_keep_prune_test_export_evaluate_retrain_annotate(tiny_spec: StudySpec, 
     attrs = fresh_trials(study)[best.number].user_attrs
     assert attrs["retrain_rewards"] == retrained.rewards and attrs["retrain_ci_low"] == lo
     assert attrs["retrain_train_seeds"] == [1000, 1001]
+    # the same seeds as members of one batch: the same runs, so the same test scores
+    batched = retrain_trial(
+        study, spec, trial=best.number, train_seeds=2, batch=2, seeds=seeds, n_episodes=2, vectorization="sync"
+    )
+    assert [r.train_seed for r in batched.runs] == [1000, 1001] and all(r.cvae_reused for r in batched.runs)
+    np.testing.assert_allclose(batched.rewards, retrained.rewards, rtol=1e-4, atol=1e-4)
     # annotate: metric name, CVAE artifact ids, the study note and the registry's
     note = annotate_study(study, storage_url=spec.storage_url, top_k=2)
     assert study.metric_names == ["eval_reward"]

@@ -27,5 +27,9 @@ def test_retrain_refuses_bad_counts(url: str, tiny_spec: StudySpec) -> None:
         retrain_trial(study, tiny_spec, trial=0, train_seeds=0)
     with pytest.raises(SpecError, match=r"^workers: must be at most"):
         retrain_trial(study, tiny_spec, trial=0, workers=1000)
+    with pytest.raises(SpecError, match=r"^batch: must be an integer ≥ 1, got 0"):
+        retrain_trial(study, tiny_spec, trial=0, batch=0)
+    with pytest.raises(SpecError, match=r"^batch: 3 seeds in one batch run in one process; drop workers"):
+        retrain_trial(study, tiny_spec, trial=0, batch=3, workers=2)
     with pytest.raises(AutorlError, match="records no CVAE key"):
         retrain_trial(study, tiny_spec, trial=0)

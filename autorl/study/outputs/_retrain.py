@@ -171,6 +171,70 @@ def _retrain_one(
     }
 
 
+def _retrain_batched(
+    specs: Sequence[RunSpec],
+    storage_url: str,
+    artifacts: str,
+    cache_dir: str,
+    consumers: Sequence[str],
+    test_seeds: Sequence[int],
+    n_episodes: int,
+    vectorization: Vectorization,
+    slots: int,
+    log: Callable[[str], None],
+) -> list[dict[str, Any]]:
+    """The retraining runs as members of one batch (:class:`~autorl.run.BatchedRunner`, fp32), each
+    tested on the held-out seeds as it finishes; what :func:`_retrain_one` returns, per seed."""
+    import time
+
+    from autorl.policy import PolicyEvaluator
+    from autorl.run import BatchedRunner, DatasetCache, prepare_cvae
+
+    datasets = DatasetCache()
+    ref = specs[0].dataset
+    dataset, fingerprint = datasets.get(ref), datasets.fingerprint(ref)
+    evaluator = PolicyEvaluator(ref.task, specs[0].evaluation, members=slots)
+    pending = list(zip(specs, consumers, strict=True))
+    import torch
+
+    docs: list[dict[str, Any]] = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as a single retraining run trains (run(num_threads=1))
+    try:
+        with CVAERegistry(storage=storage_url, artifacts=artifacts) as registry:
+            runner = BatchedRunner(dataset, fingerprint=fingerprint, slots=slots, evaluator=evaluator)
+            while pending or runner.live:
+                while pending and runner.free_slots():
+                    s, consumer = pending.pop(0)
+                    cvae, distill = prepare_cvae(
+                        s, dataset=dataset, registry=registry, consumer=consumer, cache_dir=cache_dir
+                    )
+                    runner.add(s, cvae, distill_seconds=distill)
+                for _slot, record in runner.advance():
+                    if record.policy is None:
+                        raise AutorlError(f"retraining seed {record.spec.seed}: {record.non_finite}")
+                    t = time.perf_counter()
+                    test = evaluate_on_seeds(
+                        record.policy.predict, ref.task, test_seeds, n_episodes=n_episodes, vectorization=vectorization
+                    )
+                    final = record.final_eval
+                    docs.append(
+                        {
+                            "train_seed": record.spec.seed,
+                            "test": test.to_dict(),
+                            "tuning": None if final is None else final.to_dict(),
+                            "cvae_key": record.cvae.key,
+                            "cvae_reused": record.cvae.reused,
+                            "seconds": record.wall_seconds + time.perf_counter() - t,
+                        }
+                    )
+                    log(f"retrain seed {record.spec.seed}: test reward {docs[-1]['test']['reward_mean']:.3f}")
+    finally:
+        evaluator.close()
+        torch.set_num_threads(threads)
+    return sorted(docs, key=lambda d: int(d["train_seed"]))
+
+
 def retrain_trial(
     study: optuna.Study,
     spec: StudySpec,
@@ -178,6 +242,7 @@ def retrain_trial(
     trial: int,
     train_seeds: int = 5,
     workers: int = 1,
+    batch: int = 1,
     seeds: Sequence[int] | None = None,
     n_episodes: int = DEFAULT_TEST_EPISODES,
     vectorization: Vectorization = "auto",
@@ -191,7 +256,9 @@ def retrain_trial(
     its CVAE key must be the trial's ``cvae_key`` (checked before anything trains), so every run
     loads that CVAE from the registry. Each run is evaluated on the held-out seeds; the trial
     gets the ``retrain_*`` user attrs.
-    ``workers`` > 1 runs the seeds in that many processes (evaluation then in a sync vector env).
+    ``workers`` > 1 runs the seeds in that many processes (evaluation then in a sync vector env);
+    ``batch`` > 1 trains up to that many seeds at once as members of one batch in this process
+    (:class:`~autorl.run.BatchedRunner`, fp32, as a batched study trains its trials), not with ``workers``.
 
     Raises:
         SpecError: bad counts, test seeds not disjoint from the tuning seeds, or params that do
@@ -204,6 +271,8 @@ def retrain_trial(
     _positive("n_episodes", n_episodes)
     if _positive("workers", workers) > MAX_WORKERS:
         raise SpecError(f"workers: must be at most {MAX_WORKERS}, got {workers}")
+    if _positive("batch", batch) > 1 and workers > 1:
+        raise SpecError(f"batch: {batch} seeds in one batch run in one process; drop workers ({workers}) or batch")
     say = log or (lambda _m: None)
     tuning = tuning_evaluation(spec)
     test_seeds = spec_test_seeds(spec) if seeds is None else validate_test_seeds(tuning, seeds, field=seeds_field)
@@ -229,7 +298,10 @@ def retrain_trial(
         return (s, *common, consumer, test_seeds, n_episodes, vec)
 
     docs: list[dict[str, Any]] = []
-    if workers == 1:
+    if batch > 1:
+        consumers = [f"{study.study_name}#{trial}/retrain-{s.seed}" for s in specs]
+        docs = _retrain_batched(specs, *common, consumers, test_seeds, n_episodes, vec, min(batch, len(specs)), say)
+    elif workers == 1:
         for s in specs:
             docs.append(_retrain_one(*args(s)))
             say(f"retrain seed {s.seed}: test reward {docs[-1]['test']['reward_mean']:.3f}")
