@@ -1,46 +1,49 @@
-"""autorl against a coupled PLAS search at an equal wall-clock budget per arm (issue 14).
+"""The head-to-head: autorl against stock PLAS in the same Optuna loop, with ablations (issue 22).
 
-    python benchmarks/search.py --task FetchReachDense --behaviour ddpg-her --episodes 1000 \\
-        --budget-minutes 15 --seeds 0 1 2 --out dashboards/results/search-FetchReachDense
+    python benchmarks/search.py --spec studies/hopper.yaml --budget-minutes 30 --seeds 0 1 2 3 4 \\
+        --ablation-seeds 3 --out dashboards/results/search-Hopper
 
-Two arms, the same Optuna sampler (TPE, the repetition's seed), the same policy/critic search
-space, the same pruner (``MedianPruner``, 5 startup trials) and the same evaluation protocol,
-each a real ``autorl optimize`` process on one core for ``--budget-minutes`` of wall time:
+Every arm is a real ``autorl optimize`` process pinned to one core for ``--budget-minutes`` (B) of
+wall time, on the base spec's data, policy/critic search space, pruner, tuning evaluation and held-out
+test protocol, with TPE seeded by the repetition (``--startup`` startup trials). The arms (``ARMS``):
 
-* **autorl**: the registry (each latent key trained once, adaptively, on the distilled subset),
-  pruning from the first evaluation, ``--batch`` trials trained at once on the frozen decoder;
-* **coupled**: stock d3rlpy PLAS per trial (``coupled: {warmup_fraction: 0.5}``: the CVAE
-  trained on D_full in a warm-up as long as the policy phase), one trial at a time; its first
-  evaluation, so the pruner's first chance, comes after the warm-up. This is what an
-  rl-baselines3-zoo-style Optuna loop over d3rlpy PLAS does.
+* ``coupled``: stock d3rlpy PLAS per trial at d3rlpy's own defaults: the CVAE trained on D_full at
+  lr 1e-4 in a warm-up of 50% of the run, then ``policy_steps`` policy steps; one trial at a time.
+* ``coupled-tuned``: the same, also searching what a careful user of stock PLAS tunes: the CVAE
+  learning rate (``--coupled-lrs``) and the warm-up fraction (``--warmup-range``).
+* ``autorl``: the product as shipped: the base spec's distillation, latent search and batch, at its
+  default precision on this machine (recorded).
+* ablations, each removing one lever from ``autorl``: ``autorl-no-distill`` (α = 1: the CVAE on
+  D_full), ``autorl-no-reuse`` (``storage.reuse_cvae: false``: every trial trains its own CVAE),
+  ``autorl-no-batch`` (batch 1) and ``autorl-fixed`` (the CVAE for exactly the coupled arm's
+  warm-up steps, no plateau rule).
 
-Each arm keeps every COMPLETE trial's policy. After the budget the arm's process is stopped
-(SIGINT: running trials become FAIL, as with Ctrl-C), and the benchmark replays the study:
-whenever a trial that finished within the budget became the best by tuning value (what a user
-would pick at that moment), its kept policy is re-evaluated on the held-out test seeds (never
-seen by the sampler or the pruner; outside the budget). That gives the best trial's *test*
-reward as a function of wall time, per arm and repetition.
+After B the process gets SIGINT (running trials become FAIL, as with Ctrl-C) and the study is
+replayed on the same core: whenever a trial that finished within B became the best by tuning value
+(what a user would pick then), its kept policy is evaluated on the held-out test seeds (never seen
+by the sampler or the pruner; outside B). That is the anytime curve of the best-so-far trial's test
+score, with the policy steps finished by then (a coupled trial's warm-up is not counted).
 
-Targets: per repetition, the coupled arm's final best test reward. Time-to-target is when an
-arm's best-trial test reward first reaches it (the coupled arm reaches it by construction);
-the speed-up is coupled time / autorl time (an autorl repetition that never reaches it within
-the budget is reported as censored, and the ratio as a lower bound ``budget / coupled time``
-is not claimed). Repetitions run ``--lanes`` at a time, one core each (``sched_setaffinity``),
-the same arm side by side, so the two arms never share the machine.
+Metrics (``summarize``), none of which depends on one arm's luck: the random policy's test score and
+the reference (the best arm's median final test score) fix targets at 50%, 75% and 90% of the way
+from one to the other; each arm's time to each target (a run that never reaches it: "not reached",
+> B); the paired speed-up of ``autorl`` over ``coupled-tuned`` (geometric mean over sampler seeds,
+95% t-interval on the log ratios; a ratio with an unreached side is a bound and is reported as
+one); the speed-up as a function of budget (``coupled-tuned``'s best at B/4, B/2 and B and when
+``autorl`` first reached it); each arm's time to its first finished trial; the final test score and
+its regret to the best any run found; and one row per lever from the ablations.
 
-The ledger check (item 3): the autorl arm's ledger *estimates* what coupled PLAS would have
-cost for its trials (``coupled_equivalent_seconds``); the coupled arm *measures* it. Both are
-reported per COMPLETE trial of the full policy budget and per finished trial.
-
-Writes ``search.json``, ``search.md``, ``search.html`` (+ ``search.png`` with kaleido) and
-``COMMAND.txt`` to ``--out``; the studies live in ``--work`` (resumable: a finished arm is not
-rerun).
+Resumable across sessions: each finished (arm, seed) is replayed at once and appended to
+``OUT/runs.jsonl`` with its exact spec, the CPU flags, precision and load average; a rerun with
+the same ``--out`` skips those. Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
+with kaleido) and ``COMMAND.txt`` to ``--out``; the studies live in ``--work``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import signal
@@ -50,84 +53,131 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
+from queue import Queue
 from typing import Any
 
 import numpy as np
 import yaml
 
-ARMS = ("autorl", "coupled")
-AUTORL = str(Path(sys.executable).parent / "autorl")  # the CLI of this environment
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from batched import cpu_flags
 
-SPACE = {  # the shared policy/critic search space (PolicyConfig fields)
-    "actor_learning_rate": {"type": "float", "low": 1.0e-5, "high": 1.0e-3, "log": True},
-    "critic_learning_rate": {"type": "float", "low": 1.0e-4, "high": 3.0e-3, "log": True},
-    "lam": {"type": "float", "low": 0.5, "high": 1.0},
-    "tau": {"type": "float", "low": 0.001, "high": 0.02, "log": True},
+ARMS = (
+    "coupled",
+    "coupled-tuned",
+    "autorl",
+    "autorl-no-distill",
+    "autorl-no-reuse",
+    "autorl-no-batch",
+    "autorl-fixed",
+)
+HEADLINE = ("autorl", "coupled-tuned")
+"""The arms that get ``--seeds``; the others get the first ``--ablation-seeds`` of them."""
+LEVERS = {  # ablation arm → the lever it removes
+    "autorl-no-distill": "distillation (top-α D′)",
+    "autorl-no-reuse": "reuse (the registry)",
+    "autorl-no-batch": "batching (K trials per update)",
+    "autorl-fixed": "plateau rule (adaptive stopping)",
 }
+LEVELS = (0.5, 0.75, 0.9)
+FRACTIONS = (0.25, 0.5, 1.0)
+AUTORL = str(Path(sys.executable).parent / "autorl")  # the CLI of this environment
+COUPLED_LR = 1.0e-4  # d3rlpy PLASConfig's imitator_learning_rate
+COUPLED_WARMUP = 0.5  # d3rlpy PLASConfig: warmup_steps 500,000 of its 1,000,000 steps
 
 
-def arm_spec(arm: str, seed: int, a: argparse.Namespace, work: Path) -> dict[str, Any]:
+# -- the arms ----------------------------------------------------------------------------------
+def load_base(path: str | Path) -> dict[str, Any]:
+    """The base study spec as plain data, its dataset path made absolute (runs live elsewhere)."""
+    base = yaml.safe_load(Path(path).read_text())
+    ds = dict(base.get("dataset") or {})
+    if ds.get("path"):
+        ds["path"] = str(Path(ds["path"]).resolve())
+    base["dataset"] = ds
+    return base
+
+
+def arm_spec(arm: str, seed: int, base: dict[str, Any], a: argparse.Namespace, run: Path) -> dict[str, Any]:
     """The study spec of one arm and repetition (plain data, written as the run's YAML)."""
-    run = work / f"{arm}-s{seed}"
+    from autorl.study._spec import COUPLED_LATENT_FIELDS
+
+    if arm not in ARMS:
+        raise SystemExit(f"--arms: unknown arm {arm!r}; choose from {', '.join(ARMS)}")
+    budget = {k: v for k, v in (base.get("budget") or {}).items() if k not in ("n_trials", "timeout", "batch")}
+    budget.update({"n_trials": 100_000, "timeout": a.budget_minutes * 60, "batch": 1})
+    for k in ("policy_steps", "eval_every", "eval_seeds", "eval_episodes"):
+        if getattr(a, k) is not None:
+            budget[k] = getattr(a, k)
+    evaluation = {**(base.get("evaluation") or {}), "test_top_k": 0}  # the replay tests the choices
+    sampler_kwargs = {**((base.get("sampler") or {}).get("kwargs") or {}), "seed": seed}
+    if a.startup is not None:
+        sampler_kwargs["n_startup_trials"] = a.startup
     spec: dict[str, Any] = {
         "name": f"search-{arm}-s{seed}",
-        "task": a.task,
-        "seed": 0,  # tuning env seeds 0 … eval_seeds − 1 and PLAS seeds: the same for both arms
-        "dataset": {"path": str(Path(a.data).resolve())},
-        "policy": SPACE,
-        "budget": {
-            "policy_steps": a.policy_steps,
-            "eval_every": a.eval_every,
-            "eval_seeds": a.eval_seeds,
-            "eval_episodes": a.eval_episodes,
-            "n_trials": 100_000,
-            "timeout": a.budget_minutes * 60,
-            "batch": a.batch if arm == "autorl" else 1,
-        },
-        "evaluation": {
-            "test_seeds": list(range(100, 100 + a.test_seeds)),
-            "test_episodes": a.test_episodes,
-            "test_top_k": 0,
-        },
-        "sampler": {"name": "TPESampler", "kwargs": {"seed": seed, "n_startup_trials": a.startup}},
-        "pruner": {"name": "MedianPruner", "kwargs": {"n_startup_trials": a.startup, "n_warmup_steps": 0}},
+        "task": base["task"],
+        "seed": base.get("seed", 0),  # tuning env seeds and PLAS seeds: the same for every arm
+        "dataset": base["dataset"],
+        "policy": base.get("policy") or {},
+        "budget": budget,
+        "evaluation": evaluation,
+        "sampler": {"name": "TPESampler", "kwargs": sampler_kwargs},
+        "pruner": base.get("pruner") or {"name": "MedianPruner"},
         "storage": {
             "url": f"sqlite:///{run / 'study.db'}",
             "artifacts": str(run / "artifacts"),
             "keep_policies": "all",
         },
     }
-    if arm == "autorl":
-        spec["distill"] = {"k": a.k}
-        spec["latent"] = {
-            "delta": {"type": "categorical", "choices": a.deltas} if len(a.deltas) > 1 else a.deltas[0],
-            "window": a.window,
-            "patience": 2,
-            "alpha": 0.5,
-            "learning_rate": a.cvae_lr,
-            "max_steps": a.cvae_max_steps,
-        }
-    else:
+    latent = dict(base.get("latent") or {})
+    if arm.startswith("coupled"):
+        network = {k: v for k, v in latent.items() if k in COUPLED_LATENT_FIELDS}
         spec["distill"] = None
-        spec["latent"] = {"learning_rate": a.cvae_lr}
-        spec["coupled"] = {"warmup_fraction": 0.5}
+        if arm == "coupled":
+            spec["latent"] = {**network, "learning_rate": COUPLED_LR}
+            spec["coupled"] = {"warmup_fraction": COUPLED_WARMUP}
+        else:
+            spec["latent"] = {**network, "learning_rate": {"type": "categorical", "choices": list(a.coupled_lrs)}}
+            low, high = a.warmup_range
+            spec["coupled"] = {"warmup_fraction": {"type": "float", "low": low, "high": high}}
+        return spec
+    spec["distill"] = base.get("distill") or {}
+    spec["budget"]["batch"] = a.batch or int((base.get("budget") or {}).get("batch", 1))
+    if arm == "autorl-no-distill":
+        latent["alpha"] = 1.0
+    elif arm == "autorl-no-reuse":
+        spec["storage"]["reuse_cvae"] = False
+    elif arm == "autorl-no-batch":
+        spec["budget"]["batch"] = 1
+    elif arm == "autorl-fixed":
+        for k in ("delta", "window", "patience", "max_steps"):
+            latent.pop(k, None)
+        policy_steps = int(spec["budget"].get("policy_steps") or 5000)
+        latent["fixed_steps"] = round(policy_steps * COUPLED_WARMUP / (1 - COUPLED_WARMUP))
+    spec["latent"] = latent
     return spec
 
 
-def run_arm(arm: str, seed: int, core: int | None, a: argparse.Namespace, work: Path) -> dict[str, Any]:
-    """One ``autorl optimize`` process for the budget, then SIGINT; returns its timing record."""
-    run = work / f"{arm}-s{seed}"
-    done = run / "run.json"
-    if done.exists():
-        return json.loads(done.read_text())
-    if run.exists():  # an interrupted earlier attempt: start the arm again from nothing
-        import shutil
+def jobs_of(a: argparse.Namespace) -> list[tuple[str, int]]:
+    """(arm, seed) in run order: seed by seed, so a cut-short benchmark has every arm on its first seeds."""
+    out = []
+    for i, s in enumerate(a.seeds):
+        for arm in a.arms:
+            if arm in HEADLINE or i < a.ablation_seeds:
+                out.append((arm, s))
+    return out
 
+
+# -- one run: the study for B, then its replay ---------------------------------------------------
+def run_arm(arm: str, seed: int, core: int | None, base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
+    """One ``autorl optimize`` process for B, SIGINT, then the replay (same core); the run's entry."""
+    import shutil
+
+    run = Path(a.work) / f"{arm}-s{seed}"
+    if run.exists():  # an interrupted earlier attempt: start the arm again from nothing
         shutil.rmtree(run)
     run.mkdir(parents=True)
-    spec_path = run / "spec.yaml"
-    spec_path.write_text(yaml.safe_dump(arm_spec(arm, seed, a, work), sort_keys=False))
-    cmd = [AUTORL, "optimize", str(spec_path)]
+    spec = arm_spec(arm, seed, base, a, run)
+    (run / "spec.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
     def pin() -> None:
@@ -135,12 +185,14 @@ def run_arm(arm: str, seed: int, core: int | None, a: argparse.Namespace, work: 
             os.sched_setaffinity(0, {core})
 
     budget = a.budget_minutes * 60
+    load_before = os.getloadavg()
     started = datetime.now(UTC)
     t0 = time.monotonic()
     with open(run / "optimize.log", "wb") as log:
         proc = subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=pin, start_new_session=True
-        )
+            [AUTORL, "optimize", str(run / "spec.yaml"), "--threads", "1"],
+            stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=pin, start_new_session=True,
+        )  # fmt: skip
         try:
             proc.wait(timeout=budget)
         except subprocess.TimeoutExpired:
@@ -158,22 +210,42 @@ def run_arm(arm: str, seed: int, core: int | None, a: argparse.Namespace, work: 
         "wall_seconds": time.monotonic() - t0,
         "budget_seconds": budget,
         "returncode": proc.returncode,
+        "load_average": {"before": list(load_before), "after": list(os.getloadavg())},
+        "cpu": cpu_flags(),
+        "precision": precision_of(spec),
+        "spec": spec,
     }
-    done.write_text(json.dumps(record, indent=1))
-    print(f"{arm} seed {seed}: {record['wall_seconds']:.0f} s (rc {proc.returncode})", flush=True)
-    return record
+    (run / "run.json").write_text(json.dumps(record, indent=1))
+    res = subprocess.run(
+        [sys.executable, __file__, "--replay", str(run)], env=env, preexec_fn=pin, capture_output=True, text=True
+    )
+    if res.returncode != 0:
+        raise SystemExit(f"{arm} seed {seed}: the replay failed:\n{res.stderr[-3000:]}")
+    entry = {**record, **json.loads((run / "replay.json").read_text())}
+    print(
+        f"{arm} seed {seed}: {record['wall_seconds']:.0f} s, {entry['trials_finished']} trials, "
+        f"final test {entry['final_test_reward']}",
+        flush=True,
+    )
+    return entry
 
 
-def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, work: Path) -> dict[str, Any]:
-    """The best trial over wall time, its held-out test reward, trial counts and ledger figures."""
+def precision_of(spec: dict[str, Any]) -> str:
+    """The arithmetic the arm's policy updates use: stock PLAS and batch 1 are d3rlpy's fp32."""
+    from autorl.policy import resolve_precision
+
+    if spec.get("coupled") is not None or int(spec["budget"].get("batch", 1)) == 1:
+        return "fp32"
+    return resolve_precision(str(spec["budget"].get("precision", "auto")))
+
+
+def replay(run: Path) -> dict[str, Any]:
+    """The best trial over wall time and its held-out test score, trial counts and ledger figures."""
     import optuna
 
     from autorl.study import compute_report, evaluate_kept_policy, load_spec
 
-    run = work / f"{arm}-s{seed}"
-    cached = run / "replay.json"
-    if cached.exists():
-        return json.loads(cached.read_text())
+    record = json.loads((run / "run.json").read_text())
     spec = load_spec(run / "spec.yaml")
     study = optuna.load_study(study_name=spec.name, storage=spec.storage_url)
     origin = datetime.fromisoformat(record["started"]).replace(tzinfo=None)
@@ -192,9 +264,14 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
         and at(t.datetime_complete) <= budget
     ]
     finished.sort(key=lambda t: t.datetime_complete)
+    report = compute_report(spec.storage_url, spec.name)
+    numbers = {t.number for t in finished}
+    rows = [r.to_dict() for r in report.trials if r.trial_number in numbers]
+    steps_of = {r["trial_number"]: int(r["policy_steps"]) for r in rows}
     curve: list[dict[str, Any]] = []
-    best = -np.inf
+    best, steps = -np.inf, 0
     for t in finished:
+        steps += steps_of.get(t.number, 0)
         if t.state != optuna.trial.TrialState.COMPLETE or t.value is None or t.value <= best:
             continue
         best = t.value
@@ -209,117 +286,246 @@ def replay(arm: str, seed: int, record: dict[str, Any], a: argparse.Namespace, w
         curve.append(
             {
                 "seconds": at(t.datetime_complete),
+                "policy_steps": steps,
                 "trial": t.number,
+                "params": t.params,
                 "tuning_value": t.value,
                 "test_reward": r.reward_mean,
                 "test_success": r.success_rate,
             }
         )
     states = [t.state.name for t in finished]
-    report = compute_report(spec.storage_url, spec.name)
-    numbers = {t.number for t in finished}
-    rows = [r.to_dict() for r in report.trials if r.trial_number in numbers]
-    full = [r for r in rows if r["state"] == "complete" and r["policy_steps"] >= a.policy_steps]
     out = {
-        "arm": arm,
-        "seed": seed,
         "curve": curve,
+        "first_finished_seconds": at(finished[0].datetime_complete) if finished else None,
         "trials_finished": len(finished),
         "trials_complete": states.count("COMPLETE"),
         "trials_pruned": states.count("PRUNED"),
+        "policy_steps_total": steps,
         "final_test_reward": curve[-1]["test_reward"] if curve else None,
         "final_test_success": curve[-1]["test_success"] if curve else None,
         "cvae_trainings": sum(1 for r in rows if not r["cvae_reused"] and r["cvae_steps"] > 0),
-        "actual_seconds_per_complete": _mean([r["actual_seconds"] for r in full]),
-        "coupled_equivalent_per_complete": _mean([r["coupled_equivalent_seconds"] for r in full]),
-        "actual_seconds_per_finished": _mean([r["actual_seconds"] for r in rows]),
-        "coupled_equivalent_per_finished": _mean([r["coupled_equivalent_seconds"] for r in rows]),
+        "cvae_seconds_total": sum(float(r["cvae_seconds"]) for r in rows),
         "actual_seconds_total": sum(r["actual_seconds"] for r in rows),
         "coupled_equivalent_total": sum(r["coupled_equivalent_seconds"] for r in rows),
     }
-    cached.write_text(json.dumps(out, indent=1))
+    (run / "replay.json").write_text(json.dumps(out, indent=1))
     return out
 
 
-def _mean(x: list[float]) -> float | None:
-    return float(np.mean(x)) if x else None
+def random_score(base: dict[str, Any]) -> float:
+    """A uniform-random policy on the held-out test protocol (the 0% of the targets)."""
+    from autorl.data import resolve_task
+    from autorl.study import parse_spec
+    from autorl.study.outputs import evaluate_on_seeds
+
+    ev = parse_spec({**base, "name": "random"}).evaluation
+    size = resolve_task(base["task"]).action_size
+    rng = np.random.default_rng(0)
+
+    def act(x: np.ndarray) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, (len(x), size)).astype(np.float32)
+
+    return float(evaluate_on_seeds(act, base["task"], ev.test_seeds, n_episodes=ev.test_episodes).reward_mean)
 
 
+# -- the metrics (pure functions of the runs) --------------------------------------------------
 def time_to(curve: list[dict[str, Any]], target: float) -> float | None:
-    """First wall second at which the best trial's test reward is ≥ ``target`` (None: never)."""
+    """First wall second at which the best-so-far trial's test score is ≥ ``target`` (None: never)."""
     for p in curve:
         if p["test_reward"] >= target - 1e-12:
             return float(p["seconds"])
     return None
 
 
-def summarize(results: dict[tuple[str, int], dict[str, Any]], seeds: list[int], budget: float) -> dict[str, Any]:
+def best_at(curve: list[dict[str, Any]], seconds: float) -> float | None:
+    """The best-so-far trial's test score at ``seconds`` (None: no trial had finished)."""
+    value = None
+    for p in curve:
+        if p["seconds"] <= seconds + 1e-9:
+            value = float(p["test_reward"])
+    return value
+
+
+def targets(random: float, reference: float) -> dict[str, float]:
+    """The 50%, 75% and 90% levels from the random score to the reference."""
+    return {f"{round(q * 100)}%": random + q * (reference - random) for q in LEVELS}
+
+
+def reference_of(runs: list[dict[str, Any]]) -> tuple[float, str]:
+    """The best arm's median (over its seeds) final test score, and that arm."""
+    medians = {}
+    for arm in sorted({r["arm"] for r in runs}):
+        finals = [r["final_test_reward"] for r in runs if r["arm"] == arm and r["final_test_reward"] is not None]
+        if finals:
+            medians[arm] = float(np.median(finals))
+    arm = max(medians, key=lambda k: medians[k])
+    return medians[arm], arm
+
+
+def mean_ci(values: list[float | None]) -> dict[str, Any]:
     from autorl.stats import t_interval
 
-    per_seed = []
-    for s in seeds:
-        au, co = results[("autorl", s)], results[("coupled", s)]
-        target = co["final_test_reward"]
-        t_co = time_to(co["curve"], target) if target is not None else None
-        t_au = time_to(au["curve"], target) if target is not None else None
-        per_seed.append(
-            {
-                "seed": s,
-                "target": target,
-                "coupled_time_to_target": t_co,
-                "autorl_time_to_target": t_au,
-                "speedup": (t_co / t_au) if (t_co and t_au) else None,
-                "autorl_final_test_reward": au["final_test_reward"],
-                "coupled_final_test_reward": co["final_test_reward"],
-                "autorl_final_test_success": au["final_test_success"],
-                "coupled_final_test_success": co["final_test_success"],
-                "difference": (au["final_test_reward"] - co["final_test_reward"])
-                if au["final_test_reward"] is not None and target is not None
-                else None,
-                "autorl_trials": au["trials_finished"],
-                "coupled_trials": co["trials_finished"],
-            }
-        )
+    x = [float(v) for v in values if v is not None]
+    ci = t_interval(x) if len(x) >= 2 else None
+    return {"mean": float(np.mean(x)) if x else None, "ci95": list(ci) if ci else None, "n": len(x)}
 
-    def mean_ci(values: list[Any]) -> dict[str, Any]:
-        x = [v for v in values if v is not None]
-        ci = t_interval(x) if len(x) >= 2 else None
-        return {"mean": float(np.mean(x)) if x else None, "ci95": list(ci) if ci else None, "n": len(x)}
 
-    def agg(key: str) -> dict[str, Any]:
-        return mean_ci([r[key] for r in per_seed])
-
-    def arm_agg(arm: str, key: str) -> dict[str, Any]:
-        return mean_ci([results[(arm, s)][key] for s in seeds])
-
-    reached = sum(1 for r in per_seed if r["autorl_time_to_target"] is not None)
+def ratio_ci(ratios: list[float], bound: str | None) -> dict[str, Any]:
+    """Geometric mean of paired ratios with a 95% t-interval on their logs; ``bound``: the figure is a
+    ``lower`` or ``upper`` bound (some pair had a side that never reached the target), or exact."""
+    if not ratios:
+        return {"geomean": None, "ci95": None, "n": 0, "bound": bound, "excludes_1": False}
+    logs = mean_ci([math.log(r) for r in ratios])
+    ci = [math.exp(v) for v in logs["ci95"]] if logs["ci95"] else None
     return {
-        "per_seed": per_seed,
-        "speedup": agg("speedup"),
-        "autorl_reached_target": f"{reached}/{len(per_seed)}",
-        "difference": agg("difference"),
-        "autorl_final_test_reward": agg("autorl_final_test_reward"),
-        "coupled_final_test_reward": agg("coupled_final_test_reward"),
-        "autorl_final_test_success": agg("autorl_final_test_success"),
-        "coupled_final_test_success": agg("coupled_final_test_success"),
-        "trials": {arm: arm_agg(arm, "trials_finished") for arm in ARMS},
-        "trials_complete": {arm: arm_agg(arm, "trials_complete") for arm in ARMS},
-        "trials_pruned": {arm: arm_agg(arm, "trials_pruned") for arm in ARMS},
-        "ledger": {
-            "estimated_coupled_seconds_per_complete": arm_agg("autorl", "coupled_equivalent_per_complete"),
-            "measured_coupled_seconds_per_complete": arm_agg("coupled", "actual_seconds_per_complete"),
-            "autorl_actual_seconds_per_complete": arm_agg("autorl", "actual_seconds_per_complete"),
-            "estimated_coupled_seconds_per_finished": arm_agg("autorl", "coupled_equivalent_per_finished"),
-        },
-        "budget_seconds": budget,
+        "geomean": math.exp(logs["mean"]),
+        "ci95": ci,
+        "n": len(ratios),
+        "bound": bound,
+        "excludes_1": bool(ci and (ci[0] > 1 or ci[1] < 1)),
+        "ratios": ratios,
     }
 
 
-def _fmt(d: dict[str, Any], digits: int = 2) -> str:
-    if d["mean"] is None:
+def paired_speedup(fast: dict[int, float | None], slow: dict[int, float | None], budget: float) -> dict[str, Any]:
+    """``slow`` time / ``fast`` time per seed both arms ran. A side that never reached the target counts
+    as B, so its ratio is a bound: ``lower`` when only the slow arm missed, ``upper`` when only the fast
+    one did; a seed where neither reached it has no ratio."""
+    ratios, kinds = [], set()
+    for s in sorted(set(fast) & set(slow)):
+        f, w = fast[s], slow[s]
+        if f is None and w is None:
+            continue
+        if w is None:
+            kinds.add("lower")
+        if f is None:
+            kinds.add("upper")
+        ratios.append((w if w is not None else budget) / max(f if f is not None else budget, 1e-9))
+    bound = None if not kinds else kinds.pop() if len(kinds) == 1 else "mixed"
+    out = ratio_ci(ratios, bound)
+    out["neither_reached"] = sum(1 for s in set(fast) & set(slow) if fast[s] is None and slow[s] is None)
+    return out
+
+
+def summarize(runs: list[dict[str, Any]], random: float, budget: float) -> dict[str, Any]:
+    arms = [a for a in ARMS if any(r["arm"] == a for r in runs)]
+    by = {a: {r["seed"]: r for r in runs if r["arm"] == a} for a in arms}
+    reference, ref_arm = reference_of(runs)
+    levels = targets(random, reference)
+    best_any = max(r["final_test_reward"] for r in runs if r["final_test_reward"] is not None)
+    per_arm: dict[str, Any] = {}
+    for arm in arms:
+        rs = list(by[arm].values())
+        ttt = {}
+        for name, level in levels.items():
+            times = [time_to(r["curve"], level) for r in rs]
+            reached = [t for t in times if t is not None]
+            censored = [t if t is not None else math.inf for t in times]
+            median = float(np.median(censored))
+            ttt[name] = {
+                "times": times,
+                "reached": f"{len(reached)}/{len(times)}",
+                "median": None if math.isinf(median) else median,
+                "mean_ci": mean_ci(times) if len(reached) == len(times) else None,
+            }
+        per_arm[arm] = {
+            "seeds": sorted(by[arm]),
+            "final_test_reward": mean_ci([r["final_test_reward"] for r in rs]),
+            "final_test_success": mean_ci([r["final_test_success"] for r in rs]),
+            "regret": mean_ci([best_any - r["final_test_reward"] for r in rs if r["final_test_reward"] is not None]),
+            "first_finished_seconds": mean_ci([r["first_finished_seconds"] for r in rs]),
+            "trials_finished": mean_ci([r["trials_finished"] for r in rs]),
+            "trials_pruned": mean_ci([r["trials_pruned"] for r in rs]),
+            "policy_steps_total": mean_ci([r["policy_steps_total"] for r in rs]),
+            "cvae_trainings": mean_ci([r["cvae_trainings"] for r in rs]),
+            "cvae_seconds_total": mean_ci([r["cvae_seconds_total"] for r in rs]),
+            "time_to_target": ttt,
+        }
+    speedup: dict[str, Any] = {}
+    by_budget: list[dict[str, Any]] = []
+    if all(a in by for a in HEADLINE):
+        au, ct = by["autorl"], by["coupled-tuned"]
+        for name, level in levels.items():
+            speedup[name] = paired_speedup(
+                {s: time_to(r["curve"], level) for s, r in au.items()},
+                {s: time_to(r["curve"], level) for s, r in ct.items()},
+                budget,
+            )
+        for frac in FRACTIONS:
+            ratios, rows = [], []
+            for s in sorted(set(au) & set(ct)):
+                level_s = best_at(ct[s]["curve"], frac * budget)
+                t_au = time_to(au[s]["curve"], level_s) if level_s is not None else None
+                rows.append({"seed": s, "coupled_tuned_best": level_s, "autorl_time": t_au})
+                if level_s is not None and t_au is not None:
+                    ratios.append(frac * budget / max(t_au, 1e-9))
+            by_budget.append({"fraction": frac, "seconds": frac * budget, "per_seed": rows, **ratio_ci(ratios, None)})
+    levers = []
+    if "autorl" in per_arm:
+        full = per_arm["autorl"]
+        for arm, lever in LEVERS.items():
+            if arm not in per_arm:
+                continue
+            seeds = sorted(set(by["autorl"]) & set(by[arm]))
+            diffs = [
+                by["autorl"][s]["final_test_reward"] - by[arm][s]["final_test_reward"]
+                for s in seeds
+                if by["autorl"][s]["final_test_reward"] is not None and by[arm][s]["final_test_reward"] is not None
+            ]
+            t90 = "90%"
+            levers.append(
+                {
+                    "lever": lever,
+                    "arm": arm,
+                    "quality": mean_ci(diffs),  # autorl − ablation, paired by seed
+                    "speedup_90": paired_speedup(
+                        {s: time_to(by["autorl"][s]["curve"], levels[t90]) for s in seeds},
+                        {s: time_to(by[arm][s]["curve"], levels[t90]) for s in seeds},
+                        budget,
+                    ),
+                    "trials_finished": (full["trials_finished"]["mean"], per_arm[arm]["trials_finished"]["mean"]),
+                    "cvae_seconds": (full["cvae_seconds_total"]["mean"], per_arm[arm]["cvae_seconds_total"]["mean"]),
+                }
+            )
+    return {
+        "budget_seconds": budget,
+        "random_score": random,
+        "reference": reference,
+        "reference_arm": ref_arm,
+        "best_any_final": best_any,
+        "targets": levels,
+        "arms": per_arm,
+        "speedup_autorl_vs_coupled_tuned": speedup,
+        "speedup_by_budget": by_budget,
+        "levers": levers,
+    }
+
+
+# -- outputs -----------------------------------------------------------------------------------
+def _f(v: Any, d: int = 1) -> str:
+    return "—" if v is None else f"{v:.{d}f}"
+
+
+def _ci(m: dict[str, Any] | None, d: int = 1) -> str:
+    if not m or m.get("mean") is None:
         return "n/a"
-    ci = d["ci95"]
-    return f"{d['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
+    ci = m["ci95"]
+    return f"{m['mean']:.{d}f}" + (f" [{ci[0]:.{d}f}, {ci[1]:.{d}f}]" if ci else "")
+
+
+def _ratio(r: dict[str, Any]) -> str:
+    if r.get("geomean") is None:
+        return "n/a" + (f" (neither reached it in {r['neither_reached']})" if r.get("neither_reached") else "")
+    sign = {"lower": "≥ ", "upper": "≤ ", "mixed": "~ "}.get(r["bound"] or "", "")
+    ci = r["ci95"]
+    text = f"{sign}{r['geomean']:.2f}×" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "") + f" (n={r['n']})"
+    return text + (" (a bound: some side never reached it)" if r["bound"] else "")
+
+
+def _time(t: dict[str, Any], budget: float) -> str:
+    med = t["median"]
+    return (f"> {budget:.0f}" if med is None else f"{med:.0f}") + f" ({t['reached']})"
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -329,220 +535,188 @@ def atomic_write_text(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def write_outputs(
-    out: Path, summary: dict[str, Any], results: dict[tuple[str, int], dict[str, Any]], meta: dict[str, Any]
-) -> None:
+def write_outputs(out: Path, summary: dict[str, Any], runs: list[dict[str, Any]], meta: dict[str, Any]) -> None:
     from autorl.report import write_pngs
 
     out.mkdir(parents=True, exist_ok=True)
-    payload = {**meta, "summary": summary, "runs": [results[k] for k in sorted(results)]}
+    payload = {**meta, "summary": summary, "runs": sorted(runs, key=lambda r: (ARMS.index(r["arm"]), r["seed"]))}
     atomic_write_text(out / "search.json", json.dumps(payload, indent=1))
-    s, led = summary, summary["ledger"]
+    s, budget = summary, summary["budget_seconds"]
+    names = list(s["targets"])
     lines = [
-        f"# autorl vs coupled PLAS search: {meta['task']}",
+        f"# The head-to-head on {meta['task']}",
         "",
-        f"Budget {s['budget_seconds'] / 60:.0f} min of wall time per arm and repetition, one core each; "
-        f"{len(s['per_seed'])} TPE seeds; {meta['policy_steps']} policy steps per trial, evaluation every "
-        f"{meta['eval_every']} ({meta['eval_seeds']} seeds × {meta['eval_episodes']} episodes); test: "
-        f"{meta['test_seeds']} held-out seeds × {meta['test_episodes']} episodes. Data: {meta['data_summary']}.",
+        f"Budget B = {budget / 60:.0f} min of wall time per arm and sampler seed, one core each; {meta['cpu']}; "
+        f"data: {meta['data_summary']}. Random policy {s['random_score']:.1f}; reference (the median final "
+        f"test score of `{s['reference_arm']}`) {s['reference']:.1f}; targets "
+        + ", ".join(f"{k} = {v:.1f}" for k, v in s["targets"].items())
+        + ". Mean [95% t-CI] over sampler seeds; times in seconds, median (runs that reached it).",
         "",
-        "Mean [95% t-CI] over seeds.",
-        "",
-        "| | autorl | coupled |",
-        "|---|---|---|",
-        f"| best trial's test reward at the budget | {_fmt(s['autorl_final_test_reward'])} | "
-        f"{_fmt(s['coupled_final_test_reward'])} |",
-        f"| its test success rate | {_fmt(s['autorl_final_test_success'])} | {_fmt(s['coupled_final_test_success'])} |",
-        f"| trials finished (complete + pruned) | {_fmt(s['trials']['autorl'], 1)} | "
-        f"{_fmt(s['trials']['coupled'], 1)} |",
-        f"| of which pruned | {_fmt(s['trials_pruned']['autorl'], 1)} | {_fmt(s['trials_pruned']['coupled'], 1)} |",
-        f"| seconds per complete trial (ledger, actual) | {_fmt(led['autorl_actual_seconds_per_complete'], 1)} | "
-        f"{_fmt(led['measured_coupled_seconds_per_complete'], 1)} |",
-        "",
-        f"- **Test-reward difference at the full budget** (autorl − coupled): {_fmt(s['difference'], 3)}",
-        f"- **Speed-up in time to the coupled arm's final best**: {_fmt(s['speedup'])}× "
-        f"(autorl reached it in {s['autorl_reached_target']} repetitions)",
-        f"- **Ledger check**: the autorl arm's estimate of coupled PLAS per complete trial "
-        f"{_fmt(led['estimated_coupled_seconds_per_complete'], 1)} s vs the coupled arm's measured "
-        f"{_fmt(led['measured_coupled_seconds_per_complete'], 1)} s",
-        "",
-        "| seed | target (coupled final best) | coupled time to it (s) | autorl time to it (s) | speed-up | "
-        "autorl final | coupled final | autorl trials | coupled trials |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| arm | seeds | precision | final test | regret | first trial (s) | trials | "
+        + " | ".join(f"time to {k}" for k in names)
+        + " |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(names),
     ]
-    for r in s["per_seed"]:
-
-        def f(v: Any, d: int = 1) -> str:
-            return "—" if v is None else f"{v:.{d}f}"
-
+    precision = {r["arm"]: r["precision"] for r in runs}
+    for arm, m in s["arms"].items():
         lines.append(
-            f"| {r['seed']} | {f(r['target'], 3)} | {f(r['coupled_time_to_target'])} | "
-            f"{f(r['autorl_time_to_target'])} | {f(r['speedup'], 2)} | {f(r['autorl_final_test_reward'], 3)} | "
-            f"{f(r['coupled_final_test_reward'], 3)} | {r['autorl_trials']} | {r['coupled_trials']} |"
+            f"| `{arm}` | {len(m['seeds'])} | {precision[arm]} | {_ci(m['final_test_reward'])} | {_ci(m['regret'])} | "
+            f"{_ci(m['first_finished_seconds'])} | {_ci(m['trials_finished'])} | "
+            + " | ".join(_time(m["time_to_target"][k], budget) for k in names)
+            + " |"
         )
+    if s["speedup_autorl_vs_coupled_tuned"]:
+        lines += ["", "**autorl against coupled-tuned**, paired by sampler seed (geometric mean [95% CI]):", ""]
+        for k, r in s["speedup_autorl_vs_coupled_tuned"].items():
+            lines.append(f"- time to the {k} target: {_ratio(r)}")
+        lines += ["", "| budget | coupled-tuned's best by then (per seed) | autorl first reached it (s) | speed-up |"]
+        lines.append("|---|---|---|---|")
+        for b in s["speedup_by_budget"]:
+            bests = ", ".join(_f(p["coupled_tuned_best"]) for p in b["per_seed"])
+            times = ", ".join(_f(p["autorl_time"], 0) for p in b["per_seed"])
+            lines.append(f"| B × {b['fraction']} ({b['seconds']:.0f} s) | {bests} | {times} | {_ratio(b)} |")
+    if s["levers"]:
+        lines += [
+            "",
+            "**Where the speed and the quality come from** (autorl against the ablation that removes one lever, paired "
+            "by seed):",
+            "",
+            "| lever | ablation | final test, autorl − ablation | speed-up to 90% | trials (autorl / ablation) | "
+            "CVAE seconds (autorl / ablation) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for lv in s["levers"]:
+            (ta, tb), (ca, cb) = lv["trials_finished"], lv["cvae_seconds"]
+            lines.append(
+                f"| {lv['lever']} | `{lv['arm']}` | {_ci(lv['quality'])} | {_ratio(lv['speedup_90'])} | "
+                f"{_f(ta)} / {_f(tb)} | {_f(ca, 0)} / {_f(cb, 0)} |"
+            )
     lines += ["", "Command:", "", "```", meta["command"], "```", ""]
     atomic_write_text(out / "search.md", "\n".join(lines))
     atomic_write_text(out / "COMMAND.txt", meta["command"] + "\n")
-    fig = figure(results, summary, meta)
+    fig = figure(runs, summary, meta)
     atomic_write_text(out / "search.html", fig.to_html(include_plotlyjs="cdn", full_html=True))
-    write_pngs({"search": (fig, out / "search.png")}, width=1000, height=560)  # the HTML is the record
+    write_pngs({"search": (fig, out / "search.png")}, width=1100, height=600)  # the HTML is the record
 
 
-def figure(results: dict[tuple[str, int], dict[str, Any]], summary: dict[str, Any], meta: dict[str, Any]) -> Any:
+def figure(runs: list[dict[str, Any]], summary: dict[str, Any], meta: dict[str, Any]) -> Any:
+    import plotly.colors
     import plotly.graph_objects as go
 
     budget = summary["budget_seconds"]
     grid = np.linspace(0, budget, 301)
-    colours = {"autorl": "#1f77b4", "coupled": "#d62728"}
+    palette = plotly.colors.qualitative.D3
     fig = go.Figure()
-    for arm in ARMS:
+    for i, arm in enumerate(a for a in ARMS if a in summary["arms"]):
+        colour = palette[i % len(palette)]
         curves = []
-        for (a_, s), r in sorted(results.items()):
-            if a_ != arm:
-                continue
+        for r in sorted((r for r in runs if r["arm"] == arm), key=lambda r: r["seed"]):
             y = np.full(grid.shape, np.nan)
             for p in r["curve"]:
                 y[grid >= p["seconds"]] = p["test_reward"]
             curves.append(y)
             fig.add_trace(
-                go.Scatter(
-                    x=grid / 60,
-                    y=y,
-                    mode="lines",
-                    line={"color": colours[arm], "width": 1},
-                    opacity=0.35,
-                    name=f"{arm} seed {s}",
-                    legendgroup=arm,
-                    showlegend=False,
-                )
-            )
+                go.Scatter(x=grid / 60, y=y, mode="lines", line={"color": colour, "width": 1}, opacity=0.3,
+                           name=f"{arm} seed {r['seed']}", legendgroup=arm, showlegend=False)
+            )  # fmt: skip
         stack = np.vstack(curves)
-        ok = ~np.isnan(stack).any(axis=0)
+        ok = ~np.isnan(stack).any(axis=0)  # the mean where every seed has a finished trial
         mean = np.where(ok, np.nanmean(np.where(np.isnan(stack), 0, stack), axis=0), np.nan)
         fig.add_trace(
-            go.Scatter(
-                x=grid / 60,
-                y=mean,
-                mode="lines",
-                line={"color": colours[arm], "width": 3},
-                name=f"{arm} (mean of {len(curves)} seeds)",
-                legendgroup=arm,
-            )
-        )
+            go.Scatter(x=grid / 60, y=mean, mode="lines", line={"color": colour, "width": 3},
+                       name=f"{arm} (mean of {len(curves)})", legendgroup=arm)
+        )  # fmt: skip
+    for name, level in summary["targets"].items():
+        fig.add_hline(y=level, line={"dash": "dot", "color": "grey"}, annotation_text=f"{name} target")
+    fig.add_hline(y=summary["random_score"], line={"dash": "dash", "color": "black"}, annotation_text="random")
     fig.update_layout(
-        title=f"{meta['task']}: best trial's held-out test reward vs wall time (one core per arm)",
+        title=f"{meta['task']}: the best-so-far trial's held-out test score against wall time (one core per run)",
         xaxis_title="wall time (minutes)",
-        yaxis_title="test reward of the best trial so far",
+        yaxis_title="test score of the best trial so far",
         template="plotly_white",
     )
     return fig
 
 
-def ensure_data(a: argparse.Namespace) -> dict[str, Any]:
+def data_summary(base: dict[str, Any]) -> dict[str, Any]:
     from autorl.data import load_dataset
 
-    path = Path(a.data)
-    t0 = time.monotonic()
-    collected = False
-    if not path.exists():
-        cmd = [
-            AUTORL,
-            "collect",
-            "--task",
-            a.task,
-            "--behaviour",
-            a.behaviour,
-            "--episodes",
-            str(a.episodes),
-            "--seed",
-            "0",
-            "--out",
-            str(path),
-        ]
-        if a.models_dir:
-            cmd += ["--models-dir", a.models_dir]
-        subprocess.run(cmd, check=True)
-        collected = True
-    ds = load_dataset(path)
-    info = {
+    ds = load_dataset(base["dataset"]["path"])
+    return {
+        "path": base["dataset"]["path"],
         "episodes": ds.n_episodes,
         "transitions": ds.n_transitions,
         "behaviour": ds.metadata.behaviour_policy,
-        "success_rate": float(np.mean(ds.episode_success)),
+        "episode_return": {"mean": float(np.mean(ds.episode_returns)), "max": float(np.max(ds.episode_returns))},
     }
-    if collected:
-        info["collect_seconds"] = time.monotonic() - t0
-    return info
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="FetchReachDense")
-    p.add_argument("--data", help="dataset file (collected first if missing); default <work>/data.h5")
-    p.add_argument("--behaviour", default="ddpg-her", choices=["ddpg-her", "scripted"])
-    p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--models-dir", help="ddpg-her: where the behaviour agents are trained (resumable)")
-    p.add_argument("--budget-minutes", type=float, default=15.0)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument(
-        "--lanes", type=int, default=min(2, len(os.sched_getaffinity(0))), help="repetitions run at once, one core each"
-    )
-    p.add_argument("--policy-steps", type=int, default=5000)
-    p.add_argument("--eval-every", type=int, default=1000)
-    p.add_argument("--eval-seeds", type=int, default=5)
-    p.add_argument("--eval-episodes", type=int, default=2)
-    p.add_argument("--test-seeds", type=int, default=10)
-    p.add_argument("--test-episodes", type=int, default=10)
-    p.add_argument("--startup", type=int, default=5, help="TPE startup trials and the pruner's startup trials")
-    p.add_argument("--batch", type=int, default=8, help="autorl arm: trials trained at once")
-    p.add_argument("--k", type=int, default=200, help="autorl arm: distillation clusters")
-    p.add_argument("--deltas", type=float, nargs="+", default=[0.03])
-    p.add_argument("--window", type=int, default=1000)
-    p.add_argument("--cvae-lr", type=float, default=1e-3)
-    p.add_argument("--cvae-max-steps", type=int, default=20_000)
+    p.add_argument("--replay", help=argparse.SUPPRESS)  # internal: replay one run directory
+    p.add_argument("--spec", default="studies/hopper.yaml", help="the base study: data, space, pruner, evaluation")
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
+    p.add_argument("--budget-minutes", type=float, default=30.0, help="B: wall time per run")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="sampler seeds of the headline arms")
+    p.add_argument("--ablation-seeds", type=int, default=3, help="the other arms run the first N of --seeds")
+    p.add_argument("--startup", type=int, default=5, help="TPE startup trials (default: the base spec's)")
+    p.add_argument("--batch", type=int, default=None, help="autorl's batch (default: the base spec's)")
+    p.add_argument("--coupled-lrs", type=float, nargs="+", default=[1e-4, 1e-3])
+    p.add_argument("--warmup-range", type=float, nargs=2, default=[0.2, 0.6], metavar=("LOW", "HIGH"))
+    for k in ("policy-steps", "eval-every", "eval-seeds", "eval-episodes"):
+        p.add_argument(f"--{k}", type=int, default=None, help="override the base spec's budget")
+    p.add_argument("--lanes", type=int, default=min(2, len(os.sched_getaffinity(0))), help="runs at once, a core each")
     p.add_argument("--work", default="/tmp/autorl-search", help="where the studies live")
     p.add_argument("--out", default=None, help="default dashboards/results/search-<task>")
     a = p.parse_args()
-    work = Path(a.work) / a.task
-    work.mkdir(parents=True, exist_ok=True)
-    a.data = a.data or str(work / "data.h5")
-    out = Path(a.out or f"dashboards/results/search-{a.task}")
-    data_info = ensure_data(a)
+    if a.replay:
+        replay(Path(a.replay))
+        return
+    base = load_base(a.spec)
+    out = Path(a.out or f"dashboards/results/search-{base['task'].split('-')[0]}")
+    out.mkdir(parents=True, exist_ok=True)
+    Path(a.work).mkdir(parents=True, exist_ok=True)
     budget = a.budget_minutes * 60
-    lanes = max(1, a.lanes)
+    ledger = out / "runs.jsonl"
+    runs = [json.loads(ln) for ln in ledger.read_text().splitlines() if ln.strip()] if ledger.exists() else []
+    done = {(r["arm"], r["seed"]) for r in runs if r["budget_seconds"] == budget}
+    runs = [r for r in runs if r["budget_seconds"] == budget]
+    todo = [j for j in jobs_of(a) if j not in done]
     cores = sorted(os.sched_getaffinity(0))
-    records: dict[tuple[str, int], dict[str, Any]] = {}
-    for arm in ARMS:  # one arm after the other; its repetitions side by side, one core each
-        with ThreadPoolExecutor(max_workers=lanes) as pool:
-            for i in range(0, len(a.seeds), lanes):
-                chunk = a.seeds[i : i + lanes]
-                futures = {
-                    s: pool.submit(run_arm, arm, s, cores[j % len(cores)] if lanes > 1 else None, a, work)
-                    for j, s in enumerate(chunk)
-                }
-                for s, f in futures.items():
-                    records[(arm, s)] = f.result()
-    results = {k: replay(k[0], k[1], v, a, work) for k, v in records.items()}
-    summary = summarize(results, a.seeds, budget)
+    lanes = max(1, min(a.lanes, len(cores)))
+    print(f"{cpu_flags()}; {len(todo)} runs to do ({len(done)} done), {lanes} lanes; B = {budget:.0f} s", flush=True)
+    free: Queue[int] = Queue()
+    for c in cores[:lanes]:
+        free.put(c)
+
+    def job(arm: str, seed: int) -> dict[str, Any]:
+        core = free.get()
+        try:
+            entry = run_arm(arm, seed, core if lanes > 1 else None, base, a)
+        finally:
+            free.put(core)
+        with open(ledger, "a", encoding="utf-8") as f:  # one line per run: a cut-short benchmark keeps it
+            f.write(json.dumps(entry) + "\n")
+        return entry
+
+    with ThreadPoolExecutor(max_workers=lanes) as pool:
+        runs += [f.result() for f in [pool.submit(job, arm, s) for arm, s in todo]]
+    random = random_score(base)
+    summary = summarize(runs, random, budget)
+    info = data_summary(base)
     meta = {
-        "task": a.task,
-        "policy_steps": a.policy_steps,
-        "eval_every": a.eval_every,
-        "eval_seeds": a.eval_seeds,
-        "eval_episodes": a.eval_episodes,
-        "test_seeds": a.test_seeds,
-        "test_episodes": a.test_episodes,
-        "batch": a.batch,
-        "space": SPACE,
-        "autorl_spec": arm_spec("autorl", a.seeds[0], a, work),
-        "coupled_spec": arm_spec("coupled", a.seeds[0], a, work),
-        "data": data_info,
-        "data_summary": f"{data_info['episodes']} {data_info['behaviour']} episodes, "
-        f"{data_info['transitions']} transitions",
+        "task": base["task"],
+        "base_spec": str(a.spec),
+        "cpu": cpu_flags(),
+        "precision": {r["arm"]: r["precision"] for r in runs},
+        "arm_specs": {arm: arm_spec(arm, a.seeds[0], base, a, Path(a.work) / f"{arm}-s{a.seeds[0]}") for arm in a.arms},
+        "data": info,
+        "data_summary": f"{info['episodes']} {info['behaviour']} episodes, {info['transitions']} transitions",
+        "compute_core_hours": sum(r["wall_seconds"] for r in runs) / 3600,
         "command": "python benchmarks/search.py " + " ".join(shlex.quote(x) for x in sys.argv[1:]),
         "machine": f"{len(cores)} cores ({os.uname().machine})",
     }
-    write_outputs(out, summary, results, meta)
+    write_outputs(out, summary, runs, meta)
     print((out / "search.md").read_text())
 
 

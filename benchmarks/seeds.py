@@ -15,8 +15,8 @@ after it, trials in flight finish), at the same batch K:
   noise or evaluation noise that misleads the search?).
 
 Each study's chosen configuration (its best trial by tuning value) is then retrained with
-``--retrain-seeds`` fresh training seeds (``autorl retrain``: the same CVAE, seeds 1000 + i, tested on
-the held-out seeds): the retrained mean is what the configuration is worth, the tuning value minus it
+``--retrain-seeds`` fresh training seeds (``autorl retrain --batch``: the same CVAE, seeds 1000 + i as
+members of one batch, each tested on the held-out seeds): the retrained mean is what the configuration is worth, the tuning value minus it
 is the tuning-vs-test gap. Per arm: the mean retrained score over sampler seeds, the mean gap,
 trials finished per hour, and against ``S1`` Welch's test and the difference the design can detect
 (80% power, α = 0.05, the observed spreads). Writes ``results.json``, ``table.md``,
@@ -95,6 +95,7 @@ def _job(spec: dict[str, Any], root: Path, arm: str, cfg: dict[str, Any], seed: 
     retrain = [*pin, sys.executable, "-m", "autorl.cli", "retrain", name, "--trial", str(best.number)]
     retrain += ["--train-seeds", str(args.retrain_seeds), "--storage", data["storage"]["url"]]
     retrain += ["--artifacts", str(d / "artifacts"), "--spec", str(path), "--vectorization", "sync"]
+    retrain += ["--batch", str(args.retrain_seeds)]  # the fresh seeds train as members of one batch (fp32)
     retrain += ["--figure", str(d / "retrain.html"), "--json"]
     res = subprocess.run(retrain, capture_output=True, text=True, check=False)
     if res.returncode != 0:

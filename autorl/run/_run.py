@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 from autorl.data import OfflineDataset, collect_to_file, import_to_file, load_dataset, split_episodes
 from autorl.distill import distill_dataset
 from autorl.errors import DatasetError, NonFiniteLossError, TrainingError
-from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry
+from autorl.latent import CVAEArtifact, CVAEConfig, CVAERegistry, fit_cvae
 from autorl.policy import (
     CoupledCVAEConfig,
     EvalCallback,
@@ -279,31 +279,34 @@ def prepare_cvae(
             ),
             0.0,
         )
-    if registry is None:
+    if registry is None and spec.reuse_cvae:
         raise TrainingError("a decoupled run needs a CVAE registry (registry=CVAERegistry(storage, artifacts))")
     t0 = time.perf_counter()
     subset = (
         None if spec.distill is None else distill_dataset(dataset, spec.distill, cache_dir=cache_dir, progress=False)
     )
     distill_seconds = time.perf_counter() - t0
-    built = registry.get_or_train(
-        spec.cvae,
-        subset.dataset if subset is not None else dataset,
-        consumer=consumer,
-        source_key=subset.cache_key if subset is not None else None,
-        progress=False,
-    )
+    source = subset.dataset if subset is not None else dataset
+    source_key = subset.cache_key if subset is not None else None
+    if not spec.reuse_cvae:  # the registry bypassed: this run's own CVAE, published nowhere
+        artifact = fit_cvae(source, spec.cvae, progress=False, source_key=source_key)
+        key, reused = artifact.key, False
+    else:
+        assert registry is not None
+        built = registry.get_or_train(spec.cvae, source, consumer=consumer, source_key=source_key, progress=False)
+        artifact, key, reused = built.artifact, built.key, bool(built.reused)
     cvae = CVAEUse(
-        key=built.key,
-        subset_key=subset.cache_key if subset is not None else None,
-        reused=bool(built.reused),
-        steps=int(built.steps),
-        seconds=float(built.seconds),
-        stop_reason=str(built.stop_reason),
-        final_recon_loss=float(built.final_recon_loss),
-        artifact=built.artifact,
+        key=key,
+        subset_key=source_key,
+        reused=reused,
+        steps=int(artifact.steps),
+        seconds=float(artifact.seconds),
+        stop_reason=str(artifact.stop_reason),
+        final_recon_loss=float(artifact.final_recon_loss),
+        artifact=artifact,
     )
-    say(f"cvae {built.key[:10]} {'reused' if built.reused else 'trained'} ({cvae.steps} steps, {cvae.seconds:.1f}s)")
+    how = "reused" if reused else "trained" if spec.reuse_cvae else "trained (registry bypassed)"
+    say(f"cvae {key[:10]} {how} ({cvae.steps} steps, {cvae.seconds:.1f}s)")
     return cvae, distill_seconds
 
 
@@ -344,7 +347,7 @@ def run(
     """
     started = time.perf_counter()
     say: Log = log or (lambda _m: None)
-    if isinstance(spec.cvae, CVAEConfig) and registry is None:
+    if isinstance(spec.cvae, CVAEConfig) and registry is None and spec.reuse_cvae:
         raise TrainingError("a decoupled run needs a CVAE registry (registry=CVAERegistry(storage, artifacts))")
     datasets = datasets or DatasetCache()
     dataset, fingerprint = datasets.get(spec.dataset), datasets.fingerprint(spec.dataset)

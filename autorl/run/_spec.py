@@ -152,6 +152,10 @@ class RunSpec:
     """Evaluate every this many policy steps (0: only at the end)."""
     seed: int = 0
     """Seed of network initialisation and batch sampling (the CVAE's is ``cvae.seed``)."""
+    reuse_cvae: bool = True
+    """Decoupled: take the CVAE from the registry (trained once per key, then reused). ``False``
+    bypasses the registry: this run trains its own CVAE, publishes nothing and records no use
+    (the no-reuse ablation, which measures what reuse saves)."""
 
     def __post_init__(self) -> None:
         c = "RunSpec"
@@ -170,6 +174,8 @@ class RunSpec:
         number(c, "steps", self.steps, integer=True, ge=1)
         number(c, "eval_every", self.eval_every, integer=True, ge=0)
         number(c, "seed", self.seed, integer=True, ge=0)
+        if not isinstance(self.reuse_cvae, bool):
+            raise ConfigError(c, "reuse_cvae", "must be true or false", self.reuse_cvae)
 
     @property
     def mode(self) -> Literal["decoupled", "coupled"]:
@@ -193,4 +199,5 @@ class RunSpec:
             "steps": self.steps,
             "eval_every": self.eval_every,
             "seed": self.seed,
+            "reuse_cvae": self.reuse_cvae,
         }

@@ -210,6 +210,11 @@ class StorageSpec(_Spec):
     """Which COMPLETE trials keep their trained policy as an Optuna artifact (``.d3``, listed
     and downloadable in optuna-dashboard): every one, the ``keep_top_k`` best, or none."""
     keep_top_k: int = Field(default=5, ge=1)
+    reuse_cvae: bool = True
+    """Decoupled studies: each latent key's CVAE is trained once and reused by every trial that
+    asks for it (the registry). ``false`` bypasses the registry: every trial trains its own CVAE
+    on D′ and nothing is published; an ablation that measures what reuse saves (its ledger rows
+    show no reuse), never a setting for real studies."""
     connect_timeout: float | None = Field(default=None, gt=0)
     """Seconds one database connection may take to open (PostgreSQL, MySQL) before it fails: the
     pre-start check then stops with one line, a running worker retries. ``None``:
@@ -315,7 +320,23 @@ class CoupledSpec(_Spec):
     (:data:`COUPLED_LATENT_FIELDS`), and ``budget.batch`` must be 1.
     """
 
-    warmup_fraction: float = Field(default=0.5, ge=0, lt=1)
+    warmup_fraction: ParamValue = 0.5
+    """Warm-up steps as a fraction of the run's total steps, in [0, 1): a value, or a distribution
+    (``{type: float, low: 0.2, high: 0.6}``; the trial's param ``warmup_fraction``) that a careful user
+    of stock PLAS would search. The policy steps stay ``budget.policy_steps`` whatever the warm-up,
+    so trials compare equal policy progress."""
+
+    @field_validator("warmup_fraction")
+    @classmethod
+    def _fraction(cls, value: Any) -> Any:
+        from autorl.study._space import values_of
+
+        for v in values_of(value):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < 1:
+                raise ValueError(f"must be a fraction in [0, 1), or a distribution within it; got {v!r}")
+        if isinstance(value, int):
+            return float(value)
+        return value
 
 
 COUPLED_LATENT_FIELDS = tuple(f.name for f in dataclasses.fields(CVAENetworkConfig))

@@ -16,8 +16,11 @@ import optuna
 from autorl.latent import CVAEConfig
 from autorl.policy import CoupledCVAEConfig, EvaluationConfig, PolicyConfig
 from autorl.run import RunSpec
-from autorl.study._space import suggest
+from autorl.study._space import is_searched, suggest
 from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec
+
+WARMUP_PARAM = "warmup_fraction"
+"""The param a coupled study that searches ``coupled.warmup_fraction`` records it under."""
 
 __all__ = ["SearchSpace", "aggregate", "build_run_spec", "member_seeds", "suggest_trial", "tuning_evaluation"]
 
@@ -88,6 +91,8 @@ def suggest_trial(
     Replayed on a ``FrozenTrial`` (export, retraining) it answers each ``suggest_*`` with the
     recorded value."""
     latent = {n: suggest(trial, n, spec.latent[n]) for n in spec.latent_order()}
+    if spec.coupled is not None and is_searched(spec.coupled.warmup_fraction):
+        latent[WARMUP_PARAM] = suggest(trial, WARMUP_PARAM, spec.coupled.warmup_fraction)
     if search_space is not None:
         params = dict(search_space(trial))
     else:
@@ -105,7 +110,8 @@ def build_run_spec(
     """The run of one trial: the spec's data, D′ with the trial's α, its CVAE and policy.
 
     A coupled study's run is stock PLAS: no D′, the CVAE trained in a warm-up of
-    ``warmup_fraction`` of the total steps, then ``policy_steps`` policy steps.
+    ``warmup_fraction`` of the total steps (the trial's ``warmup_fraction`` param where the spec
+    searches it), then ``policy_steps`` policy steps.
     """
     budget = spec.budget
     evaluation = tuning_evaluation(spec, vectorization=vectorization)
@@ -114,7 +120,7 @@ def build_run_spec(
         network: dict[str, Any] = {
             k: tuple(v) if isinstance(v, list) else v for k, v in latent.items() if k in COUPLED_LATENT_FIELDS
         }
-        fraction = spec.coupled.warmup_fraction
+        fraction = float(latent.get(WARMUP_PARAM, spec.coupled.warmup_fraction))  # type: ignore[arg-type]
         warmup = round(policy_steps * fraction / (1.0 - fraction))
         return RunSpec(
             dataset=spec.dataset_ref,
@@ -139,4 +145,5 @@ def build_run_spec(
         steps=policy_steps,
         eval_every=int(budget.resolved("eval_every")),
         seed=spec.seed,
+        reuse_cvae=spec.storage.reuse_cvae,
     )

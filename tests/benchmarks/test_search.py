@@ -1,58 +1,124 @@
-"""benchmarks/search.py end to end at a tiny budget: both arms run, the replay tests, the outputs are written."""
+"""benchmarks/search.py: the metrics on constructed curves (exact arithmetic), then end to end at a tiny budget."""
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
-
-pytestmark = pytest.mark.slow
+import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import search  # noqa: E402
 
 
-def test_search_benchmark_runs_both_arms_and_writes_the_table(tmp_path: Path, reach_h5: Path) -> None:
+def _run(arm: str, seed: int, points: list[tuple[float, float]], first: float = 5.0) -> dict[str, Any]:
+    curve = [{"seconds": t, "test_reward": v, "policy_steps": 100 * i} for i, (t, v) in enumerate(points, 1)]
+    return {
+        "arm": arm,
+        "seed": seed,
+        "curve": curve,
+        "final_test_reward": points[-1][1] if points else None,
+        "final_test_success": 0.0,
+        "first_finished_seconds": first,
+        "trials_finished": len(points),
+        "trials_pruned": 0,
+        "policy_steps_total": 100 * len(points),
+        "cvae_trainings": 1,
+        "cvae_seconds_total": 10.0,
+    }
+
+
+def test_time_to_target_and_speed_ups_on_constructed_curves() -> None:
+    """random 0, the best arm's median final 100: targets 50/75/90; autorl reaches 90 at 20 s and 40 s,
+    coupled-tuned at 80 s and never (> B = 100 s); the speed-ups are 4× and a lower bound 2.5×."""
+    assert search.time_to([{"seconds": 3.0, "test_reward": 1.0}], 1.0) == 3.0
+    assert search.time_to([{"seconds": 3.0, "test_reward": 0.9}], 1.0) is None
+    assert search.best_at([{"seconds": 3.0, "test_reward": 1.0}, {"seconds": 9.0, "test_reward": 2.0}], 5.0) == 1.0
+    assert search.best_at([{"seconds": 3.0, "test_reward": 1.0}], 2.0) is None
+    runs = [
+        _run("autorl", 0, [(10, 60), (20, 95), (50, 100)]),
+        _run("autorl", 1, [(10, 40), (40, 92), (90, 100)]),
+        _run("coupled-tuned", 0, [(30, 50), (80, 90)]),
+        _run("coupled-tuned", 1, [(30, 55), (60, 80)]),
+        _run("autorl-no-reuse", 0, [(40, 95)]),
+        _run("autorl-no-reuse", 1, [(70, 91)]),
+    ]
+    s = search.summarize(runs, random=0.0, budget=100.0)
+    assert (s["reference"], s["reference_arm"]) == (100.0, "autorl")  # medians: 100, 85, 93
+    assert s["targets"] == pytest.approx({"50%": 50.0, "75%": 75.0, "90%": 90.0})
+    au, ct = s["arms"]["autorl"]["time_to_target"], s["arms"]["coupled-tuned"]["time_to_target"]
+    assert au["90%"]["times"] == [20.0, 40.0] and au["90%"]["median"] == 30.0
+    assert ct["90%"]["times"] == [80.0, None] and ct["90%"]["reached"] == "1/2" and ct["90%"]["median"] is None
+    sp = s["speedup_autorl_vs_coupled_tuned"]["90%"]
+    assert sp["ratios"] == pytest.approx([4.0, 2.5]) and sp["bound"] == "lower"
+    assert sp["geomean"] == pytest.approx(math.sqrt(10.0))
+    assert s["speedup_autorl_vs_coupled_tuned"]["50%"]["ratios"] == pytest.approx([3.0, 0.75])  # 30/10, 30/40
+    half = next(b for b in s["speedup_by_budget"] if b["fraction"] == 0.5)
+    assert [p["coupled_tuned_best"] for p in half["per_seed"]] == [50.0, 55.0]  # the best by 50 s
+    assert half["ratios"] == pytest.approx([5.0, 50 / 40])  # autorl reached 50 at 10 s and 55 at 40 s
+    assert s["arms"]["coupled-tuned"]["regret"]["mean"] == pytest.approx((10 + 20) / 2)
+    lever = next(lv for lv in s["levers"] if lv["arm"] == "autorl-no-reuse")
+    assert lever["quality"]["mean"] == pytest.approx((5 + 9) / 2)
+    assert lever["speedup_90"]["ratios"] == pytest.approx([2.0, 70 / 40]) and lever["speedup_90"]["bound"] is None
+    # a seed where neither side reached the target has no ratio; only the fast side missing: an upper bound
+    both = search.paired_speedup({0: None, 1: None}, {0: None, 1: 50.0}, 100.0)
+    assert both["ratios"] == [0.5] and both["bound"] == "upper" and both["neither_reached"] == 1
+
+
+def _base(tmp_path: Path, spec_data: Any) -> Path:
+    data = spec_data(budget={"policy_steps": 40, "eval_every": 20, "eval_seeds": 1, "eval_episodes": 2, "batch": 4})
+    data["evaluation"] = {"test_seeds": [100, 101], "test_episodes": 1}
+    data["latent"] = {"delta": 0.05, "window": 20, "patience": 1, "max_steps": 100, "hidden_units": [32, 32]}
+    data["policy"] = {"actor_learning_rate": {"type": "float", "low": 1e-5, "high": 1e-3, "log": True}}
+    for k in ("actor_hidden_size", "critic_hidden_size", "batch_size"):
+        data["policy"][k] = 32
+    path = tmp_path / "base.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.mark.slow
+def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path: Path, spec_data: Any) -> None:
     out = tmp_path / "out"
     cmd = [
-        sys.executable,
-        str(ROOT / "benchmarks" / "search.py"),
-        "--data", str(reach_h5),
-        "--budget-minutes", "0.4",
-        "--seeds", "0",
-        "--lanes", "1",
-        "--policy-steps", "40",
-        "--eval-every", "20",
-        "--eval-seeds", "1",
-        "--eval-episodes", "2",
-        "--test-seeds", "2",
-        "--test-episodes", "1",
-        "--startup", "2",
-        "--batch", "4",
-        "--k", "10",
-        "--window", "20",
-        "--cvae-max-steps", "100",
-        "--work", str(tmp_path / "work"),
-        "--out", str(out),
+        sys.executable, str(ROOT / "benchmarks" / "search.py"), "--spec", str(_base(tmp_path, spec_data)),
+        "--arms", "coupled", "coupled-tuned", "autorl", "autorl-no-reuse", "--budget-minutes", "0.4",
+        "--seeds", "0", "--ablation-seeds", "1", "--lanes", "1", "--startup", "2",
+        "--work", str(tmp_path / "work"), "--out", str(out),
     ]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
     data = json.loads((out / "search.json").read_text())
     runs = {r["arm"]: r for r in data["runs"]}
-    assert set(runs) == {"autorl", "coupled"}
+    assert set(runs) == {"coupled", "coupled-tuned", "autorl", "autorl-no-reuse"}
     for arm, r in runs.items():
-        assert r["trials_finished"] >= 1, arm
-        assert r["curve"], arm  # at least one best trial, tested on the held-out seeds
+        assert r["trials_finished"] >= 1 and r["curve"], arm  # at least one best trial, tested on held-out seeds
         times = [p["seconds"] for p in r["curve"]]
         assert times == sorted(times) and times[-1] <= 0.4 * 60
         assert all(p["tuning_value"] < q["tuning_value"] for p, q in zip(r["curve"], r["curve"][1:], strict=False))
-    assert runs["coupled"]["cvae_trainings"] == runs["coupled"]["trials_finished"]  # stock PLAS: one CVAE per trial
-    assert runs["autorl"]["cvae_trainings"] <= 2  # the registry: once per latent key
-    per_seed = data["summary"]["per_seed"][0]
-    assert per_seed["target"] == runs["coupled"]["final_test_reward"]
-    assert per_seed["coupled_time_to_target"] is not None
+        assert r["cpu"] and r["precision"] in ("fp32", "bf16") and len(r["load_average"]["before"]) == 3
+    assert runs["coupled"]["spec"]["latent"]["learning_rate"] == 1e-4  # d3rlpy's default, not a handicap
+    assert runs["coupled"]["cvae_trainings"] == runs["coupled"]["trials_finished"]  # one CVAE per trial
+    assert {"learning_rate", "warmup_fraction"} <= set(runs["coupled-tuned"]["curve"][0]["params"])
+    assert runs["autorl"]["cvae_trainings"] <= 1  # the registry: once per latent key
+    assert runs["autorl-no-reuse"]["cvae_trainings"] == runs["autorl-no-reuse"]["trials_finished"]
+    s = data["summary"]
+    assert s["reference"] == max(
+        r["final_test_reward"] for r in data["runs"] if r["final_test_reward"] is not None
+    )  # one seed each: the best arm's median is its only final
+    assert set(s["targets"]) == {"50%", "75%", "90%"} and "random_score" in s
     md = (out / "search.md").read_text()
-    assert "Speed-up in time to the coupled arm's final best" in md and "python benchmarks/search.py" in md
+    assert "autorl against coupled-tuned" in md and "Where the speed and the quality come from" in md
     assert (out / "search.html").exists() and (out / "COMMAND.txt").exists()
+    lines = (out / "runs.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)  # resumes: runs nothing
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "0 runs to do (4 done)" in again.stdout
+    assert (out / "runs.jsonl").read_text().splitlines() == lines

@@ -81,6 +81,26 @@ def test_decoupled_run_trains_the_cvae_once_then_reuses_it(make_spec: MakeSpec, 
     assert lines[0].startswith(f"cvae {a.key[:10]}")
 
 
+def test_bypassing_the_registry_trains_a_cvae_per_run_and_publishes_nothing(
+    make_spec: MakeSpec, registry: CVAERegistry
+) -> None:
+    """``reuse_cvae=False`` (the no-reuse ablation): each run trains the same key's CVAE itself, the
+    registry stays empty, and the weights equal the registry's (the key's inputs fix them)."""
+    spec = dataclasses.replace(make_spec(), reuse_cvae=False)
+    first, second = run(spec, registry=None), run(spec, registry=registry)
+    assert (first.cvae.reused, second.cvae.reused) == (False, False)
+    assert first.cvae.steps_trained == second.cvae.steps_trained == 20 and first.cvae.seconds_saved == 0.0
+    assert registry.list() == []  # nothing published, no use recorded
+    shared = run(make_spec(), registry=registry).cvae
+    assert shared.key == first.cvae.key and not shared.reused
+    assert first.cvae.artifact is not None and shared.artifact is not None
+    for name, tensor in shared.artifact.decoder_state.items():
+        assert (first.cvae.artifact.decoder_state[name] == tensor).all(), name
+    assert spec.to_dict()["reuse_cvae"] is False
+    with pytest.raises(ConfigError, match="reuse_cvae"):
+        dataclasses.replace(spec, reuse_cvae="no")
+
+
 def test_run_record_accounts_for_the_policy_run(make_spec: MakeSpec, registry: CVAERegistry, tiny_h5: Path) -> None:
     spec = make_spec()
     record = run(spec, registry=registry)

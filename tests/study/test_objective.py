@@ -32,6 +32,22 @@ def test_python_api_custom_search_space(spec_data: Any) -> None:
     assert own.trials[0].user_attrs["cvae_reused"] is True  # same latent key as the first study
 
 
+def test_no_reuse_ablation_trains_a_cvae_in_every_trial(spec_data: Any) -> None:
+    """``storage.reuse_cvae: false``: trials of one latent key each train their own CVAE, the registry
+    stays empty, and the ledger shows no reuse (so no compute saved by it)."""
+    from autorl.latent import open_registry
+
+    data = spec_data(latent={"fixed_steps": 20, "hidden_units": [32, 32]})
+    data["storage"]["reuse_cvae"] = False
+    spec = parse_spec(data)
+    study = autorl.optimize(spec, n_trials=2, progress=False)
+    assert [t.user_attrs["cvae_reused"] for t in study.trials] == [False, False]
+    rows = compute_report(spec.storage_url, spec.name).trials
+    assert [(r.cvae_reused, r.cvae_steps) for r in rows] == [(False, 20), (False, 20)]
+    with open_registry(spec.storage_url, spec.artifacts_dir) as registry:
+        assert registry.list() == []
+
+
 def test_non_finite_loss_prunes(tiny_spec: StudySpec, monkeypatch: pytest.MonkeyPatch) -> None:
     from autorl.errors import NonFiniteLossError
     from autorl.run import _run
@@ -73,10 +89,40 @@ def test_coupled_study_runs_stock_plas_with_its_warmup_before_the_first_report(s
     assert all(r.cvae_steps == 20 and not r.cvae_reused and r.policy_steps == 20 for r in rows)
 
 
+def test_coupled_study_searches_the_cvae_learning_rate_and_the_warmup(spec_data: Any) -> None:
+    """What a careful user of stock PLAS tunes: the CVAE learning rate and the warm-up fraction (its own
+    param); the policy steps after the warm-up stay ``budget.policy_steps``, so trials compare equal progress."""
+    from autorl.study.outputs import rebuild_run_spec
+
+    data = spec_data(coupled={"warmup_fraction": {"type": "float", "low": 0.2, "high": 0.6}}, distill=None)
+    data["latent"] = {"hidden_units": [32, 32], "learning_rate": {"type": "categorical", "choices": [1e-4, 1e-3]}}
+    spec = parse_spec(data)
+    objective = Objective(spec)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=3))
+    for _ in range(4):
+        trial = study.ask()
+        latent, config = objective.suggest(trial)
+        run_spec = objective.run_spec(latent, config)
+        fraction = trial.params["warmup_fraction"]
+        assert 0.2 <= fraction <= 0.6 and run_spec.cvae.learning_rate == trial.params["learning_rate"]
+        warmup = run_spec.cvae.resolve_warmup(run_spec.steps)
+        assert run_spec.steps - warmup == 20 and warmup == round(20 * fraction / (1 - fraction))
+        study.tell(trial, 1.0)
+        assert rebuild_run_spec(spec, study.trials[-1]) == run_spec  # export and retraining rebuild it
+    assert len({t.params["warmup_fraction"] for t in study.trials}) == 4
+    data = spec_data(coupled={"warmup_fraction": 0.5}, distill=None)
+    data["latent"] = {"hidden_units": [32, 32]}
+    fixed = parse_spec(data)
+    trial = optuna.create_study().ask()
+    Objective(fixed).suggest(trial)
+    assert "warmup_fraction" not in trial.params  # a fixed fraction is no param, as before
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [
         ({"budget": {"batch": 4}}, "budget.batch: a coupled study trains each trial's own CVAE"),
+        ({"coupled": {"warmup_fraction": {"type": "float", "low": 0.2, "high": 1.0}}}, "coupled.warmup_fraction"),
         ({"latent": {"delta": {"type": "categorical", "choices": [0.03, 0.1]}}}, "latent.delta: a coupled study"),
         ({"coupled": {"warmup_fraction": 1.0}}, "coupled.warmup_fraction"),
     ],
