@@ -157,6 +157,16 @@ def arm_spec(arm: str, seed: int, base: dict[str, Any], a: argparse.Namespace, r
     return spec
 
 
+def same_spec(entry: dict[str, Any], base: dict[str, Any], a: argparse.Namespace) -> bool:
+    """Whether a recorded run is the one these arguments ask for (its spec, where it lived aside)."""
+
+    def key(spec: dict[str, Any]) -> dict[str, Any]:  # a checkout elsewhere has the same data at another path
+        ds = {k: v for k, v in spec["dataset"].items() if k != "path" or "fingerprint" not in spec["dataset"]}
+        return {**spec, "storage": None, "dataset": ds}
+
+    return key(entry["spec"]) == key(arm_spec(entry["arm"], entry["seed"], base, a, Path(a.work) / "_"))
+
+
 def jobs_of(a: argparse.Namespace) -> list[tuple[str, int]]:
     """(arm, seed) in run order: seed by seed, so a cut-short benchmark has every arm on its first seeds."""
     out = []
@@ -565,6 +575,9 @@ def write_outputs(out: Path, summary: dict[str, Any], runs: list[dict[str, Any]]
             + " | ".join(_time(m["time_to_target"][k], budget) for k in names)
             + " |"
         )
+    if "autorl" in s["arms"]:
+        first = s["arms"]["autorl"]["first_finished_seconds"]
+        lines += ["", f"autorl's first finished trial: {_ci(first)} s after its process started (CVAEs included)."]
     if s["speedup_autorl_vs_coupled_tuned"]:
         lines += ["", "**autorl against coupled-tuned**, paired by sampler seed (geometric mean [95% CI]):", ""]
         for k, r in s["speedup_autorl_vs_coupled_tuned"].items():
@@ -679,8 +692,8 @@ def main() -> None:
     budget = a.budget_minutes * 60
     ledger = out / "runs.jsonl"
     runs = [json.loads(ln) for ln in ledger.read_text().splitlines() if ln.strip()] if ledger.exists() else []
-    done = {(r["arm"], r["seed"]) for r in runs if r["budget_seconds"] == budget}
-    runs = [r for r in runs if r["budget_seconds"] == budget]
+    runs = [r for r in runs if r["budget_seconds"] == budget and same_spec(r, base, a)]  # others: rerun
+    done = {(r["arm"], r["seed"]) for r in runs}
     todo = [j for j in jobs_of(a) if j not in done]
     cores = sorted(os.sched_getaffinity(0))
     lanes = max(1, min(a.lanes, len(cores)))
