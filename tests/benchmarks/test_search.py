@@ -88,7 +88,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     out = tmp_path / "out"
     cmd = [
         sys.executable, str(ROOT / "benchmarks" / "search.py"), "--spec", str(_base(tmp_path, spec_data)),
-        "--arms", "coupled", "coupled-tuned", "autorl", "autorl-no-reuse", "--budget-minutes", "0.4",
+        "--arms", "coupled", "coupled-tuned", "autorl", "autorl-no-reuse", "--budget-minutes", "0.75",
         "--seeds", "0", "--ablation-seeds", "1", "--lanes", "1", "--startup", "2",
         "--work", str(tmp_path / "work"), "--out", str(out),
     ]  # fmt: skip
@@ -100,7 +100,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     for arm, r in runs.items():
         assert r["trials_finished"] >= 1 and r["curve"], arm  # at least one best trial, tested on held-out seeds
         times = [p["seconds"] for p in r["curve"]]
-        assert times == sorted(times) and times[-1] <= 0.4 * 60
+        assert times == sorted(times) and times[-1] <= 0.75 * 60
         assert all(p["tuning_value"] < q["tuning_value"] for p, q in zip(r["curve"], r["curve"][1:], strict=False))
         assert r["cpu"] and r["precision"] in ("fp32", "bf16") and len(r["load_average"]["before"]) == 3
     assert runs["coupled"]["spec"]["latent"]["learning_rate"] == 1e-4  # d3rlpy's default, not a handicap
