@@ -209,9 +209,21 @@ def test_to_dict_is_json_and_describes_every_part(spec: RunSpec) -> None:
     d = spec.to_dict()
     back = json.loads(json.dumps(d))  # JSON-able: no tuples, no dataclasses
     assert back == d
-    assert set(d) == {"dataset", "distill", "cvae", "mode", "policy", "evaluation", "steps", "eval_every", "seed"}
+    assert set(d) == {
+        "dataset",
+        "distill",
+        "cvae",
+        "mode",
+        "policy",
+        "evaluation",
+        "steps",
+        "eval_every",
+        "seed",
+        "reuse_cvae",
+    }
     assert d["mode"] == spec.mode
     assert (d["steps"], d["eval_every"], d["seed"]) == (spec.steps, spec.eval_every, spec.seed)
+    assert d["reuse_cvae"] is spec.reuse_cvae is True
     assert d["dataset"]["path"] == spec.dataset.path
     assert d["dataset"]["task"] == spec.dataset.task
     collect = spec.dataset.collect
