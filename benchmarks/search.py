@@ -99,7 +99,7 @@ def load_base(path: str | Path) -> dict[str, Any]:
 
 def arm_spec(arm: str, seed: int, base: dict[str, Any], a: argparse.Namespace, run: Path) -> dict[str, Any]:
     """The study spec of one arm and repetition (plain data, written as the run's YAML)."""
-    from autorl.study._spec import COUPLED_LATENT_FIELDS
+    from autorl.study import COUPLED_LATENT_FIELDS
 
     if arm not in ARMS:
         raise SystemExit(f"--arms: unknown arm {arm!r}; choose from {', '.join(ARMS)}")

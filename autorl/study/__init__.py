@@ -24,7 +24,7 @@ from autorl.study._ledger import ComputeReport, Ledger, TrialCompute, compute_re
 from autorl.study._objective import Objective, SearchSpace
 from autorl.study._runner import StudySummary, join_study, prepare_dataset, reap_orphans, run_study, summarize_study
 from autorl.study._space import suggest
-from autorl.study._spec import StudySpec, load_spec, parse_spec
+from autorl.study._spec import COUPLED_LATENT_FIELDS, StudySpec, load_spec, parse_spec
 from autorl.study._trials import aggregate, member_seeds
 from autorl.study.outputs import (
     KeepPolicies,
@@ -46,6 +46,7 @@ from autorl.study.outputs import (
 )
 
 __all__ = [
+    "COUPLED_LATENT_FIELDS",
     "ComputeReport",
     "KeepPolicies",
     "Ledger",
