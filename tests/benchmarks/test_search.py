@@ -89,7 +89,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     cmd = [
         sys.executable, str(ROOT / "benchmarks" / "search.py"), "--spec", str(_base(tmp_path, spec_data)),
         "--arms", "coupled", "coupled-tuned", "autorl", "autorl-no-reuse", "--budget-minutes", "0.75",
-        "--seeds", "0", "--ablation-seeds", "1", "--lanes", "1", "--startup", "2",
+        "--seeds", "0", "--ablation-seeds", "1", "--lanes", "2", "--startup", "2",
         "--work", str(tmp_path / "work"), "--out", str(out),
     ]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)

@@ -28,7 +28,7 @@ def test_seeds_runs_three_arms_and_retrains_each_choice(tmp_path: Path, spec_dat
     cmd = [
         sys.executable, str(ROOT / "benchmarks" / "seeds.py"), "--spec", str(_tiny(tmp_path, spec_data)),
         "--sampler-seeds", "0", "1", "--wall", "1", "--batch", "2", "--seeds-per-trial", "2", "--eval-factor", "2",
-        "--retrain-seeds", "2", "--lanes", "1", "--out", str(out),
+        "--retrain-seeds", "2", "--lanes", "2", "--out", str(out),
     ]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
