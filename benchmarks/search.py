@@ -60,7 +60,7 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from batched import cpu_flags
+from batched import cpu_flags, matmul_peak
 
 ARMS = (
     "coupled",
@@ -168,13 +168,12 @@ def same_spec(entry: dict[str, Any], base: dict[str, Any], a: argparse.Namespace
 
 
 def jobs_of(a: argparse.Namespace) -> list[tuple[str, int]]:
-    """(arm, seed) in run order: seed by seed, so a cut-short benchmark has every arm on its first seeds."""
-    out = []
-    for i, s in enumerate(a.seeds):
-        for arm in a.arms:
-            if arm in HEADLINE or i < a.ablation_seeds:
-                out.append((arm, s))
-    return out
+    """(arm, seed) in run order: the headline arms first, seed by seed, so that on two lanes autorl and
+    coupled-tuned of one seed run side by side (the same machine and load, even when an experiment is
+    resumed in another session on a slower machine); then the others, seed by seed."""
+    first = [(arm, s) for s in a.seeds for arm in HEADLINE if arm in a.arms]
+    rest = [(arm, s) for s in a.seeds[: a.ablation_seeds] for arm in a.arms if arm not in HEADLINE]
+    return first + rest
 
 
 # -- one run: the study for B, then its replay ---------------------------------------------------
@@ -318,6 +317,8 @@ def replay(run: Path) -> dict[str, Any]:
         "cvae_seconds_total": sum(float(r["cvae_seconds"]) for r in rows),
         "actual_seconds_total": sum(r["actual_seconds"] for r in rows),
         "coupled_equivalent_total": sum(r["coupled_equivalent_seconds"] for r in rows),
+        # this core's speed, measured after the run (machines of one CPU model differ up to ~2x)
+        "matmul_gflops_fp32": matmul_peak("fp32", threads=1),
     }
     (run / "replay.json").write_text(json.dumps(out, indent=1))
     return out
@@ -604,6 +605,21 @@ def write_outputs(out: Path, summary: dict[str, Any], runs: list[dict[str, Any]]
                 f"| {lv['lever']} | `{lv['arm']}` | {_ci(lv['quality'])} | {_ratio(lv['speedup_90'])} | "
                 f"{_f(ta)} / {_f(tb)} | {_f(ca, 0)} / {_f(cb, 0)} |"
             )
+    lines += [
+        "",
+        "Every run (the machine's speed is its core's fp32 matmul peak, measured after the run; load averages "
+        "before → after):",
+        "",
+        "| arm | seed | started (UTC) | core | GFLOP/s | load | trials (complete + pruned) | final test |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(runs, key=lambda r: (r["started"], ARMS.index(r["arm"]))):
+        load = r["load_average"]
+        lines.append(
+            f"| `{r['arm']}` | {r['seed']} | {r['started'][:16].replace('T', ' ')} | {r['core']} | "
+            f"{_f(r.get('matmul_gflops_fp32'), 1)} | {load['before'][0]:.2f} → {load['after'][0]:.2f} | "
+            f"{r['trials_finished']} ({r['trials_complete']} + {r['trials_pruned']}) | {_f(r['final_test_reward'])} |"
+        )
     lines += ["", "Command:", "", "```", meta["command"], "```", ""]
     atomic_write_text(out / "search.md", "\n".join(lines))
     atomic_write_text(out / "COMMAND.txt", meta["command"] + "\n")

@@ -26,8 +26,11 @@ a seeded study stays reproducible.
 
 **The first round trains its latent spaces side by side.** The first K trials are asked at once
 (on any number of cores, so the same trials are asked); with two or more cores and threads, one
-trial per distinct latent space among them has its CVAE trained at once, one here and the others in
-child processes (:func:`_side_by_side`); the rest find theirs in the registry when placed.
+trial per distinct latent space among them has its CVAE trained at once, the first trial's here and
+the others in child processes (:func:`_side_by_side`); the rest find theirs in the registry when
+placed. The first trial starts training alone as soon as its own CVAE is ready, beside the children
+still training theirs (on the cores they leave it), and the trials that need a child's CVAE wait for
+it when the batch fills: the order of asks, placements and tells is the one a single core gives.
 
 **Seed replicates** (``budget.seeds_per_trial: S``): a trial is S members that differ only in their
 training seed (:meth:`Objective.member_specs`), placed together on S slots with the trial's one CVAE;
@@ -205,6 +208,7 @@ def optimize_batched(
     deadline = None if timeout is None else time.monotonic() + timeout
 
     ready: list[tuple[optuna.Trial, RunSpec, _Build | None]] = []  # the first round: asked, not placed yet
+    beside = _Beside()  # the first round's child processes, training CVAEs beside the first trial
 
     def budget_left(extra: int = 0) -> bool:
         if deadline is not None and time.monotonic() >= deadline:
@@ -268,6 +272,7 @@ def optimize_batched(
         saved, registry.num_threads = registry.num_threads, None  # _side_by_side sets them
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         pool = concurrent.futures.ProcessPoolExecutor(max_workers=max(1, usable_cores() - 1), mp_context=ctx)
+        beside.pool, beside.threads = pool, objective.threads
 
         def child(trial: optuna.Trial, run_spec: RunSpec) -> Callable[[], tuple[CVAEUse, float]]:
             job = pool.submit(
@@ -286,9 +291,15 @@ def optimize_batched(
 
         try:
             builds = _side_by_side(asked, cvae_of, cores=usable_cores(), threads=objective.threads, child=child)
+        except BaseException:
+            beside.close()
+            raise
         finally:
             registry.num_threads = saved
-            pool.shutdown(wait=True, cancel_futures=True)
+        if len(builds) > 1:  # children still train: the first trial takes the cores they leave
+            torch.set_num_threads(max(1, objective.threads - (len(builds) - 1)))
+        else:
+            beside.close()
         return [(t, r, builds.get(t.number)) for t, r in asked]
 
     def fits(item: _Asked) -> bool:  # a trial's seeds start together: it needs S free slots
@@ -333,13 +344,15 @@ def optimize_batched(
             if batch > 1 and not told and not (live or waiting or ready):
                 ready = first_round()
             while ready and not waiting and runner.free_slots() >= seeds and (told or not live):
-                item = prepared(*ready.pop(0))
+                item = prepared(*ready.pop(0))  # a child's CVAE: waits for it here
                 if item is None:
                     continue
                 if fits(item):
                     place(item)
                 else:
                     waiting.append(item)
+            if told and not ready:
+                beside.close()  # every child has delivered: the worker's threads are its own again
             while not (waiting or ready) and runner.free_slots() >= seeds and (told or not live) and budget_left():
                 item = ask()
                 if item is None:
@@ -372,6 +385,7 @@ def optimize_batched(
         for trial in unfinished:  # interrupted: like study.optimize, fail what was running
             with contextlib.suppress(Exception):
                 _tell(study, beats, trial, state=TrialState.FAIL, why="worker stopped", log=say)
+        beside.close()
         beats.close()
         evaluator.close()
 
@@ -393,8 +407,9 @@ def _side_by_side(
     thread (``child`` starts one and returns its result's getter). Processes, not threads: d3rlpy
     draws the CVAE's noise from torch's global generator, which two threads would share, so a CVAE
     trained beside another would differ from one trained alone; a child has its own and gives the
-    same artifact (tested). Returns, per trial number built here, a callable giving its result
-    (re-raising its error).
+    same artifact (tested). Returns, per trial number built, a callable giving its result (re-raising
+    its error): this process's is built before the return, a child's is waited for on the first call
+    (when its trial is placed), so that the first trial trains while the children still train.
     """
     groups: dict[str, tuple[optuna.Trial, RunSpec]] = {}
     for trial, run_spec in asked:
@@ -410,10 +425,41 @@ def _side_by_side(
     try:
         here = firsts[0]
         out = {here[0].number: _settled(lambda: build(*here))}
-        out.update({n: _settled(get) for n, get in getters.items()})  # every child, before training starts
     finally:
         torch.set_num_threads(saved)
+    out.update({n: _once(get) for n, get in getters.items()})  # the children's: waited for when placed
     return out
+
+
+@dataclass
+class _Beside:
+    """The first round's child processes (CVAEs training beside the first trial) and the worker's threads."""
+
+    pool: concurrent.futures.ProcessPoolExecutor | None = None
+    threads: int = 1
+    """The worker's torch threads, given back once the children are done."""
+
+    def close(self) -> None:
+        """Wait for (or, interrupted, cancel what has not started of) the children; restore the threads."""
+        if self.pool is None:
+            return
+        pool, self.pool = self.pool, None
+        pool.shutdown(wait=True, cancel_futures=True)
+        import torch
+
+        torch.set_num_threads(self.threads)
+
+
+def _once(fn: Callable[[], _T]) -> Callable[[], _T]:
+    """``fn`` run on the first call only; later calls return its value, or raise its error, again."""
+    done: list[Callable[[], _T]] = []
+
+    def get() -> _T:
+        if not done:
+            done.append(_settled(fn))
+        return done[0]()
+
+    return get
 
 
 def _settled(fn: Callable[[], _T]) -> Callable[[], _T]:

@@ -83,6 +83,17 @@ def _base(tmp_path: Path, spec_data: Any) -> Path:
     return path
 
 
+def test_the_headline_arms_of_a_seed_run_first_and_side_by_side() -> None:
+    """On two lanes, jobs start in pairs: autorl and coupled-tuned of one seed are a pair, every seed
+    first; the other arms follow on the first --ablation-seeds seeds."""
+    from argparse import Namespace
+
+    a = Namespace(seeds=[0, 1, 2], arms=list(search.ARMS), ablation_seeds=1)
+    jobs = search.jobs_of(a)
+    assert jobs[:6] == [(arm, s) for s in (0, 1, 2) for arm in ("autorl", "coupled-tuned")]
+    assert jobs[6:] == [(arm, 0) for arm in search.ARMS if arm not in search.HEADLINE]
+
+
 @pytest.mark.slow
 def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path: Path, spec_data: Any) -> None:
     out = tmp_path / "out"
@@ -103,6 +114,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
         assert times == sorted(times) and times[-1] <= 0.75 * 60
         assert all(p["tuning_value"] < q["tuning_value"] for p, q in zip(r["curve"], r["curve"][1:], strict=False))
         assert r["cpu"] and r["precision"] in ("fp32", "bf16") and len(r["load_average"]["before"]) == 3
+        assert r["matmul_gflops_fp32"] > 0  # the core's speed: machines of one CPU model differ
     assert runs["coupled"]["spec"]["latent"]["learning_rate"] == 1e-4  # d3rlpy's default, not a handicap
     assert runs["coupled"]["cvae_trainings"] == runs["coupled"]["trials_finished"]  # one CVAE per trial
     assert {"learning_rate", "warmup_fraction"} <= set(runs["coupled-tuned"]["curve"][0]["params"])
@@ -115,6 +127,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     assert set(s["targets"]) == {"50%", "75%", "90%"} and "random_score" in s
     md = (out / "search.md").read_text()
     assert "autorl against coupled-tuned" in md and "Where the speed and the quality come from" in md
+    assert "| `coupled-tuned` | 0 |" in md  # one row per run, with its core's speed and load
     assert (out / "search.html").exists() and (out / "COMMAND.txt").exists()
     lines = (out / "runs.jsonl").read_text().splitlines()
     assert len(lines) == 4

@@ -232,10 +232,13 @@ def test_first_round_builds_one_trial_per_latent_space_one_here_the_others_in_ch
         here.append(trial.number)
         return (run_spec.cvae, 0.0)
 
+    waited: list[int] = []
+
     def child(trial: Any, run_spec: Any) -> Any:
         started.append(trial.number)
 
         def get() -> tuple[Any, float]:
+            waited.append(trial.number)
             raise RuntimeError("child failed")
 
         return get
@@ -247,9 +250,12 @@ def test_first_round_builds_one_trial_per_latent_space_one_here_the_others_in_ch
     threads = torch.get_num_threads()
     out = _side_by_side(asked, build, cores=2, threads=2, child=child)  # type: ignore[arg-type]
     assert here == [0] and sorted(out) == [0, 2]
+    assert waited == []  # not waited for yet: the first trial trains while the child still trains
     assert out[0]() == (0.03, 0.0)
-    with pytest.raises(RuntimeError, match="child failed"):  # its error reaches that trial, later
-        out[2]()
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match="child failed"):  # its error reaches that trial, later
+            out[2]()
+    assert waited == [2]  # once
     assert torch.get_num_threads() == threads  # restored
     assert _side_by_side(asked, build, cores=1, threads=2, child=child) == {}  # type: ignore[arg-type]
     assert _side_by_side(asked, build, cores=2, threads=1, child=child) == {}  # type: ignore[arg-type]
@@ -284,7 +290,10 @@ def test_latent_spaces_trained_side_by_side_equal_those_trained_one_after_the_ot
         finally:
             objective.close()
         if threads == 2:
-            assert any("trained beside another" in line for line in lines), lines
+            beside = next(i for i, line in enumerate(lines) if "trained beside another" in line)
+            first = next(i for i, line in enumerate(lines) if line.startswith(("trial 0: finished", "trial 0: pruned")))
+            assert first < beside, lines  # trial 0 trained while the child trained trial 1's CVAE
+            assert torch.get_num_threads() == 2  # the worker's threads, given back after the children
         trials = sorted(study.get_trials(), key=lambda t: t.number)
         with CVAERegistry(spec.storage_url, spec.artifacts_dir) as reg:
             weights = {t.user_attrs["cvae_key"]: reg.load(t.user_attrs["cvae_key"]).decoder_state for t in trials}
