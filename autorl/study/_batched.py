@@ -278,6 +278,7 @@ def optimize_batched(
             job = pool.submit(
                 _child_cvae, spec.model_dump_json(), objective.storage_url, objective.consumer(trial), run_spec
             )
+            beside.jobs.append(job)
 
             def get() -> tuple[CVAEUse, float]:
                 cvae, seconds = job.result()
@@ -296,7 +297,7 @@ def optimize_batched(
             raise
         finally:
             registry.num_threads = saved
-        if len(builds) > 1:  # children still train: the first trial takes the cores they leave
+        if len(builds) > 1 and not all(job.done() for job in beside.jobs):  # the first trial takes the cores left
             torch.set_num_threads(max(1, objective.threads - (len(builds) - 1)))
         else:
             beside.close()
@@ -365,6 +366,7 @@ def optimize_batched(
                 if waiting or ready:
                     continue
                 break
+            beside.release_if_done()  # the children finished while the first trial trains: all cores to it
             before = dict(live)
             for item in settle(before, runner.advance()):
                 told += 1
@@ -438,6 +440,12 @@ class _Beside:
     pool: concurrent.futures.ProcessPoolExecutor | None = None
     threads: int = 1
     """The worker's torch threads, given back once the children are done."""
+    jobs: list[concurrent.futures.Future[tuple[CVAEUse, float]]] = field(default_factory=list)
+
+    def release_if_done(self) -> None:
+        """Give the worker its threads back as soon as every child has finished (before its result is used)."""
+        if self.pool is not None and all(job.done() for job in self.jobs):
+            self.close()
 
     def close(self) -> None:
         """Wait for (or, interrupted, cancel what has not started of) the children; restore the threads."""
