@@ -208,7 +208,7 @@ def optimize_batched(
     deadline = None if timeout is None else time.monotonic() + timeout
 
     ready: list[tuple[optuna.Trial, RunSpec, _Build | None]] = []  # the first round: asked, not placed yet
-    beside = _Beside()  # the first round's child processes, training CVAEs beside the first trial
+    beside = _Beside(threads=objective.threads)  # the first round's children, training CVAEs beside trial 0
 
     def budget_left(extra: int = 0) -> bool:
         if deadline is not None and time.monotonic() >= deadline:
@@ -272,7 +272,7 @@ def optimize_batched(
         saved, registry.num_threads = registry.num_threads, None  # _side_by_side sets them
         ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
         pool = concurrent.futures.ProcessPoolExecutor(max_workers=max(1, usable_cores() - 1), mp_context=ctx)
-        beside.pool, beside.threads = pool, objective.threads
+        beside.pool = pool
 
         def child(trial: optuna.Trial, run_spec: RunSpec) -> Callable[[], tuple[CVAEUse, float]]:
             job = pool.submit(
@@ -290,17 +290,13 @@ def optimize_batched(
 
             return get
 
-        try:
+        try:  # interrupted: the worker's finally closes the children
             builds = _side_by_side(asked, cvae_of, cores=usable_cores(), threads=objective.threads, child=child)
-        except BaseException:
-            beside.close()
-            raise
         finally:
             registry.num_threads = saved
-        if len(builds) > 1 and not all(job.done() for job in beside.jobs):  # the first trial takes the cores left
+        if len(builds) > 1:  # children still train: the first trial takes the cores they leave
             torch.set_num_threads(max(1, objective.threads - (len(builds) - 1)))
-        else:
-            beside.close()
+        beside.release_if_done()
         return [(t, r, builds.get(t.number)) for t, r in asked]
 
     def fits(item: _Asked) -> bool:  # a trial's seeds start together: it needs S free slots
@@ -352,8 +348,6 @@ def optimize_batched(
                     place(item)
                 else:
                     waiting.append(item)
-            if told and not ready:
-                beside.close()  # every child has delivered: the worker's threads are its own again
             while not (waiting or ready) and runner.free_slots() >= seeds and (told or not live) and budget_left():
                 item = ask()
                 if item is None:
@@ -366,7 +360,7 @@ def optimize_batched(
                 if waiting or ready:
                     continue
                 break
-            beside.release_if_done()  # the children finished while the first trial trains: all cores to it
+            beside.release_if_done()  # every child has finished: the worker's threads are its own again
             before = dict(live)
             for item in settle(before, runner.advance()):
                 told += 1
