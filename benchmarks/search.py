@@ -176,6 +176,16 @@ def jobs_of(a: argparse.Namespace) -> list[tuple[str, int]]:
     return first + rest
 
 
+def check_one_cpu_type(runs: list[dict[str, Any]], cpu: str, ledger: Path) -> None:
+    """Refuse to add runs on a CPU type other than the recorded runs' (a task's arms share one)."""
+    other = sorted({r["cpu"] for r in runs if r.get("cpu") and r["cpu"] != cpu})
+    if other:
+        raise SystemExit(
+            f"{ledger}: its runs ran on {' / '.join(other)}, this machine is {cpu}; resume on that CPU type, "
+            "use another --out, or pass --mixed-cpu to mix them (compare within pairs only)"
+        )
+
+
 # -- one run: the study for B, then its replay ---------------------------------------------------
 def run_arm(arm: str, seed: int, core: int | None, base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
     """One ``autorl optimize`` process for B, SIGINT, then the replay (same core); the run's entry."""
@@ -694,6 +704,11 @@ def main() -> None:
     p.add_argument("--warmup-range", type=float, nargs=2, default=[0.2, 0.6], metavar=("LOW", "HIGH"))
     for k in ("policy-steps", "eval-every", "eval-seeds", "eval-episodes"):
         p.add_argument(f"--{k}", type=int, default=None, help="override the base spec's budget")
+    p.add_argument(
+        "--mixed-cpu",
+        action="store_true",
+        help="resume runs recorded on another CPU type (the issue's protocol keeps a task on one)",
+    )
     p.add_argument("--lanes", type=int, default=min(2, len(os.sched_getaffinity(0))), help="runs at once, a core each")
     p.add_argument("--work", default="/tmp/autorl-search", help="where the studies live")
     p.add_argument("--out", default=None, help="default dashboards/results/search-<task>")
@@ -711,6 +726,8 @@ def main() -> None:
     runs = [r for r in runs if r["budget_seconds"] == budget and same_spec(r, base, a)]  # others: rerun
     done = {(r["arm"], r["seed"]) for r in runs}
     todo = [j for j in jobs_of(a) if j not in done]
+    if todo and not a.mixed_cpu:
+        check_one_cpu_type(runs, cpu_flags(), ledger)
     cores = sorted(os.sched_getaffinity(0))
     lanes = max(1, min(a.lanes, len(cores)))
     print(f"{cpu_flags()}; {len(todo)} runs to do ({len(done)} done), {lanes} lanes; B = {budget:.0f} s", flush=True)

@@ -1,21 +1,19 @@
-# FetchReachDense from noisier episodes: the in-between task of the head-to-head (issue 22).
+# FetchReachDense from noisier episodes: a candidate second task of the head-to-head (issue 22),
+# measured and NOT chosen: trials saturate here as on DDPG+HER Reach data.
 #
 #   autorl optimize studies/reach-scripted.yaml
-#   python benchmarks/search.py --spec studies/reach-scripted.yaml ...   (dashboards/results/search-FetchReachDense-scripted/)
 #
-# Why this task: on the paper's DDPG+HER Reach data every trial solves the task (the quickstart:
-# 16 of 16 trials at 1.00 success), and on FetchPushDense at a budget that fits here every arm
-# stays at random level, so neither can show search efficiency. Here the data are 2,000 scripted
-# episodes (NOT the paper's DDPG+HER protocol): half from a controller with little noise, half
-# from one with Gaussian noise 0.3 and 10% random actions. Collecting them takes seconds, so a
-# fresh checkout needs no agents and no committed file. On these data the outcome depends on
-# the CVAE and on what it was trained on (`autorl reproduce studies/reproduce-reach.yaml`:
-# -1.66 … -5.51 reward, 0.30–0.94 success across latent settings), and the space below searches
-# α ∈ {0.5, 1.0} as studies/hopper.yaml does. The measured spread of trial outcomes is in the
-# results README.
-#
-# Everything else is the quickstart's: two latent keys per α, W = 1,000, P = 2, CVAE lr 1e-3,
-# 2,000 policy steps per trial, evaluations every 500, batches of 8.
+# The data are 2,000 scripted episodes (NOT the paper's DDPG+HER protocol): half from a controller
+# with little noise, half from one with Gaussian noise 0.3 and 10% random actions; collecting them
+# takes seconds. The space is the quickstart's plus α ∈ {0.5, 1.0} (as studies/hopper.yaml).
+# Measured on 2026-12-24 (one core of a 2-core AMD EPYC with AVX-512-BF16, autorl in bf16):
+# - this study (16 trials, batch 8, 76 s of training): tuning values -1.92 … -3.24 (10 complete,
+#   6 pruned), the top 3 held out at -1.99 / -2.16 / -2.04 with success 1.00 / 0.99 / 1.00;
+# - stock PLAS searched over the CVAE lr {1e-4, 1e-3} and warm-up [0.2, 0.6] (benchmarks/search.py,
+#   `coupled-tuned`, 5 minutes, cut short at 22 trials): the trials of its last minutes reached
+#   -2.39 … -2.71 at 2,000 steps with success 0.8–1.0 (a few sat at success 0 at step 500).
+# So hyperparameters decide little on this data either; the head-to-head's second task is
+# studies/inverted-double-pendulum.yaml (dashboards/results/search-InvertedDoublePendulum/).
 name: reach-scripted
 task: FetchReachDense
 seed: 0

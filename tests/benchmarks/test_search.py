@@ -94,6 +94,20 @@ def test_the_headline_arms_of_a_seed_run_first_and_side_by_side() -> None:
     assert jobs[6:] == [(arm, 0) for arm in search.ARMS if arm not in search.HEADLINE]
 
 
+def test_a_resumed_experiment_stays_on_the_cpu_type_of_its_recorded_runs(tmp_path: Path) -> None:
+    """A task's arms all run on one CPU type: adding runs on another is refused in one line naming
+    the ledger and both CPUs; runs of this CPU (or none yet) pass."""
+    ledger = tmp_path / "runs.jsonl"
+    here = "AMD EPYC; flags: avx2 avx512f avx512_bf16"
+    search.check_one_cpu_type([], here, ledger)
+    search.check_one_cpu_type([{"cpu": here}, {"cpu": None}], here, ledger)
+    with pytest.raises(
+        SystemExit,
+        match=r"runs\.jsonl: its runs ran on AMD EPYC; flags: avx2, this machine is .*avx512_bf16.*--mixed-cpu",
+    ):
+        search.check_one_cpu_type([{"cpu": "AMD EPYC; flags: avx2"}, {"cpu": here}], here, ledger)
+
+
 @pytest.mark.slow
 def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path: Path, spec_data: Any) -> None:
     out = tmp_path / "out"
