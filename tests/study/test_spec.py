@@ -106,6 +106,21 @@ def test_shipped_specs_parse() -> None:
         parse_spec(data, source=str(p))
 
 
+def test_committed_datasets_match_the_fingerprints_their_specs_pin() -> None:
+    """A spec that names a committed dataset by fingerprint (hopper, inverted-double-pendulum) gets
+    that file: a changed or re-collected file would be refused at run time, so catch it here."""
+    from autorl.data import load_dataset
+
+    repo = Path(__file__).resolve().parents[2]
+    pinned = []
+    for p in sorted((repo / "studies").glob("*.yaml")):
+        ds = (yaml.safe_load(p.read_text()) or {}).get("dataset") or {}
+        if ds.get("fingerprint") and (repo / ds["path"]).is_file():
+            pinned.append(p.name)
+            assert load_dataset(repo / ds["path"]).fingerprint() == ds["fingerprint"], p.name
+    assert {"hopper.yaml", "inverted-double-pendulum.yaml"} <= set(pinned)
+
+
 def test_bad_kwargs_rejected_at_parse_time() -> None:
     with pytest.raises(SpecError, match=r"sampler\.kwargs: TPESampler"):
         parse_spec(_with(sampler={"name": "TPESampler", "kwargs": {"bogus": 1}}))
