@@ -35,7 +35,8 @@ its regret to the best any run found; and one row per lever from the ablations.
 
 Resumable across sessions: each finished (arm, seed) is replayed at once and appended to
 ``OUT/runs.jsonl`` with its exact spec, the CPU flags, precision and load average; a rerun with
-the same ``--out`` skips those. Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
+the same ``--out`` skips those, and refuses to add runs on another CPU type than theirs (a task's
+arms share one; ``--mixed-cpu`` overrides). Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
 with kaleido) and ``COMMAND.txt`` to ``--out``; the studies live in ``--work``.
 """
 
