@@ -108,16 +108,23 @@ def test_shipped_specs_parse() -> None:
 
 def test_committed_datasets_match_the_fingerprints_their_specs_pin() -> None:
     """A spec that names a committed dataset by fingerprint (hopper, inverted-double-pendulum) gets
-    that file: a changed or re-collected file would be refused at run time, so catch it here."""
-    from autorl.data import load_dataset
+    that file: the run stage's own check (``ensure_dataset``) accepts it, so a changed or re-collected
+    file is caught here rather than at run time."""
+    from dataclasses import replace
+
+    from autorl.run import ensure_dataset
 
     repo = Path(__file__).resolve().parents[2]
     pinned = []
     for p in sorted((repo / "studies").glob("*.yaml")):
-        ds = (yaml.safe_load(p.read_text()) or {}).get("dataset") or {}
-        if ds.get("fingerprint") and (repo / ds["path"]).is_file():
+        data = yaml.safe_load(p.read_text())
+        if "reproduce" in data or not (data.get("dataset") or {}).get("fingerprint"):
+            continue
+        ref = parse_spec(data, source=str(p)).dataset_ref
+        if (repo / ref.path).is_file():
             pinned.append(p.name)
-            assert load_dataset(repo / ds["path"]).fingerprint() == ds["fingerprint"], p.name
+            got = ensure_dataset(replace(ref, path=str(repo / ref.path)), progress=False).fingerprint()
+            assert got == ref.fingerprint, p.name
     assert {"hopper.yaml", "inverted-double-pendulum.yaml"} <= set(pinned)
 
 
