@@ -562,9 +562,9 @@ def test_the_heartbeat_thread_survives_a_blip(tmp_path: Path, monkeypatch: pytes
     study.optimize(lambda _t: time.sleep(2.5) or 1.0, n_trials=1)
     assert died == []
     assert len(beats) >= 4  # the beats after the failed ones were recorded
-    from autorl._optuna_compat import heartbeat_trial_ids, trial_id
+    from autorl._optuna_compat import trial_heartbeats, trial_id
 
-    assert heartbeat_trial_ids(study) == {trial_id(study.trials[0])}
+    assert trial_heartbeats(study).keys() == {trial_id(study.trials[0])}
     assert study.trials[0].state == optuna.trial.TrialState.COMPLETE
     rdb_engine(storage).dispose()
 

@@ -6,8 +6,10 @@ An Optuna upgrade that moves or renames one of them fails exactly the test named
 
 from __future__ import annotations
 
+import datetime
 import io
 import json
+import time
 from pathlib import Path
 
 import optuna
@@ -121,7 +123,7 @@ def test_rdb_engine_of_a_study_from_a_postgresql_url(postgres_url: str) -> None:
     _check_engine_of_a_url_study(postgres_url)
 
 
-def test_heartbeat_trial_ids(url: str) -> None:
+def test_trial_heartbeats(url: str) -> None:
     """``optuna.storages._rdb.models.TrialHeartbeatModel`` (table ``trial_heartbeats``)."""
     storage = open_optuna_storage(url, heartbeat=HeartbeatSettings(interval=60))
     study = optuna.create_study(study_name="h", storage=storage)
@@ -129,14 +131,19 @@ def test_heartbeat_trial_ids(url: str) -> None:
     sid = compat.study_id(study)
     beating, silent = storage.create_new_trial(sid), storage.create_new_trial(sid)
     elsewhere = storage.create_new_trial(compat.study_id(other))
-    assert compat.heartbeat_trial_ids(storage) == set()
+    assert compat.trial_heartbeats(storage) == {}
     storage.record_heartbeat(beating)
     storage.record_heartbeat(elsewhere)
-    assert compat.heartbeat_trial_ids(storage) == {beating, elsewhere}
-    assert compat.heartbeat_trial_ids(study) == {beating}  # a study: only its own trials
-    assert silent not in compat.heartbeat_trial_ids(study)
+    assert compat.trial_heartbeats(storage).keys() == {beating, elsewhere}
+    assert compat.trial_heartbeats(study).keys() == {beating}  # a study: only its own trials
+    assert silent not in compat.trial_heartbeats(study)
+    first = compat.trial_heartbeats(study)[beating]
+    assert isinstance(first, datetime.datetime)
+    time.sleep(1.1)  # SQLite's CURRENT_TIMESTAMP has whole seconds
+    storage.record_heartbeat(beating)
+    assert compat.trial_heartbeats(study)[beating] > first  # the last beat, in the database's clock
     loaded = optuna.load_study(study_name="h2", storage=url)  # through _CachedStorage too
-    assert compat.heartbeat_trial_ids(loaded) == {elsewhere}
+    assert compat.trial_heartbeats(loaded).keys() == {elsewhere}
     compat.rdb_engine(storage).dispose()
 
 

@@ -28,7 +28,7 @@ Optuna and its private modules are imported inside the functions (and :data:`Art
 ``trial_id``                ``Trial._trial_id`` / ``FrozenTrial._trial_id``
 ``rdb_storage``             ``optuna.storages._CachedStorage._backend``
 ``rdb_engine``              ``RDBStorage.engine`` (undocumented attribute)
-``heartbeat_trial_ids``     ``optuna.storages._rdb.models.TrialHeartbeatModel`` (table
+``trial_heartbeats``        ``optuna.storages._rdb.models.TrialHeartbeatModel`` (table
                             ``trial_heartbeats``)
 ``filesystem_store_root``   ``FileSystemArtifactStore._base_path``
 ``cache_alembic_scripts``   ``optuna.storages._rdb.storage._VersionManager._create_alembic_script``
@@ -44,6 +44,7 @@ Optuna and its private modules are imported inside the functions (and :data:`Art
 from __future__ import annotations
 
 import contextlib
+import datetime
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -77,7 +78,6 @@ __all__ = [
     "RetryingRDBStorage",
     "cache_alembic_scripts",
     "filesystem_store_root",
-    "heartbeat_trial_ids",
     "open_optuna_storage",
     "open_proxy_storage",
     "parse_proxy_address",
@@ -88,6 +88,7 @@ __all__ = [
     "start_storage_proxy",
     "study_id",
     "study_storage",
+    "trial_heartbeats",
     "trial_id",
     "write_finished_trial_attr",
 ]
@@ -156,19 +157,20 @@ def rdb_engine(storage: optuna.Study | optuna.storages.BaseStorage) -> sa.Engine
     return engine
 
 
-def heartbeat_trial_ids(storage: optuna.Study | optuna.storages.BaseStorage) -> set[int]:
-    """Ids of the trials that have a heartbeat row (``optuna.storages._rdb.models.TrialHeartbeatModel``,
-    table ``trial_heartbeats``; Optuna 4.9.0 has no public API for it); for a study, only its trials."""
+def trial_heartbeats(storage: optuna.Study | optuna.storages.BaseStorage) -> dict[int, datetime.datetime]:
+    """Trial id → its last heartbeat, in the database's clock, for the trials that have a heartbeat row
+    (``optuna.storages._rdb.models.TrialHeartbeatModel``, table ``trial_heartbeats``; Optuna 4.9.0 has
+    no public API for it); for a study, only its trials."""
     import optuna
     from optuna.storages._rdb.models import TrialHeartbeatModel, TrialModel
 
-    stmt = sa.select(TrialHeartbeatModel.trial_id)
+    stmt = sa.select(TrialHeartbeatModel.trial_id, TrialHeartbeatModel.heartbeat)
     if isinstance(storage, optuna.Study):
         stmt = stmt.join(TrialModel, TrialModel.trial_id == TrialHeartbeatModel.trial_id).where(
             TrialModel.study_id == study_id(storage)
         )
     with rdb_engine(storage).connect() as conn:
-        return {int(row[0]) for row in conn.execute(stmt)}
+        return {int(row[0]): row[1] for row in conn.execute(stmt)}
 
 
 def filesystem_store_root(store: object) -> Path | None:

@@ -68,6 +68,7 @@ from autorl._optuna_compat import study_storage, trial_id
 from autorl.policy import EvaluationResult, PrecisionChoice, usable_cores
 from autorl.run import BatchedRunner, CVAEUse, RunRecord, RunSpec, prepare_cvae
 from autorl.study._objective import Objective, TrialReporter, fail_reason, spent_trials
+from autorl.study._reaper import await_peers
 from autorl.study.outputs import FAIL_REASON_ATTR, PolicyPruner
 
 __all__ = ["TrialHeartbeats", "optimize_batched"]
@@ -210,11 +211,16 @@ def optimize_batched(
     ready: list[tuple[optuna.Trial, RunSpec, _Build | None]] = []  # the first round: asked, not placed yet
     beside = _Beside(threads=objective.threads)  # the first round's children, training CVAEs beside trial 0
 
+    retries = 0  # trials allowed past n_trials: retries of killed ones, found once the budget was met
+
+    def past_deadline() -> bool:
+        return deadline is not None and time.monotonic() >= deadline
+
     def budget_left(extra: int = 0) -> bool:
-        if deadline is not None and time.monotonic() >= deadline:
+        if past_deadline():
             return False
         running = len(set(map(id, live.values())))
-        return spent_trials(study) + running + len(waiting) + len(ready) + extra < n_trials
+        return spent_trials(study) + running + len(waiting) + len(ready) + extra < n_trials + retries
 
     def ask_trial() -> tuple[optuna.Trial, RunSpec] | None:
         if before_ask is not None:
@@ -359,7 +365,13 @@ def optimize_batched(
             if not live:
                 if waiting or ready:
                     continue
-                break
+                if past_deadline():
+                    break
+                queued = await_peers(on_db, max_retry=spec.storage.max_retry, log=say)
+                if not queued:
+                    break
+                retries = max(0, spent_trials(study) - n_trials) + queued  # run them: their trials never finished
+                continue
             beside.release_if_done()  # every child has finished: the worker's threads are its own again
             before = dict(live)
             for item in settle(before, runner.advance()):

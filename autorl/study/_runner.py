@@ -65,7 +65,7 @@ from autorl.study._identity import (
 from autorl.study._ledger import Ledger, compute_report
 from autorl.study._objective import Objective, SearchSpace, spent_trials
 from autorl.study._optuna import build_pruner, build_sampler
-from autorl.study._reaper import mark_study, reap_orphans
+from autorl.study._reaper import await_peers, mark_study, reap_orphans
 from autorl.study._spec import StudySpec
 from autorl.study._workers import register_worker
 from autorl.study.outputs import (
@@ -226,9 +226,15 @@ def _single_loop(
     deadline: float | None,
     on_db: optuna.Study,
 ) -> None:
-    while spent_trials(study) < n_trials:
+    retries = 0  # trials allowed past n_trials: retries of killed ones, found once the budget was met
+    while True:
         if deadline is not None and time.monotonic() >= deadline:
             break
+        if spent_trials(study) >= n_trials + retries:
+            queued = await_peers(on_db, max_retry=objective.spec.storage.max_retry, log=objective.log)
+            if not queued:
+                break
+            retries = max(0, spent_trials(study) - n_trials) + queued  # run them: their trials never finished
         _before_ask(on_db, objective)
         try:
             study.optimize(

@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,7 +25,7 @@ from optuna.trial import TrialState
 from autorl._db import HeartbeatSettings
 from autorl._optuna_compat import open_optuna_storage, study_id, study_storage
 from autorl.study import reap_orphans
-from autorl.study._reaper import mark_study
+from autorl.study._reaper import await_peers, mark_study
 
 DIST = optuna.distributions.FloatDistribution(0.0, 1.0)
 
@@ -236,3 +237,87 @@ def test_a_plain_optuna_study_is_left_alone(url: str) -> None:
     time.sleep(0.5)
     assert reap_orphans(study, grace_period=0.1) == []
     assert [t.state for t in study.get_trials()] == [TrialState.RUNNING]
+
+
+def _beating(study: optuna.Study, tid: int, stop: threading.Event) -> threading.Thread:
+    """A live worker's heartbeat thread for trial ``tid`` (every second, as interval=1 says)."""
+    storage = study_storage(study)
+
+    def beat() -> None:
+        while not stop.is_set():
+            storage.record_heartbeat(tid)  # type: ignore[attr-defined]
+            stop.wait(1.0)
+
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_worker_whose_budget_is_met_waits_out_a_dead_trial_and_returns_its_retry(url: str) -> None:
+    """A trial killed after its last heartbeat, with a live one beside it: the dead one is failed and
+    re-queued within the grace period; the live one is not waited for past its next beat."""
+    study = _marked_study(url, grace=2)
+    dead, live = _orphan(study, 0.1), _orphan(study, 0.9)
+    study_storage(study).record_heartbeat(dead)  # type: ignore[attr-defined]  # …then its worker was killed
+    stop = threading.Event()
+    thread = _beating(study, live, stop)
+    lines: list[str] = []
+    start = time.monotonic()
+    try:
+        assert await_peers(study, log=lines.append) == 1  # the dead trial's retry, WAITING to be run
+    finally:
+        stop.set()
+        thread.join()
+    waited = time.monotonic() - start
+    assert 1.0 < waited < 2 + 2 * 1 + 5  # past the dead one's grace period, not past the deadline
+    states = {t._trial_id: t.state for t in study.get_trials()}  # type: ignore[attr-defined]
+    assert states[dead] == TrialState.FAIL and states[live] == TrialState.RUNNING
+    retry = study.get_trials(states=(TrialState.WAITING,))
+    assert [t.params for t in retry] == [{"x": 0.1}]
+    assert lines == ["budget met; waiting for trials [0, 1] to beat or go stale (grace period 2s)"]  # said once
+
+
+def test_a_worker_does_not_wait_for_live_peers(url: str) -> None:
+    study = _marked_study(url, grace=30)
+    live = _orphan(study)
+    stop = threading.Event()
+    thread = _beating(study, live, stop)
+    start = time.monotonic()
+    try:
+        assert await_peers(study) == 0
+    finally:
+        stop.set()
+        thread.join()
+    assert time.monotonic() - start < 5  # its heartbeat advanced within one interval (not the 30 s grace)
+    assert study.get_trials()[0].state == TrialState.RUNNING
+
+
+def test_an_orphan_without_a_heartbeat_is_waited_for_only_in_a_study_autorl_drives(url: str) -> None:
+    study = _marked_study(url, grace=1)
+    _orphan(study)
+    assert await_peers(study) == 1  # reaped by reap_orphans and re-queued
+    plain = optuna.create_study(
+        study_name="plain", storage=open_optuna_storage(url, heartbeat=HeartbeatSettings(interval=1, grace_period=1))
+    )
+    _orphan(plain)
+    start = time.monotonic()
+    assert await_peers(plain) == 0  # not ours to judge: no wait, left RUNNING
+    assert time.monotonic() - start < 1.0
+    assert [t.state for t in plain.get_trials()] == [TrialState.RUNNING]
+    assert await_peers(optuna.create_study()) == 0  # in-memory: no heartbeats
+
+
+def test_await_peers_gives_up_at_its_deadline(url: str) -> None:
+    """A trial that does not beat as the study says (another process's storage, a stuck clock) is left
+    after grace + 2 × interval + 5 s, with a line saying so."""
+    study = _marked_study(url, grace=2)
+    _orphan(study)
+    now = [0.0]
+    lines: list[str] = []
+
+    def fast_sleep(seconds: float) -> None:
+        now[0] += 100.0  # past the deadline after one poll; reap_orphans's own clock has not moved
+
+    assert await_peers(study, log=lines.append, clock=lambda: now[0], sleep=fast_sleep) == 0
+    assert "leaving them" in lines[-1]
+    assert study.get_trials()[0].state == TrialState.RUNNING
