@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -216,6 +217,61 @@ def test_a_killed_batched_workers_trials_are_failed_and_retried(spec_data: Any, 
         retried = [t for t in trials if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == n]
         assert retried and retried[0].state in (TrialState.COMPLETE, TrialState.PRUNED)
     assert not [t for t in trials if t.state == TrialState.RUNNING]
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_a_worker_whose_budget_is_met_waits_for_a_dead_trial_and_runs_its_retry(
+    spec_data: Any, tmp_path: Path, batch: int
+) -> None:
+    """A trial whose worker was killed after its last heartbeat, and a survivor that meets the budget
+    before that heartbeat goes stale (a fast machine, CI stop 34): the survivor waits the grace period
+    out, fails and re-queues the dead trial, and runs the retry before it leaves (past n_trials). The
+    dead trial beats until the survivor has asked for its own trial, so it is never stale at an ask."""
+    from autorl._optuna_compat import open_optuna_storage, study_storage, trial_id
+    from autorl.study import join_study
+    from autorl.study._reaper import mark_study
+
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    data = spec_data(
+        storage={"url": url, "artifacts": str(tmp_path / "artifacts"), "heartbeat_interval": 1, "grace_period": 3},
+        budget={
+            "policy_steps": 20,
+            "eval_every": 10,
+            "eval_seeds": 1,
+            "eval_episodes": 2,
+            "n_trials": 1,
+            "batch": batch,
+        },
+        evaluation={"test_top_k": 1},
+    )
+    spec = parse_spec(data)
+    study = optuna.create_study(
+        study_name=spec.name, storage=open_optuna_storage(url, heartbeat=spec.storage.heartbeat), direction="maximize"
+    )
+    mark_study(study, spec.storage.heartbeat)
+    dead = study.ask()
+    stop = threading.Event()
+
+    def beat_until_the_survivor_asks() -> None:  # its worker lives until the survivor's trial starts, then dies
+        storage = study_storage(study)
+        while not stop.is_set() and len(study.get_trials(deepcopy=False)) < 2:
+            storage.record_heartbeat(trial_id(dead))  # type: ignore[attr-defined]
+            stop.wait(0.5)
+
+    beater = threading.Thread(target=beat_until_the_survivor_asks, daemon=True)
+    beater.start()
+    try:
+        join_study(spec, storage=url)
+    finally:
+        stop.set()
+        beater.join()
+    trials = optuna.load_study(study_name=spec.name, storage=url).get_trials()
+    assert trials[dead.number].state == TrialState.FAIL
+    retried = [t for t in trials if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == 0]
+    assert len(retried) == 1 and retried[0].state in (TrialState.COMPLETE, TrialState.PRUNED)
+    finished = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(finished) == 2  # the budget's one trial, and the retry
+    assert TrialState.RUNNING not in [t.state for t in trials]
 
 
 def test_first_round_builds_one_trial_per_latent_space_one_here_the_others_in_children() -> None:
