@@ -165,7 +165,8 @@ def optimize_batched(
     before_ask: Callable[[], None] | None = None,
     direct: optuna.Study | None = None,
 ) -> None:
-    """Run trials K at a time until the study holds ``n_trials`` COMPLETE + PRUNED trials.
+    """Run trials K at a time until the study holds ``n_trials`` COMPLETE + PRUNED trials, then wait for
+    other workers' doubtful trials and run the retries of the dead ones (:func:`~autorl.study._reaper.await_peers`).
 
     Args:
         study: the study (its sampler should be built for concurrent asks, see the module doc).

@@ -169,7 +169,8 @@ def _optimize(
     timeout: float | None,
     direct: optuna.Study | None = None,
 ) -> None:
-    """Run trials until the study holds ``n_trials`` COMPLETE+PRUNED trials (or the timeout).
+    """Run trials until the study holds ``n_trials`` COMPLETE+PRUNED trials (or the timeout); then, before
+    leaving, wait for other workers' doubtful trials and run the retries of the dead ones (:func:`await_peers`).
 
     With ``budget.batch`` > 1 the trials run K at a time (:func:`~autorl.study._batched.optimize_batched`).
     ``direct``: the study on the database itself when ``study`` goes through the gRPC storage proxy;
