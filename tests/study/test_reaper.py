@@ -23,7 +23,7 @@ import sqlalchemy as sa
 from optuna.trial import TrialState
 
 from autorl._db import HeartbeatSettings
-from autorl._optuna_compat import open_optuna_storage, study_id, study_storage
+from autorl._optuna_compat import open_optuna_storage, study_id, study_storage, trial_id
 from autorl.study import reap_orphans
 from autorl.study._reaper import await_peers, mark_study
 
@@ -270,7 +270,7 @@ def test_a_worker_whose_budget_is_met_waits_out_a_dead_trial_and_returns_its_ret
         thread.join()
     waited = time.monotonic() - start
     assert 1.0 < waited < 2 + 2 * 1 + 5  # past the dead one's grace period, not past the deadline
-    states = {t._trial_id: t.state for t in study.get_trials()}  # type: ignore[attr-defined]
+    states = {trial_id(t): t.state for t in study.get_trials()}
     assert states[dead] == TrialState.FAIL and states[live] == TrialState.RUNNING
     retry = study.get_trials(states=(TrialState.WAITING,))
     assert [t.params for t in retry] == [{"x": 0.1}]
