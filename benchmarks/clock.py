@@ -1,7 +1,8 @@
 """Batching on the study's clock: a small study end to end at ``--batch K`` and ``--batch 1``, beside the kernel.
 
     python benchmarks/clock.py [--spec studies/quickstart.yaml] [--trials 8] [--policy-steps 600]
-                               [--eval-every 300] [--batch 4] [--threads 1] [--no-kernel]
+                               [--eval-every 300] [--batch 4] [--threads 1] [--registry fresh|warm]
+                               [--no-kernel]
 
 In one run, on one machine, one after the other (nothing else should run beside it):
 
@@ -13,6 +14,12 @@ In one run, on one machine, one after the other (nothing else should run beside 
 2. **the kernel**: ``benchmarks/batched.py --ks K`` at the same trial settings and threads (batched K
    against sequential d3rlpy, policy steps/s over training time alone), on that script's own
    scripted Reach data and default networks (256 units: the quickstart's).
+
+With ``--registry warm`` both arms instead share one database and artifact store whose CVAEs an
+untimed warm-up study (same spec, same sampler seed, ``--batch K``) trained first, so the timed arms
+reuse every latent space, as a second study on the same data does: what is left is the trial
+machinery batching acts on (the fixed per-trial costs beside the updates). An arm that still trains
+a key (the warm-up never sampled it) shows it in its CVAE row.
 
 It prints each arm's phases (start to the first trial, CVAE training, policy updates, evaluations,
 what follows the last trial), the end-to-end ratio (batch 1 wall / batch K wall, and the same per policy step, since
@@ -38,15 +45,24 @@ import yaml
 HERE = Path(__file__).resolve().parent
 
 
-def _arm(spec: dict[str, Any], root: Path, batch: int, threads: int) -> dict[str, Any]:
+def _arm(
+    spec: dict[str, Any], root: Path, batch: int, threads: int, *, shared: Path | None = None, name: str | None = None
+) -> dict[str, Any]:
+    """One ``autorl optimize`` process, timed: in its own database and artifact store, or in ``shared``'s."""
     import optuna
 
-    d = root / f"batch{batch}"
+    name = name or f"clock-b{batch}"
+    d = root / name
     d.mkdir()
+    home = shared if shared is not None else d
     data = {
         **spec,
-        "name": f"clock-b{batch}",
-        "storage": {**spec.get("storage", {}), "url": f"sqlite:///{d / 'study.db'}", "artifacts": str(d / "artifacts")},
+        "name": name,
+        "storage": {
+            **spec.get("storage", {}),
+            "url": f"sqlite:///{home / 'study.db'}",
+            "artifacts": str(home / "artifacts"),
+        },
     }
     path = d / "spec.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -160,6 +176,12 @@ def main() -> None:
     ap.add_argument("--eval-every", type=int, default=300)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--registry",
+        choices=("fresh", "warm"),
+        default="fresh",
+        help="fresh: each arm trains its own CVAEs; warm: both reuse the CVAEs of an untimed warm-up study",
+    )
     ap.add_argument("--no-kernel", action="store_true", help="skip benchmarks/batched.py")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -177,10 +199,22 @@ def main() -> None:
     ev["test_top_k"] = min(int(ev.get("test_top_k", 5)), args.trials)  # a spec rule: at most n_trials
     print(f"{cpu_flags()}; {os.cpu_count()} CPUs, usable {len(os.sched_getaffinity(0))}; fp32; "
           f"{args.threads} torch thread(s); load average {os.getloadavg()[0]:.2f}")  # fmt: skip
-    print(f"{args.spec}: {args.trials} trials × {args.policy_steps} policy steps, evaluation every {args.eval_every}")
+    print(
+        f"{args.spec}: {args.trials} trials × {args.policy_steps} policy steps, evaluation every {args.eval_every}; "
+        f"registry {args.registry}"
+    )
     with tempfile.TemporaryDirectory(prefix="autorl-clock-") as tmp:
         root = Path(tmp)
-        arms = [_arm(data, root, k, args.threads) for k in (args.batch, 1)]
+        shared = None
+        if args.registry == "warm":
+            shared = root / "shared"
+            shared.mkdir()
+            warm = _arm(data, root, args.batch, args.threads, shared=shared, name="clock-warm-up")
+            print(
+                f"warm-up (untimed): {warm['wall_seconds']:.1f} s, "
+                f"{warm['phases']['cvae_training_summed']:.1f} s of CVAE training into the shared registry"
+            )
+        arms = [_arm(data, root, k, args.threads, shared=shared) for k in (args.batch, 1)]
         kernel = None if args.no_kernel else _kernel(args, data, root)
     batched, single = arms
     for a in arms:
@@ -192,7 +226,13 @@ def main() -> None:
     wall_ratio = single["wall_seconds"] / batched["wall_seconds"]
     per_step = (single["wall_seconds"] / single["policy_steps"]) / (batched["wall_seconds"] / batched["policy_steps"])
     print(f"end to end: {wall_ratio:.2f}× faster at --batch {args.batch} ({per_step:.2f}× per policy step)")
-    doc: dict[str, Any] = {"arms": arms, "wall_ratio": wall_ratio, "per_step_ratio": per_step, "cpu": cpu_flags()}
+    doc: dict[str, Any] = {
+        "arms": arms,
+        "registry": args.registry,
+        "wall_ratio": wall_ratio,
+        "per_step_ratio": per_step,
+        "cpu": cpu_flags(),
+    }
     if kernel is not None:
         doc["kernel"] = kernel
         print(

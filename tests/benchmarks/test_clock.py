@@ -40,3 +40,23 @@ def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> 
     assert 0 < kernel["batched_fraction_of_peak"] < 1 and 0 < kernel["sequential_fraction_of_peak"] < 1
     assert "end to end:" in res.stdout and "of the kernel's ratio" in res.stdout and "matmul peak" in res.stdout
     assert "| of which policy updates" in res.stdout
+
+
+def test_a_warm_registry_leaves_the_timed_arms_nothing_to_train(tmp_path: Path, spec_data: Any) -> None:
+    spec = tmp_path / "tiny.yaml"
+    spec.write_text(yaml.safe_dump(spec_data()))
+    out = tmp_path / "clock.json"
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "clock.py"),
+        "--spec", str(spec), "--trials", "2", "--policy-steps", "20", "--eval-every", "10", "--batch", "2",
+        "--registry", "warm", "--no-kernel", "--json", str(out),
+    ]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert doc["registry"] == "warm" and "kernel" not in doc
+    assert "warm-up (untimed)" in res.stdout and "registry warm" in res.stdout
+    for arm in doc["arms"]:
+        assert arm["complete"] + arm["pruned"] == 2 and arm["policy_steps"] == 40
+        assert arm["phases"]["cvae_training_summed"] == 0  # every latent space came from the warm-up
+        assert arm["phases"]["policy_updates"] > 0
