@@ -16,18 +16,23 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> None:
+def _clock(tmp_path: Path, spec_data: Any, *extra: str) -> tuple[subprocess.CompletedProcess[str], Any]:
+    """benchmarks/clock.py on the tiny spec (2 trials of 20 steps, batch 2): the process and its JSON."""
     spec = tmp_path / "tiny.yaml"
     spec.write_text(yaml.safe_dump(spec_data()))
     out = tmp_path / "clock.json"
     cmd = [
         sys.executable, str(ROOT / "benchmarks" / "clock.py"),
         "--spec", str(spec), "--trials", "2", "--policy-steps", "20", "--eval-every", "10", "--batch", "2",
-        "--json", str(out),
+        "--json", str(out), *extra,
     ]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
-    doc = json.loads(out.read_text())
+    return res, json.loads(out.read_text())
+
+
+def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> None:
+    res, doc = _clock(tmp_path, spec_data)
     assert [a["batch"] for a in doc["arms"]] == [2, 1]
     for arm in doc["arms"]:
         assert arm["complete"] + arm["pruned"] == 2 and arm["policy_steps"] == 40 and arm["wall_seconds"] > 0
@@ -43,17 +48,7 @@ def test_clock_runs_both_arms_and_the_kernel(tmp_path: Path, spec_data: Any) -> 
 
 
 def test_a_warm_registry_leaves_the_timed_arms_nothing_to_train(tmp_path: Path, spec_data: Any) -> None:
-    spec = tmp_path / "tiny.yaml"
-    spec.write_text(yaml.safe_dump(spec_data()))
-    out = tmp_path / "clock.json"
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "clock.py"),
-        "--spec", str(spec), "--trials", "2", "--policy-steps", "20", "--eval-every", "10", "--batch", "2",
-        "--registry", "warm", "--no-kernel", "--json", str(out),
-    ]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert res.returncode == 0, res.stderr[-3000:]
-    doc = json.loads(out.read_text())
+    res, doc = _clock(tmp_path, spec_data, "--registry", "warm", "--no-kernel")
     assert doc["registry"] == "warm" and "kernel" not in doc
     assert "warm-up (untimed)" in res.stdout and "registry warm" in res.stdout
     for arm in doc["arms"]:
