@@ -36,7 +36,8 @@ its regret to the best any run found; and one row per lever from the ablations.
 Resumable across sessions: each finished (arm, seed) is replayed at once and appended to
 ``OUT/runs.jsonl`` with its exact spec, the CPU flags, precision and load average; a rerun with
 the same ``--out`` skips those, and refuses to add runs on another CPU type than theirs (a task's
-arms share one; ``--mixed-cpu`` overrides). Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
+arms share one; ``--mixed-cpu`` overrides). ``--report`` runs nothing: it rewrites the outputs from the
+runs already in ``runs.jsonl`` and lists what the command would still run. Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
 with kaleido) and ``COMMAND.txt`` to ``--out``; the studies live in ``--work``.
 """
 
@@ -710,6 +711,11 @@ def main() -> None:
         action="store_true",
         help="resume runs recorded on another CPU type (the issue's protocol keeps a task on one)",
     )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="run nothing: write the outputs from the runs in runs.jsonl and list the runs still to do",
+    )
     p.add_argument("--lanes", type=int, default=min(2, len(os.sched_getaffinity(0))), help="runs at once, a core each")
     p.add_argument("--work", default="/tmp/autorl-search", help="where the studies live")
     p.add_argument("--out", default=None, help="default dashboards/results/search-<task>")
@@ -727,6 +733,9 @@ def main() -> None:
     runs = [r for r in runs if r["budget_seconds"] == budget and same_spec(r, base, a)]  # others: rerun
     done = {(r["arm"], r["seed"]) for r in runs}
     todo = [j for j in jobs_of(a) if j not in done]
+    if todo and a.report:
+        print(f"--report: {len(todo)} runs left, not run: " + ", ".join(f"{arm} seed {s}" for arm, s in todo))
+        todo = []
     if todo and not a.mixed_cpu:
         check_one_cpu_type(runs, cpu_flags(), ledger)
     cores = sorted(os.sched_getaffinity(0))
@@ -760,7 +769,7 @@ def main() -> None:
         "data": info,
         "data_summary": f"{info['episodes']} {info['behaviour']} episodes, {info['transitions']} transitions",
         "compute_core_hours": sum(r["wall_seconds"] for r in runs) / 3600,
-        "command": "python benchmarks/search.py " + " ".join(shlex.quote(x) for x in sys.argv[1:]),
+        "command": "python benchmarks/search.py " + " ".join(shlex.quote(x) for x in sys.argv[1:] if x != "--report"),
         "machine": f"{len(cores)} cores ({os.uname().machine})",
     }
     write_outputs(out, summary, runs, meta)

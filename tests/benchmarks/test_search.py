@@ -149,3 +149,21 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     assert again.returncode == 0, again.stderr[-3000:]
     assert "0 runs to do (4 done)" in again.stdout
     assert (out / "runs.jsonl").read_text().splitlines() == lines
+    # --report runs nothing: an arm not yet run is listed as left, and the outputs cover the recorded runs
+    (out / "search.json").unlink()
+    report = [
+        *cmd[:5],
+        "coupled",
+        "coupled-tuned",
+        "autorl",
+        "autorl-no-reuse",
+        "autorl-no-batch",
+        *cmd[9:],
+        "--report",
+    ]
+    res = subprocess.run(report, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "--report: 1 runs left, not run: autorl-no-batch seed 0" in res.stdout
+    assert (out / "runs.jsonl").read_text().splitlines() == lines
+    assert len(json.loads((out / "search.json").read_text())["runs"]) == 4
+    assert "--report" not in (out / "COMMAND.txt").read_text()
