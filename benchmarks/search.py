@@ -189,6 +189,19 @@ def check_one_cpu_type(runs: list[dict[str, Any]], cpu: str, ledger: Path) -> No
 
 
 # -- one run: the study for B, then its replay ---------------------------------------------------
+def arm_process_setup(core: int | None) -> None:
+    """In an arm's process before exec: pin it to ``core``, and let it take Ctrl-C.
+
+    A benchmark started in the background by a shell without job control (``nohup … &``) inherits
+    SIGINT ignored, and so would every ``autorl optimize`` it starts: the SIGINT at B would then do
+    nothing and the run would go on until the SIGKILL 120 s later. Restoring the default lets the
+    child's Python install its KeyboardInterrupt handler, so the study stops as after Ctrl-C.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+
+
 def run_arm(arm: str, seed: int, core: int | None, base: dict[str, Any], a: argparse.Namespace) -> dict[str, Any]:
     """One ``autorl optimize`` process for B, SIGINT, then the replay (same core); the run's entry."""
     import shutil
@@ -202,8 +215,7 @@ def run_arm(arm: str, seed: int, core: int | None, base: dict[str, Any], a: argp
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
     def pin() -> None:
-        if core is not None:
-            os.sched_setaffinity(0, {core})
+        arm_process_setup(core)
 
     budget = a.budget_minutes * 60
     load_before = os.getloadavg()

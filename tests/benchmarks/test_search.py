@@ -167,3 +167,19 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     assert (out / "runs.jsonl").read_text().splitlines() == lines
     assert len(json.loads((out / "search.json").read_text())["runs"]) == 4
     assert "--report" not in (out / "COMMAND.txt").read_text()
+
+
+def test_an_arm_takes_ctrl_c_even_when_the_benchmark_was_started_with_sigint_ignored() -> None:
+    import signal
+
+    show = [sys.executable, "-c", "import signal; print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)"]
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as under `nohup python benchmarks/search.py … &`
+    try:
+        inherited = subprocess.run(show, capture_output=True, text=True, check=True).stdout.strip()
+        arm = subprocess.run(
+            show, capture_output=True, text=True, check=True, preexec_fn=lambda: search.arm_process_setup(None)
+        ).stdout.strip()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert inherited == "False"  # without the set-up the SIGINT at B would be ignored
+    assert arm == "True"
