@@ -37,8 +37,9 @@ Resumable across sessions: each finished (arm, seed) is replayed at once and app
 ``OUT/runs.jsonl`` with its exact spec, the CPU flags, precision and load average; a rerun with
 the same ``--out`` skips those, and refuses to add runs on another CPU type than theirs (a task's
 arms share one; ``--mixed-cpu`` overrides). ``--report`` runs nothing: it rewrites the outputs from the
-runs already in ``runs.jsonl`` and lists what the command would still run. Writes ``search.json``, ``search.md``, ``search.html`` (+ ``.png``
-with kaleido) and ``COMMAND.txt`` to ``--out``; the studies live in ``--work``.
+runs already in ``runs.jsonl`` and lists what the command would still run. Writes ``search.json``,
+``search.md``, ``search.html`` (+ ``.png`` with kaleido) and ``COMMAND.txt`` to ``--out``; the studies
+live in ``--work``.
 """
 
 from __future__ import annotations

@@ -151,16 +151,7 @@ def test_search_benchmark_runs_the_arms_resumably_and_writes_the_table(tmp_path:
     assert (out / "runs.jsonl").read_text().splitlines() == lines
     # --report runs nothing: an arm not yet run is listed as left, and the outputs cover the recorded runs
     (out / "search.json").unlink()
-    report = [
-        *cmd[:5],
-        "coupled",
-        "coupled-tuned",
-        "autorl",
-        "autorl-no-reuse",
-        "autorl-no-batch",
-        *cmd[9:],
-        "--report",
-    ]
+    report = [*cmd, "--arms", "coupled", "coupled-tuned", "autorl", "autorl-no-reuse", "autorl-no-batch", "--report"]
     res = subprocess.run(report, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "--report: 1 runs left, not run: autorl-no-batch seed 0" in res.stdout
